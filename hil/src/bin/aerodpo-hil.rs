@@ -1,0 +1,14 @@
+//! `aerodpo-hil`: hardware-in-the-loop: the world behind MAVLink + iceoryx2, flown by aerodpo-fly
+//!
+//! Not built yet: this binary says so and exits non-zero rather than pretend.
+
+fn main() -> std::process::ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let msg = "aerodpo-hil: hardware-in-the-loop: the world behind MAVLink + iceoryx2, flown by aerodpo-fly\n\nNOT BUILT YET — this tool is planned but has no working commands in this version.\nIt does nothing and exits with status 2.";
+    if args.iter().any(|a| a == "--help" || a == "-h") {
+        println!("{msg}");
+    } else {
+        eprintln!("{msg}");
+    }
+    std::process::ExitCode::from(2)
+}

@@ -1,0 +1,1 @@
+//! `aerodpo-runtime`: see the crate description in Cargo.toml. Work in progress.

@@ -1,0 +1,1 @@
+//! `aerodpo-sim`: see the crate description in Cargo.toml. Work in progress.

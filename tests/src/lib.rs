@@ -1,0 +1,1 @@
+//! End-to-end tests across the AeroDPO crates live in `tests/tests/`.

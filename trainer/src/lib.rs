@@ -1,0 +1,1 @@
+//! `aerodpo-trainer`: see the crate description in Cargo.toml. Work in progress.
