@@ -1,14 +1,192 @@
-//! `aerodpo-train`: offline trainer (demos, SFT, export, mining, DPO, eval)
+//! `aerodpo-train`: the offline trainer of the AeroDPO policy.
 //!
-//! Not built yet: this binary says so and exits non-zero rather than pretend.
+//! Built: `init` (random-init model as GGUF + mmproj), `export` (checkpoint → GGUF),
+//! `info` (parameter counts and file sizes), `bench` (one image step through
+//! llama.cpp). Planned and not built yet: `demos`, `sft`, `eval` (they say so and
+//! exit with status 2).
 
-fn main() -> std::process::ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let msg = "aerodpo-train: offline trainer (demos, SFT, export, mining, DPO, eval)\n\nNOT BUILT YET — this tool is planned but has no working commands in this version.\nIt does nothing and exits with status 2.";
-    if args.iter().any(|a| a == "--help" || a == "-h") {
-        println!("{msg}");
+use aerodpo_trainer::checkpoint::{self, CONFIG_FILE};
+use aerodpo_trainer::gguf::{self, ExportDType};
+use aerodpo_trainer::{init, llama, obs, ModelConfig};
+use anyhow::{Context, Result};
+use candle_core::Device;
+use clap::{Parser, Subcommand};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(
+    name = "aerodpo-train",
+    version,
+    about = "Offline trainer of the AeroDPO tiny VLA (candle → GGUF for llama.cpp)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Write a random-init model: model.gguf + mmproj.gguf + config.toml in --out
+    /// (and, with --checkpoint, model.safetensors to train from).
+    Init {
+        /// Model config (TOML), e.g. configs/tiny.toml.
+        #[arg(long)]
+        config: PathBuf,
+        /// Seed of the initialisation (same seed, same bytes).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output directory (created if missing; files are replaced atomically).
+        #[arg(long)]
+        out: PathBuf,
+        /// Storage of the GGUF matrices: f32 or f16 (norms and biases stay f32).
+        #[arg(long, default_value = "f32")]
+        dtype: ExportDType,
+        /// Also write the checkpoint (model.safetensors) into --out.
+        #[arg(long)]
+        checkpoint: bool,
+        /// Print a JSON summary on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Export a checkpoint (directory with model.safetensors + config.toml) to
+    /// model.gguf + mmproj.gguf + config.toml in --out.
+    Export {
+        /// Checkpoint directory, or its model.safetensors.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Storage of the GGUF matrices: f32 or f16.
+        #[arg(long, default_value = "f32")]
+        dtype: ExportDType,
+        /// Print a JSON summary on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Time image + prompt steps of an exported model through llama.cpp (mtmd).
+    Bench {
+        /// Directory holding model.gguf and mmproj.gguf.
+        #[arg(long)]
+        model_dir: PathBuf,
+        /// llama.cpp threads (n_threads and n_threads_batch).
+        #[arg(long, default_value_t = llama::DEFAULT_THREADS)]
+        threads: i32,
+        /// Timed steps (after one warm-up step).
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Not built yet: record expert demonstrations in the world.
+    Demos {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+        rest: Vec<String>,
+    },
+    /// Not built yet: supervised fine-tuning on demonstrations.
+    Sft {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+        rest: Vec<String>,
+    },
+    /// Not built yet: closed-loop evaluation in the world.
+    Eval {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+        rest: Vec<String>,
+    },
+}
+
+fn file_size(p: &Path) -> u64 {
+    std::fs::metadata(p).map(|m| m.len()).unwrap_or(0)
+}
+
+fn write_config(out: &Path, cfg: &ModelConfig) -> Result<()> {
+    let p = out.join(CONFIG_FILE);
+    let tmp = out.join(format!(".{CONFIG_FILE}.tmp"));
+    std::fs::write(&tmp, cfg.to_toml_string()).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, &p).with_context(|| format!("writing {}", p.display()))
+}
+
+fn summary(cfg: &ModelConfig, varmap: &candle_nn::VarMap, model: &Path, mmproj: &Path, json: bool) {
+    let (text, vision) = init::parameter_counts(varmap);
+    let (ms, ps) = (file_size(model), file_size(mmproj));
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "name": cfg.name, "text_params": text, "vision_params": vision, "total_params": text + vision,
+                "model_gguf": model, "model_bytes": ms, "mmproj_gguf": mmproj, "mmproj_bytes": ps,
+                "image_tokens": cfg.image_tokens(), "vocab": aerodpo_trainer::vocab::vocab_size(),
+            })
+        );
     } else {
-        eprintln!("{msg}");
+        println!("{}: {} parameters (text {text}, vision {vision})", cfg.name, text + vision);
+        println!("  {} ({ms} bytes)\n  {} ({ps} bytes)", model.display(), mmproj.display());
     }
-    std::process::ExitCode::from(2)
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
+    let dev = Device::Cpu;
+    match cli.cmd {
+        Cmd::Init { config, seed, out, dtype, checkpoint, json } => {
+            let cfg = ModelConfig::from_file(&config)?;
+            let vm = init::init(&cfg, seed, &dev).context("initialising the model")?;
+            let (m, p) = gguf::export(&cfg, &gguf::weights_of(&vm.varmap), &out, dtype)?;
+            write_config(&out, &cfg)?;
+            if checkpoint {
+                checkpoint::save(&out, &cfg, &vm.varmap)?;
+            }
+            summary(&cfg, &vm.varmap, &m, &p, json);
+        }
+        Cmd::Export { checkpoint, out, dtype, json } => {
+            let (cfg, vm) = checkpoint::load(&checkpoint, &dev)?;
+            let (m, p) = gguf::export(&cfg, &gguf::weights_of(&vm.varmap), &out, dtype)?;
+            write_config(&out, &cfg)?;
+            summary(&cfg, &vm.varmap, &m, &p, json);
+        }
+        Cmd::Bench { model_dir, threads, steps, json } => {
+            let cfg = ModelConfig::from_file(&model_dir.join(CONFIG_FILE))?;
+            let runner =
+                llama::Runner::load(&model_dir.join(gguf::MODEL_FILE), &model_dir.join(gguf::MMPROJ_FILE), threads)?;
+            let mut session = runner.session(cfg.text.context_length as u32)?;
+            let observations = obs::observations(7, steps + 1, cfg.mosaic.view_size);
+            session.prompt_logits(&observations[0])?;
+            let mut times = Vec::with_capacity(steps);
+            for o in &observations[1..] {
+                let t = std::time::Instant::now();
+                session.prompt_logits(o)?;
+                times.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            times.sort_by(|a, b| a.total_cmp(b));
+            let median = times.get(times.len() / 2).copied().unwrap_or(f64::NAN);
+            let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({"model_dir": model_dir, "threads": threads, "steps": steps,
+                        "image_step_ms_median": median, "image_step_ms_mean": mean,
+                        "image_step_ms_min": times.first(), "image_tokens": cfg.image_tokens()})
+                );
+            } else {
+                println!("image + prompt step through llama.cpp: median {median:.3} ms, mean {mean:.3} ms ({steps} steps, {threads} threads)");
+            }
+        }
+        Cmd::Demos { .. } | Cmd::Sft { .. } | Cmd::Eval { .. } => {
+            eprintln!("aerodpo-train: this subcommand is not built yet; it does nothing and exits with status 2.");
+            return Ok(ExitCode::from(2));
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("aerodpo-train: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
 }

@@ -1,0 +1,154 @@
+//! Checkpoints: a directory holding `model.safetensors` (every tensor under its
+//! GGUF name) and `config.toml` (the [`ModelConfig`] it was built with).
+//!
+//! Loading checks the file against the config: a missing, extra or differently
+//! shaped tensor, or a truncated file, is an error naming the file and the tensor.
+
+use crate::config::{ConfigError, ModelConfig};
+use crate::init::{build, VarModel};
+use candle_core::Device;
+use std::path::{Path, PathBuf};
+
+/// The weights file inside a checkpoint directory.
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+/// The config file inside a checkpoint (and export) directory.
+pub const CONFIG_FILE: &str = "config.toml";
+
+/// Why a checkpoint could not be saved.
+#[derive(Debug, thiserror::Error)]
+pub enum SaveError {
+    /// Writing a file failed.
+    #[error("cannot write checkpoint file {path}: {message}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+}
+
+/// Why a checkpoint could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// The config beside the weights is missing or invalid.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// The weights file cannot be read or is not valid safetensors (e.g. truncated).
+    #[error("checkpoint {path} is unreadable or truncated: {message}")]
+    Unreadable {
+        /// The weights file.
+        path: PathBuf,
+        /// The reader's message.
+        message: String,
+    },
+    /// A tensor the config needs is absent.
+    #[error("checkpoint {path} lacks tensor {name} (shape {expected:?}) that its config requires")]
+    Missing {
+        /// The weights file.
+        path: PathBuf,
+        /// The tensor.
+        name: String,
+        /// Its shape under the config.
+        expected: Vec<usize>,
+    },
+    /// A tensor has another shape than the config implies.
+    #[error("checkpoint {path}: tensor {name} has shape {found:?}, the config requires {expected:?}")]
+    ShapeMismatch {
+        /// The weights file.
+        path: PathBuf,
+        /// The tensor.
+        name: String,
+        /// Shape under the config.
+        expected: Vec<usize>,
+        /// Shape in the file.
+        found: Vec<usize>,
+    },
+    /// The file holds a tensor the model does not have.
+    #[error("checkpoint {path} holds tensor {name}, which a model of its config does not have")]
+    Unexpected {
+        /// The weights file.
+        path: PathBuf,
+        /// The tensor.
+        name: String,
+    },
+    /// The model could not be built.
+    #[error("cannot build the model for checkpoint {path}: {message}")]
+    Build {
+        /// The checkpoint.
+        path: PathBuf,
+        /// candle's message.
+        message: String,
+    },
+}
+
+/// Resolves a checkpoint argument: the directory, or its `model.safetensors`.
+pub fn resolve(path: &Path) -> (PathBuf, PathBuf) {
+    if path.is_dir() {
+        (path.join(WEIGHTS_FILE), path.join(CONFIG_FILE))
+    } else {
+        let dir = path.parent().unwrap_or(Path::new("."));
+        (path.to_path_buf(), dir.join(CONFIG_FILE))
+    }
+}
+
+/// Saves weights and config into `dir` (created if needed), each atomically.
+pub fn save(dir: &Path, cfg: &ModelConfig, varmap: &candle_nn::VarMap) -> Result<(), SaveError> {
+    let err = |path: &Path, message: String| SaveError::Write { path: path.to_path_buf(), message };
+    std::fs::create_dir_all(dir).map_err(|e| err(dir, e.to_string()))?;
+    let weights = crate::gguf::weights_of(varmap);
+    let wpath = dir.join(WEIGHTS_FILE);
+    let bytes = safetensors::serialize(
+        weights.iter().map(|(k, v)| (k.clone(), v.clone())).collect::<Vec<_>>().iter().map(|(k, v)| (k.as_str(), v)),
+        None,
+    )
+    .map_err(|e| err(&wpath, e.to_string()))?;
+    crate::fsutil::write_atomic(&wpath, &bytes).map_err(|e| err(&wpath, e.to_string()))?;
+    let cpath = dir.join(CONFIG_FILE);
+    crate::fsutil::write_atomic(&cpath, cfg.to_toml_string().as_bytes()).map_err(|e| err(&cpath, e.to_string()))
+}
+
+/// Loads a checkpoint (directory or its weights file) onto `dev`.
+pub fn load(path: &Path, dev: &Device) -> Result<(ModelConfig, VarModel), LoadError> {
+    let (wpath, cpath) = resolve(path);
+    let cfg = ModelConfig::from_file(&cpath)?;
+    let vm = build(&cfg, dev).map_err(|e| LoadError::Build { path: path.into(), message: e.to_string() })?;
+    let unreadable = |message: String| LoadError::Unreadable { path: wpath.clone(), message };
+    let bytes = std::fs::read(&wpath).map_err(|e| unreadable(e.to_string()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| unreadable(e.to_string()))?;
+    let data = vm.varmap.data().lock().expect("varmap lock");
+    let mut names: Vec<String> = st.names().into_iter().map(|s| s.to_string()).collect();
+    names.sort();
+    for name in &names {
+        if !data.contains_key(name) {
+            return Err(LoadError::Unexpected { path: wpath.clone(), name: name.clone() });
+        }
+    }
+    let mut wanted: Vec<&String> = data.keys().collect();
+    wanted.sort();
+    for name in wanted {
+        let var = &data[name];
+        let expected = var.dims().to_vec();
+        let view = st.tensor(name).map_err(|_| LoadError::Missing {
+            path: wpath.clone(),
+            name: name.clone(),
+            expected: expected.clone(),
+        })?;
+        if view.shape() != expected.as_slice() {
+            return Err(LoadError::ShapeMismatch {
+                path: wpath.clone(),
+                name: name.clone(),
+                expected,
+                found: view.shape().to_vec(),
+            });
+        }
+        if view.dtype() != safetensors::Dtype::F32 {
+            return Err(unreadable(format!("tensor {name} is {:?}, F32 expected", view.dtype())));
+        }
+        let vals: Vec<f32> =
+            view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let t = candle_core::Tensor::from_vec(vals, expected, dev).map_err(|e| unreadable(e.to_string()))?;
+        var.set(&t).map_err(|e| unreadable(e.to_string()))?;
+    }
+    drop(data);
+    Ok((cfg, vm))
+}

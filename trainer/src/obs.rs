@@ -1,0 +1,75 @@
+//! Seeded synthetic observations (mosaic + hint + description) for parity checks
+//! and smoke tests, drawn without the world: a sky/ground gradient front view
+//! with random boxes over a top-down view of random rectangles.
+
+use crate::llama::Observation;
+use aerodpo_core::DirectionHint;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Object descriptions the generator picks from.
+pub const DESCRIPTIONS: &[&str] = &[
+    "a red cylindrical water tank on a rooftop",
+    "a blue cube next to a tall grey building",
+    "a yellow billboard on the roof of a brick house",
+    "a white dome between two dark towers",
+    "a green umbrella in the middle of a plaza",
+    "an orange crate near the corner of a parking lot",
+    "a black antenna mast on top of a concrete building",
+    "a striped flag pole beside a small shed",
+    "a purple sphere above the gate of a park",
+    "a wooden bench under a large tree",
+    "a metal chimney on a flat roof",
+    "a bright helipad marker on a tall tower",
+];
+
+fn fill_rect(img: &mut [u8], w: usize, x0: usize, y0: usize, x1: usize, y1: usize, c: [u8; 3]) {
+    for y in y0..y1 {
+        for x in x0..x1 {
+            let i = (y * w + x) * 3;
+            img[i..i + 3].copy_from_slice(&c);
+        }
+    }
+}
+
+/// A deterministic observation of side `view` px per camera view (`view × 2·view`).
+pub fn random_observation(rng: &mut ChaCha8Rng, view: usize) -> Observation {
+    let (w, h) = (view, 2 * view);
+    let mut img = vec![0u8; w * h * 3];
+    // Front view: sky gradient above a horizon, ground below.
+    let horizon = rng.gen_range(view / 4..3 * view / 4);
+    let sky: [u8; 3] = [rng.gen_range(90..160), rng.gen_range(140..200), rng.gen_range(200..255)];
+    for y in 0..view {
+        for x in 0..w {
+            let i = (y * w + x) * 3;
+            let c = if y < horizon {
+                let f = y as f32 / horizon.max(1) as f32;
+                [(sky[0] as f32 * (1.0 - 0.3 * f)) as u8, (sky[1] as f32 * (1.0 - 0.2 * f)) as u8, sky[2]]
+            } else {
+                let g = 60 + ((y - horizon) * 80 / view) as u8;
+                [g, g + 10, g - 10]
+            };
+            img[i..i + 3].copy_from_slice(&c);
+        }
+    }
+    // Buildings (front) and roofs (down view).
+    for (y_lo, y_hi) in [(0, view), (view, h)] {
+        for _ in 0..rng.gen_range(2..7) {
+            let bw = rng.gen_range(4..view / 2);
+            let bh = rng.gen_range(4..view / 2);
+            let x0 = rng.gen_range(0..w - bw);
+            let y0 = if y_lo == 0 { horizon.saturating_sub(bh / 2).max(y_lo) } else { rng.gen_range(y_lo..y_hi - bh) };
+            let c = [rng.gen(), rng.gen(), rng.gen()];
+            fill_rect(&mut img, w, x0, y0, x0 + bw, (y0 + bh).min(y_hi), c);
+        }
+    }
+    let hint = DirectionHint::ALL[rng.gen_range(0..DirectionHint::ALL.len())];
+    let description = DESCRIPTIONS[rng.gen_range(0..DESCRIPTIONS.len())].to_string();
+    Observation { rgb: img, width: w, height: h, hint, description }
+}
+
+/// `n` observations from `seed`.
+pub fn observations(seed: u64, n: usize, view: usize) -> Vec<Observation> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n).map(|_| random_observation(&mut rng, view)).collect()
+}

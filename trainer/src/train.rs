@@ -1,0 +1,106 @@
+//! Training-side batching and the action loss (behaviour cloning on the action
+//! tokens only), the pieces SFT and DPO build on.
+
+use crate::infer::InferError;
+use crate::llama::{Observation, Tokenizer};
+use crate::model::TinyVla;
+use aerodpo_core::UserTurn;
+use candle_core::{Device, Tensor, D};
+
+/// A batch of observations with target action texts, laid out as
+/// `prefix · image · suffix · action · <|im_end|> · padding`.
+#[derive(Debug, Clone)]
+pub struct ActionBatch {
+    /// `(B, 3, S, S)` normalised pixels.
+    pub pixels: Tensor,
+    /// `(B, Lp)` tokens before the image (the same for every sample).
+    pub prefix: Tensor,
+    /// `(B, Ls)` tokens after the image, right-padded.
+    pub suffix: Tensor,
+    /// Flat row indices into `(B·L)` hidden states whose next token is an action token.
+    pub rows: Tensor,
+    /// The action tokens those rows predict.
+    pub targets: Tensor,
+    /// Action tokens per sample (to split `rows` per sample for DPO).
+    pub lengths: Vec<usize>,
+}
+
+impl ActionBatch {
+    /// Builds a batch; `actions[i]` is the action text of `obs[i]` (e.g. `"49 49 60"`).
+    pub fn new(
+        model: &TinyVla,
+        tok: &Tokenizer,
+        obs: &[Observation],
+        actions: &[String],
+        dev: &Device,
+    ) -> Result<Self, InferError> {
+        assert_eq!(obs.len(), actions.len(), "one action per observation");
+        let cfg = model.config();
+        let s = cfg.vision.image_size;
+        let n_img = cfg.image_tokens();
+        let mut px = Vec::with_capacity(obs.len() * 3 * s * s);
+        let mut prefix: Option<Vec<u32>> = None;
+        let mut suffixes = Vec::with_capacity(obs.len());
+        let mut spans = Vec::with_capacity(obs.len());
+        for (o, a) in obs.iter().zip(actions) {
+            px.extend(crate::mosaic::preprocess(cfg, &o.rgb, o.width, o.height)?);
+            let p = tok.prompt_tokens(&UserTurn::new(o.hint, &o.description)?)?;
+            if let Some(pre) = &prefix {
+                assert_eq!(pre, &p.prefix, "the chat prefix is the same for every turn");
+            }
+            let act = tok.action_tokens(a);
+            let start = p.suffix.len();
+            let mut sfx = p.suffix;
+            sfx.extend_from_slice(&act);
+            spans.push((start, act));
+            suffixes.push(sfx);
+            prefix.get_or_insert(p.prefix);
+        }
+        let prefix = prefix.unwrap_or_default();
+        let ls = suffixes.iter().map(|x| x.len()).max().unwrap_or(0);
+        let total = prefix.len() + n_img + ls;
+        let mut rows = Vec::new();
+        let mut targets = Vec::new();
+        let mut lengths = Vec::new();
+        for (b, (start, act)) in spans.iter().enumerate() {
+            let base = b * total + prefix.len() + n_img + start;
+            for (k, &t) in act.iter().enumerate() {
+                rows.push((base + k - 1) as u32);
+                targets.push(t);
+            }
+            lengths.push(act.len());
+        }
+        let pad = crate::vocab::ENDOFTEXT_ID;
+        let suffix: Vec<u32> =
+            suffixes.iter().flat_map(|x| x.iter().copied().chain(std::iter::repeat_n(pad, ls - x.len()))).collect();
+        let bsz = obs.len();
+        Ok(Self {
+            pixels: Tensor::from_vec(px, (bsz, 3, s, s), dev)?,
+            prefix: Tensor::from_vec(
+                prefix.iter().copied().cycle().take(bsz * prefix.len()).collect::<Vec<_>>(),
+                (bsz, prefix.len()),
+                dev,
+            )?,
+            suffix: Tensor::from_vec(suffix, (bsz, ls), dev)?,
+            rows: Tensor::new(rows.as_slice(), dev)?,
+            targets: Tensor::new(targets.as_slice(), dev)?,
+            lengths,
+        })
+    }
+}
+
+/// Logits `(R, V)` at the batch's action rows.
+pub fn action_logits(model: &TinyVla, batch: &ActionBatch) -> candle_core::Result<Tensor> {
+    let h = model.hidden(&batch.pixels, &batch.prefix, &batch.suffix)?;
+    let (b, l, d) = h.dims3()?;
+    let rows = h.reshape((b * l, d))?.index_select(&batch.rows, 0)?;
+    model.text.logits(&rows)
+}
+
+/// Mean negative log-likelihood of the action tokens (differentiable).
+pub fn action_loss(model: &TinyVla, batch: &ActionBatch) -> candle_core::Result<Tensor> {
+    let logits = action_logits(model, batch)?;
+    let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
+    let picked = logp.gather(&batch.targets.unsqueeze(1)?, 1)?;
+    picked.mean_all()?.neg()
+}
