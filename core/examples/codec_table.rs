@@ -14,7 +14,8 @@ fn main() {
         let h = DirectionHint::from_bearing_deg(deg).expect("finite bearing");
         println!("  {deg:>7.1}°  {:?}", h.text());
     }
-    let turn = UserTurn::new(DirectionHint::ForwardRight, "a red cylindrical water tank on a rooftop").expect("valid description");
+    let turn = UserTurn::new(DirectionHint::ForwardRight, "a red cylindrical water tank on a rooftop")
+        .expect("valid description");
     println!("\nuser turn (image first):\n  {:?}", turn.with_image_marker("<__media__>").expect("marker not in text"));
     for t in ["98 49 49", "00 49 49", "40 30 60 LAND", "40 99 60", "40 30"] {
         match Decision::parse(t) {

@@ -303,9 +303,7 @@ impl Grammar {
                 .collect(),
             Expr::Class { negated, ranges } => starts
                 .into_iter()
-                .filter(|&p| {
-                    s.get(p).is_some_and(|c| ranges.iter().any(|(lo, hi)| (lo..=hi).contains(&c)) != *negated)
-                })
+                .filter(|&p| s.get(p).is_some_and(|c| ranges.iter().any(|(lo, hi)| (lo..=hi).contains(&c)) != *negated))
                 .map(|p| p + 1)
                 .collect(),
             Expr::Seq(items) => items.iter().fold(starts, |acc, it| self.ends(it, s, acc, depth + 1)),
@@ -388,12 +386,42 @@ mod tests {
     fn grammar_and_parser_reject_the_invalid_corpus() {
         let g = action_grammar();
         let corpus = [
-            "", " ", "00", "00 00", "00 00 0", "00 00 00 ", "00 00 00 L", "00 00 00 LAN",
-            "00 00 00 LANDX", "00 00 00  LAND", "00 00 00LAND", "99 00 00", "00 99 00",
-            "00 00 99", "9 00 00", "000 00 00", "00  00 00", "00 00 00\n", "\n00 00 00",
-            "0a 00 00", "-1 00 00", "+1 00 00", "1.5 00 00", "NaN NaN NaN", "00 00 00 land",
-            "00 00 00 STOP", "00 00 00 00", "00,00,00", "00\t00\t00", "ab cd ef", "LAND",
-            " LAND", "00 00 00 LAND LAND", "０0 00 00", "00 00 00 LAND\n", "inf 00 00",
+            "",
+            " ",
+            "00",
+            "00 00",
+            "00 00 0",
+            "00 00 00 ",
+            "00 00 00 L",
+            "00 00 00 LAN",
+            "00 00 00 LANDX",
+            "00 00 00  LAND",
+            "00 00 00LAND",
+            "99 00 00",
+            "00 99 00",
+            "00 00 99",
+            "9 00 00",
+            "000 00 00",
+            "00  00 00",
+            "00 00 00\n",
+            "\n00 00 00",
+            "0a 00 00",
+            "-1 00 00",
+            "+1 00 00",
+            "1.5 00 00",
+            "NaN NaN NaN",
+            "00 00 00 land",
+            "00 00 00 STOP",
+            "00 00 00 00",
+            "00,00,00",
+            "00\t00\t00",
+            "ab cd ef",
+            "LAND",
+            " LAND",
+            "00 00 00 LAND LAND",
+            "０0 00 00",
+            "00 00 00 LAND\n",
+            "inf 00 00",
         ];
         for t in corpus {
             assert!(!g.accepts(ACTION_GBNF_ROOT, t).unwrap(), "grammar accepts {t:?}");

@@ -140,7 +140,7 @@ mod tests {
     #[test]
     fn bearing_and_body_rotation() {
         let pose = Pose { position: Ned::ZERO, yaw_rad: FRAC_PI_2 }; // facing east
-        // A point to the south is to the right of an east-facing vehicle.
+                                                                     // A point to the south is to the right of an east-facing vehicle.
         assert!((pose.bearing_to(Ned::new(-10.0, 0.0, 0.0)) - FRAC_PI_2).abs() < 1e-5);
         let (n, e) = pose.body_to_ned(1.0, 0.0);
         assert!(n.abs() < 1e-6 && (e - 1.0).abs() < 1e-6);
