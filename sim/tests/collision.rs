@@ -1,0 +1,127 @@
+//! Collision on hand-built scenes: a thin pole, an overhang, the ground, and
+//! grazing a corner — each flown through a real episode step.
+
+use aerodpo_core::{Action, Decision, Ned, Pose};
+use aerodpo_sim::geometry::{Kind, Primitive, Shape, Texture};
+use aerodpo_sim::{
+    ContactKind, Difficulty, EndReason, Episode, Palette, Route, Split, Status, Streets, VehicleParams, World,
+};
+use std::sync::Arc;
+
+fn palette() -> Palette {
+    Palette {
+        sky_zenith: [0, 0, 200],
+        sky_horizon: [200, 200, 230],
+        ground: [0, 150, 0],
+        road: [60, 60, 60],
+        line: [250, 250, 250],
+        fog_m: 300.0,
+        sun: [0.0, 0.0, 1.0],
+    }
+}
+
+fn prim(shape: Shape, kind: Kind) -> Primitive {
+    Primitive { shape, color: [200, 0, 0], texture: Texture::Plain, kind }
+}
+
+/// An episode starting at `start` facing north in a scene of `prims`, with no gusts.
+fn episode(prims: Vec<Primitive>, start: Ned) -> Episode {
+    let world = Arc::new(World::from_primitives(100.0, prims, palette(), Streets::Paved));
+    let target = Ned::new(80.0, 0.0, -2.0);
+    let route = Route {
+        id: 0,
+        split: Split::Seen,
+        map: aerodpo_sim::MapId { family: aerodpo_sim::MapFamily::Downtown, seed: 0 },
+        start: Pose { position: start, yaw_rad: 0.0 },
+        target,
+        category: aerodpo_sim::Category::from_id(0),
+        on_roof: false,
+        description: "a test object".into(),
+        objects: vec![],
+        reference: vec![start, target],
+        reference_length_m: (target - start).norm(),
+        difficulty: Difficulty::Easy,
+    };
+    let params = VehicleParams { gust_mps2: 0.0, ..Default::default() };
+    Episode::with_params(world, Arc::new(route), params)
+}
+
+fn fly(ep: &mut Episode, forward: f32, down: f32, steps: usize) {
+    let d = Decision::from_action(&Action { forward_m: forward, down_m: down, yaw_rad: 0.0 }, false).unwrap();
+    for _ in 0..steps {
+        if ep.is_done() {
+            break;
+        }
+        ep.step(&d);
+    }
+}
+
+#[test]
+fn thin_pole_is_hit_head_on_and_missed_beside() {
+    // A 5 cm pole 10 m north of the start, 20 m tall.
+    let pole = |east: f32| prim(Shape::Cylinder { center: [10.0, east], radius: 0.05, z0: 0.0, z1: 20.0 }, Kind::Pole);
+    let mut ep = episode(vec![pole(0.0)], Ned::new(0.0, 0.0, -5.0));
+    fly(&mut ep, 5.0, 0.0, 4);
+    assert_eq!(ep.status(), Status::Ended(EndReason::Collision));
+    assert_eq!(ep.contact().unwrap().kind, ContactKind::Object(Kind::Pole));
+    // The body (0.4 m) stops touching the pole's surface: centre 0.45 m short of its axis.
+    let n = ep.pose().position.north;
+    assert!((n - (10.0 - 0.45)).abs() < 0.02, "stopped at {n}");
+
+    // 0.3 m to the side the 0.4 m body still clips it; 0.5 m to the side it passes.
+    let mut ep = episode(vec![pole(0.3)], Ned::new(0.0, 0.0, -5.0));
+    fly(&mut ep, 5.0, 0.0, 4);
+    assert_eq!(ep.status(), Status::Ended(EndReason::Collision));
+    let mut ep = episode(vec![pole(0.5)], Ned::new(0.0, 0.0, -5.0));
+    fly(&mut ep, 5.0, 0.0, 4);
+    assert_eq!(ep.status(), Status::Running);
+    assert!(ep.pose().position.north > 19.9);
+}
+
+#[test]
+fn overhang_blocks_at_its_height_and_lets_pass_below() {
+    // A 1 m thick slab from 9.5 m to 10.5 m above ground, 10..14 m north.
+    let slab = prim(Shape::boxed(10.0, -20.0, 9.5, 14.0, 20.0, 10.5), Kind::Overhang);
+    let mut ep = episode(vec![slab], Ned::new(0.0, 0.0, -10.0));
+    fly(&mut ep, 5.0, 0.0, 4);
+    assert_eq!(ep.contact().map(|c| c.kind), Some(ContactKind::Object(Kind::Overhang)));
+    // 1.0 m below the slab's underside (body 0.4 m): passes.
+    let mut ep = episode(vec![slab], Ned::new(0.0, 0.0, -8.5));
+    fly(&mut ep, 5.0, 0.0, 4);
+    assert_eq!(ep.status(), Status::Running);
+    // Climbing into it from below while moving forward: hit.
+    let mut ep = episode(vec![slab], Ned::new(9.0, 0.0, -7.0));
+    fly(&mut ep, 3.0, -3.0, 2);
+    assert_eq!(ep.status(), Status::Ended(EndReason::Collision));
+}
+
+#[test]
+fn ground_is_solid() {
+    let mut ep = episode(vec![], Ned::new(0.0, 0.0, -3.0));
+    fly(&mut ep, 0.0, 5.0, 1);
+    assert_eq!(ep.status(), Status::Ended(EndReason::Collision));
+    assert_eq!(ep.contact().unwrap().kind, ContactKind::Ground);
+    // The body rests on the ground: centre one radius above it.
+    assert!((ep.pose().position.altitude() - 0.4).abs() < 0.02, "{}", ep.pose().position.altitude());
+    // Descending to 1 m above ground is fine.
+    let mut ep = episode(vec![], Ned::new(0.0, 0.0, -3.0));
+    fly(&mut ep, 0.0, 2.0, 1);
+    assert_eq!(ep.status(), Status::Running);
+}
+
+#[test]
+fn grazing_a_corner() {
+    // A box whose south-west corner edge (vertical) sits at north 10, east `e`.
+    let block = |e: f32| prim(Shape::boxed(10.0, e, 0.0, 30.0, e + 20.0, 30.0), Kind::Building);
+    // Flying north along east = 0: the box's west face is at east = e.
+    // e = 0.35 < 0.4: the body scrapes the corner.
+    let mut ep = episode(vec![block(0.35)], Ned::new(0.0, 0.0, -5.0));
+    fly(&mut ep, 5.0, 0.0, 4);
+    assert_eq!(ep.status(), Status::Ended(EndReason::Collision));
+    assert!((ep.pose().position.north - 10.0).abs() < 0.4, "hit at the corner, not later");
+    // e = 0.45: 5 cm of air between the body and the wall all along.
+    let mut ep = episode(vec![block(0.45)], Ned::new(0.0, 0.0, -5.0));
+    fly(&mut ep, 5.0, 0.0, 6);
+    assert_eq!(ep.status(), Status::Running);
+    assert!(ep.pose().position.north > 29.0);
+}

@@ -1,0 +1,54 @@
+//! Small-sample checks of the expert and the greedy baseline (the full-split
+//! figures come from `aerodpo-sim fly`), and of expert decisions from perturbed
+//! states.
+
+use aerodpo_core::{Axis, Decision, Ned, Pose};
+use aerodpo_sim::{evaluate, fly_episode, Catalog, EndReason, Episode, Expert, GreedyDirection, Pilot, Split};
+
+#[test]
+fn expert_flies_every_test_split_without_collision() {
+    let cat = Catalog::new();
+    for split in Split::TEST {
+        let mut expert = Expert::new();
+        let (report, results) = evaluate(&cat, split, 8, &mut expert, |_, _| {}).unwrap();
+        assert_eq!(report.episodes, 8);
+        assert_eq!(report.cr, 0.0, "{split}: {results:?}");
+        assert!(report.sr >= 0.875, "{split}: {report:?}");
+        assert!(report.easy.episodes > 0 && report.hard.episodes > 0);
+    }
+}
+
+#[test]
+fn greedy_direction_crashes_on_unseen_map() {
+    let cat = Catalog::new();
+    let (report, _) = evaluate(&cat, Split::UnseenMap, 12, &mut GreedyDirection, |_, _| {}).unwrap();
+    assert!(report.cr >= 0.3, "{report:?}");
+}
+
+#[test]
+fn expert_recovers_from_perturbed_states() {
+    let cat = Catalog::new();
+    let route = cat.route(Split::Seen, 11).unwrap();
+    let world = cat.world(route.map);
+    let mut ep = Episode::new(world.clone(), route.clone());
+    let mut expert = Expert::new();
+    expert.reset(&ep);
+    for _ in 0..4 {
+        let d = expert.decide(&ep).unwrap();
+        ep.step(&d);
+    }
+    // Knock the vehicle sideways, turn it around: the expert replans from there.
+    let mut snap_route = route.as_ref().clone();
+    let p = ep.pose();
+    snap_route.start = Pose { position: p.position + Ned::new(3.0, -4.0, -2.0), yaw_rad: p.yaw_rad + 2.0 };
+    let mut ep2 = Episode::new(world, std::sync::Arc::new(snap_route));
+    let mut expert2 = Expert::new();
+    let r = fly_episode(&mut ep2, &mut expert2).unwrap();
+    assert_eq!(r.end, Some(EndReason::Success), "{r:?}");
+    assert!(expert2.replans() >= 1);
+    // Its decisions are valid codec values.
+    let d: Decision = expert.decide(&ep).unwrap();
+    for a in Axis::ALL {
+        assert!(d.bins.get(a) <= 98);
+    }
+}
