@@ -23,6 +23,17 @@ pub struct VarModel {
     pub model: TinyVla,
 }
 
+impl std::fmt::Debug for VarModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (text, vision) = parameter_counts(&self.varmap);
+        f.debug_struct("VarModel")
+            .field("name", &self.model.config().name)
+            .field("text_params", &text)
+            .field("vision_params", &vision)
+            .finish()
+    }
+}
+
 /// Builds the model with placeholder values (every tensor a `Var`).
 pub fn build(cfg: &ModelConfig, dev: &Device) -> Result<VarModel> {
     let varmap = VarMap::new();

@@ -61,17 +61,14 @@ fn run_err(stage: &'static str) -> impl Fn(String) -> LlamaError {
     move |message| LlamaError::Run { stage, message }
 }
 
-/// The process-wide llama.cpp backend (initialised once, logs silenced).
+/// The process-wide llama.cpp backend, initialised once. llama.cpp's, ggml's and
+/// mtmd's logs go to `tracing` (shown only when a subscriber enables them).
 pub fn backend() -> Result<&'static LlamaBackend, LlamaError> {
     static BACKEND: OnceLock<Result<LlamaBackend, String>> = OnceLock::new();
     BACKEND
         .get_or_init(|| {
-            LlamaBackend::init()
-                .map(|mut b| {
-                    b.void_logs();
-                    b
-                })
-                .map_err(|e| e.to_string())
+            llama_cpp_2::send_logs_to_tracing(llama_cpp_2::LogOptions::default());
+            LlamaBackend::init().map_err(|e| e.to_string())
         })
         .as_ref()
         .map_err(|e| LlamaError::Backend(e.clone()))

@@ -1,0 +1,160 @@
+//! Training-path checks: every trainable tensor gets a gradient, a few hundred
+//! steps overfit a tiny batch (and llama.cpp then decodes the learnt actions from
+//! the exported GGUF), checkpoints round-trip and reject wrong files clearly.
+
+mod common;
+
+use aerodpo_trainer::checkpoint::{self, LoadError};
+use aerodpo_trainer::infer::greedy;
+use aerodpo_trainer::llama::{Runner, Tokenizer, DEFAULT_THREADS};
+use aerodpo_trainer::train::{action_loss, ActionBatch};
+use aerodpo_trainer::{gguf, init, obs, ModelConfig, MAX_ACTION_TOKENS};
+use candle_core::{Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+
+fn fixture_config() -> ModelConfig {
+    ModelConfig::from_file(&common::repo().join("configs").join("fixture.toml")).unwrap()
+}
+
+fn actions(n: usize) -> Vec<String> {
+    // Distinct, spread-out actions; every third one lands.
+    (0..n)
+        .map(|i| {
+            let (f, d, y) = ((i * 37 + 11) % 99, (i * 53 + 5) % 99, (i * 71 + 40) % 99);
+            let land = if i % 3 == 2 { " LAND" } else { "" };
+            format!("{f:02} {d:02} {y:02}{land}")
+        })
+        .collect()
+}
+
+#[test]
+fn one_step_gives_every_weight_a_gradient() {
+    let dev = Device::Cpu;
+    let cfg = fixture_config();
+    let vm = init::init(&cfg, 3, &dev).unwrap();
+    let tok = Tokenizer::for_config(&cfg).unwrap();
+    let o = obs::observations(5, 2, cfg.mosaic.view_size);
+    let batch = ActionBatch::new(&vm.model, &tok, &o, &actions(2), &dev).unwrap();
+    let loss = action_loss(&vm.model, &batch).unwrap();
+    let grads = loss.backward().unwrap();
+    let data = vm.varmap.data().lock().unwrap();
+    let mut names: Vec<_> = data.keys().cloned().collect();
+    names.sort();
+    assert!(names.len() > 40);
+    for name in names {
+        let g = grads.get(data[&name].as_tensor()).unwrap_or_else(|| panic!("{name} has no gradient"));
+        let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(norm.is_finite() && norm > 0.0, "{name}: gradient norm² {norm}");
+    }
+}
+
+#[test]
+fn a_few_hundred_steps_overfit_a_tiny_batch_and_llama_cpp_agrees() {
+    let dev = Device::Cpu;
+    let cfg = fixture_config();
+    let vm = init::init(&cfg, 11, &dev).unwrap();
+    let tok = Tokenizer::for_config(&cfg).unwrap();
+    let o = obs::observations(9, 6, cfg.mosaic.view_size);
+    let targets = actions(o.len());
+    let batch = ActionBatch::new(&vm.model, &tok, &o, &targets, &dev).unwrap();
+    let params = ParamsAdamW { lr: 3e-3, weight_decay: 0.0, ..Default::default() };
+    let mut opt = AdamW::new(vm.varmap.all_vars(), params).unwrap();
+    let first = action_loss(&vm.model, &batch).unwrap().to_scalar::<f32>().unwrap();
+    let mut last = first;
+    for _ in 0..300 {
+        let loss = action_loss(&vm.model, &batch).unwrap();
+        opt.backward_step(&loss).unwrap();
+        last = loss.to_scalar::<f32>().unwrap();
+        if last < 0.01 {
+            break;
+        }
+    }
+    eprintln!("overfit: action NLL {first:.3} -> {last:.4}");
+    assert!(last < 0.05, "loss only fell from {first} to {last}");
+    for (x, t) in o.iter().zip(&targets) {
+        assert_eq!(&greedy(&vm.model, &tok, x, MAX_ACTION_TOKENS, &dev).unwrap().text, t);
+    }
+    // Checkpoint → export → llama.cpp decodes the same learnt actions.
+    let dir = tempfile::tempdir().unwrap();
+    checkpoint::save(dir.path(), &cfg, &vm.varmap).unwrap();
+    let (cfg2, vm2) = checkpoint::load(dir.path(), &dev).unwrap();
+    assert_eq!(cfg2, cfg);
+    let out = dir.path().join("gguf");
+    let (m, p) = gguf::export(&cfg2, &gguf::weights_of(&vm2.varmap), &out, gguf::ExportDType::F32).unwrap();
+    let runner = Runner::load(&m, &p, DEFAULT_THREADS).unwrap();
+    let mut s = runner.session(cfg.text.context_length as u32).unwrap();
+    for (x, t) in o.iter().zip(&targets) {
+        assert_eq!(&s.step(x, MAX_ACTION_TOKENS).unwrap().text, t);
+    }
+    // F16 export also loads and decodes the learnt actions.
+    let out16 = dir.path().join("gguf16");
+    let (m, p) = gguf::export(&cfg2, &gguf::weights_of(&vm2.varmap), &out16, gguf::ExportDType::F16).unwrap();
+    assert!(std::fs::metadata(&m).unwrap().len() < std::fs::metadata(out.join(gguf::MODEL_FILE)).unwrap().len());
+    let runner = Runner::load(&m, &p, DEFAULT_THREADS).unwrap();
+    let mut s = runner.session(cfg.text.context_length as u32).unwrap();
+    let agree = o.iter().zip(&targets).filter(|(x, t)| &s.step(x, MAX_ACTION_TOKENS).unwrap().text == *t).count();
+    assert!(agree + 1 >= o.len(), "F16 export decodes {agree}/{} learnt actions", o.len());
+}
+
+#[test]
+fn checkpoints_round_trip_and_reject_wrong_files() {
+    let dev = Device::Cpu;
+    let cfg = fixture_config();
+    let vm = init::init(&cfg, 0, &dev).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    checkpoint::save(dir.path(), &cfg, &vm.varmap).unwrap();
+    // Round trip: identical tensors, and an export identical to the fixture.
+    let (_, back) = checkpoint::load(&dir.path().join(checkpoint::WEIGHTS_FILE), &dev).unwrap();
+    let a = gguf::weights_of(&vm.varmap);
+    let b = gguf::weights_of(&back.varmap);
+    for (k, t) in &a {
+        let d = (t - &b[k]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(d, 0.0, "{k}");
+    }
+    let out = dir.path().join("export");
+    gguf::export(&cfg, &b, &out, gguf::ExportDType::F32).unwrap();
+    assert!(
+        std::fs::read(out.join(gguf::MODEL_FILE)).unwrap()
+            == std::fs::read(common::fixture_dir().join(gguf::MODEL_FILE)).unwrap()
+    );
+
+    // A config of another shape: the mismatch names the file and the tensor.
+    let other = dir.path().join("other");
+    std::fs::create_dir_all(&other).unwrap();
+    std::fs::copy(dir.path().join(checkpoint::WEIGHTS_FILE), other.join(checkpoint::WEIGHTS_FILE)).unwrap();
+    let mut big = cfg.clone();
+    big.text.intermediate_size = 192;
+    std::fs::write(other.join(checkpoint::CONFIG_FILE), big.to_toml_string()).unwrap();
+    let e = checkpoint::load(&other, &dev).unwrap_err();
+    assert!(matches!(e, LoadError::ShapeMismatch { .. }), "{e}");
+    let msg = e.to_string();
+    assert!(msg.contains("model.safetensors") && msg.contains("ffn_") && msg.contains("192"), "{msg}");
+
+    // More layers than the file has: a missing tensor.
+    let mut deep = cfg.clone();
+    deep.text.num_layers = 3;
+    std::fs::write(other.join(checkpoint::CONFIG_FILE), deep.to_toml_string()).unwrap();
+    let e = checkpoint::load(&other, &dev).unwrap_err();
+    assert!(matches!(e, LoadError::Missing { ref name, .. } if name.starts_with("blk.2.")), "{e}");
+
+    // Fewer layers: an unexpected tensor.
+    let mut shallow = cfg.clone();
+    shallow.text.num_layers = 1;
+    std::fs::write(other.join(checkpoint::CONFIG_FILE), shallow.to_toml_string()).unwrap();
+    let e = checkpoint::load(&other, &dev).unwrap_err();
+    assert!(matches!(e, LoadError::Unexpected { ref name, .. } if name.starts_with("blk.1.")), "{e}");
+
+    // A truncated weights file.
+    let bytes = std::fs::read(dir.path().join(checkpoint::WEIGHTS_FILE)).unwrap();
+    std::fs::write(other.join(checkpoint::CONFIG_FILE), cfg.to_toml_string()).unwrap();
+    std::fs::write(other.join(checkpoint::WEIGHTS_FILE), &bytes[..bytes.len() / 2]).unwrap();
+    let e = checkpoint::load(&other, &dev).unwrap_err();
+    assert!(matches!(e, LoadError::Unreadable { .. }), "{e}");
+    assert!(e.to_string().contains("model.safetensors"), "{e}");
+
+    // No config beside the weights.
+    std::fs::remove_file(other.join(checkpoint::CONFIG_FILE)).unwrap();
+    let e = checkpoint::load(&other, &dev).unwrap_err();
+    assert!(e.to_string().contains("config.toml"), "{e}");
+    let _ = Tensor::zeros(1, candle_core::DType::F32, &dev).unwrap();
+}
