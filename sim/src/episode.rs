@@ -79,6 +79,23 @@ pub enum StepError {
     Sequence(&'static str),
 }
 
+/// Why a perturbation was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PerturbError {
+    /// The episode cannot be changed now.
+    #[error(transparent)]
+    Step(#[from] StepError),
+    /// The offset or yaw was NaN or infinite.
+    #[error("perturbation must be finite")]
+    NotFinite,
+    /// The body would overlap the world at the new position.
+    #[error("the perturbed position is inside geometry (clearance {clearance_m:.2} m < body radius)")]
+    Occupied {
+        /// Distance from the new centre to the nearest geometry, m.
+        clearance_m: f32,
+    },
+}
+
 /// Why a snapshot could not be restored.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RestoreError {
@@ -121,6 +138,7 @@ pub struct Snapshot {
     gust: [f32; 3],
     active: Option<Active>,
     contact: Option<Contact>,
+    substeps: u64,
 }
 
 impl Snapshot {
@@ -233,6 +251,7 @@ impl Episode {
             gust: [0.0; 3],
             active: None,
             contact: None,
+            substeps: 0,
         };
         Episode { world, route, params, s, ring: VecDeque::with_capacity(RING_LEN) }
     }
@@ -272,6 +291,10 @@ impl Episode {
     /// Poses at the start and after every step.
     pub fn trajectory(&self) -> &[Pose] {
         &self.s.trajectory
+    }
+    /// Sub-steps integrated so far (all steps).
+    pub fn substeps(&self) -> u64 {
+        self.s.substeps
     }
     /// The instruction's object description.
     pub fn description(&self) -> &str {
@@ -376,6 +399,7 @@ impl Episode {
             return Err(StepError::Sequence("substep called without begin_action"));
         };
         active.substeps += 1;
+        self.s.substeps += 1;
         let (start, free) = (active.start, active.free_radius);
         let p0 = self.s.vehicle.p();
         let mut next = self.s.vehicle;
@@ -440,6 +464,29 @@ impl Episode {
             distance_to_target_m: self.distance_to_target(),
             horizontal_move_m: moved,
         }
+    }
+
+    /// Moves the vehicle by `offset` and turns it by `yaw_rad` (at rest), e.g. to collect
+    /// expert decisions on perturbed states. Refused when the episode has ended, an
+    /// action is active, or the body would overlap the world there.
+    pub fn perturb(&mut self, offset: Ned, yaw_rad: f32) -> Result<(), PerturbError> {
+        if let Status::Ended(r) = self.s.status {
+            return Err(PerturbError::Step(StepError::Ended(r)));
+        }
+        if self.s.active.is_some() {
+            return Err(PerturbError::Step(StepError::Sequence("perturb called while an action is active")));
+        }
+        let p = self.pose();
+        let to = Pose { position: p.position + offset, yaw_rad: aerodpo_core::wrap_angle(p.yaw_rad + yaw_rad) };
+        if !to.position.is_finite() || !to.yaw_rad.is_finite() {
+            return Err(PerturbError::NotFinite);
+        }
+        let clearance = self.world.distance(to_v3(to.position), &self.route.objects);
+        if clearance < self.params.radius_m {
+            return Err(PerturbError::Occupied { clearance_m: clearance });
+        }
+        self.s.vehicle = VehicleState::at(to);
+        Ok(())
     }
 
     /// The whole state as a plain value.

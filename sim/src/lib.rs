@@ -46,12 +46,12 @@ pub mod world;
 
 pub use catalog::{Category, ObjectShape, ObjectSize};
 pub use episode::{
-    EndReason, Episode, EpisodeResult, RecentStep, RestoreError, Snapshot, Status, StepError, StepOutcome,
+    EndReason, Episode, EpisodeResult, PerturbError, RecentStep, RestoreError, Snapshot, Status, StepError, StepOutcome,
 };
 pub use mapgen::{MapFamily, MapId};
 pub use metrics::{evaluate, evaluate_parallel, fly_episode, EvalError, EvalReport, NcfBreakdown, Rates};
 pub use pilot::{Expert, GreedyDirection, Pilot, HOVER, LAND};
-pub use render::{render_mosaic, RenderError, FAR_M};
+pub use render::{back_project, render_mosaic, RenderError, View, FAR_M};
 pub use routes::{Catalog, Difficulty, Route, RouteError, Split, UnknownSplit, HARD_THRESHOLD_M};
 pub use vehicle::{PrimitiveTracker, Setpoint, TrackPhase, VehicleParams, VehicleState};
 pub use world::{Contact, ContactKind, Palette, Streets, World};

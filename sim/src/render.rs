@@ -57,6 +57,45 @@ struct Cam {
     up: V3,
 }
 
+/// The two cameras at a pose: front (optical axis along the heading, image up = up)
+/// and down (axis straight down, image up = the heading). Both: pinhole, 90° FOV,
+/// focal length `size / 2` px, principal point at the view centre.
+fn cameras(pose: &Pose) -> [Cam; 2] {
+    let (sn, cs) = pose.yaw_rad.sin_cos();
+    let o = crate::geometry::to_v3(pose.position);
+    let fwd = V3::new(cs, sn, 0.0);
+    let right = V3::new(-sn, cs, 0.0);
+    let up = V3::Z;
+    [Cam { o, axis: fwd, right, up }, Cam { o, axis: -up, right, up: fwd }]
+}
+
+/// Which view of the mosaic a row belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum View {
+    /// The front camera (top half).
+    Front,
+    /// The down camera (bottom half).
+    Down,
+}
+
+/// The world point (NED) seen at mosaic pixel `(x, y)` (`y` counts rows of the whole
+/// mosaic) at planar depth `depth_m`, for a mosaic rendered from `pose` — what a
+/// depth-based planner (e.g. an artificial potential field) needs. `None` outside the
+/// mosaic, or for a non-finite depth.
+pub fn back_project(pose: &Pose, view_size: u32, x: u32, y: u32, depth_m: f32) -> Option<(View, aerodpo_core::Ned)> {
+    if view_size == 0 || x >= view_size || y >= 2 * view_size || !depth_m.is_finite() {
+        return None;
+    }
+    let cams = cameras(pose);
+    let s = view_size as f32;
+    let (view, cam, vy) =
+        if y < view_size { (View::Front, &cams[0], y) } else { (View::Down, &cams[1], y - view_size) };
+    let a = (x as f32 + 0.5) * 2.0 / s - 1.0;
+    let b = 1.0 - (vy as f32 + 0.5) * 2.0 / s;
+    let d = cam.axis + cam.right * a + cam.up * b;
+    Some((view, crate::geometry::to_ned(cam.o + d * depth_m)))
+}
+
 /// Renders the mosaic seen from `pose` into `rgb` (and `depth`), in parallel over rows.
 pub fn render_mosaic(
     world: &World,
@@ -76,12 +115,7 @@ pub fn render_mosaic(
         }
     }
     let s = view_size as usize;
-    let (sn, cs) = pose.yaw_rad.sin_cos();
-    let o = crate::geometry::to_v3(pose.position);
-    let fwd = V3::new(cs, sn, 0.0);
-    let right = V3::new(-sn, cs, 0.0);
-    let up = V3::Z;
-    let cams = [Cam { o, axis: fwd, right, up }, Cam { o, axis: -up, right, up: fwd }];
+    let cams = cameras(pose);
     let row = |y: usize, rgb_row: &mut [u8], depth_row: Option<&mut [f32]>| {
         let (cam, vy) = if y < s { (&cams[0], y) } else { (&cams[1], y - s) };
         let b = 1.0 - (vy as f32 + 0.5) * 2.0 / s as f32;
@@ -396,6 +430,17 @@ mod tests {
         for d in &depth[(s * s) as usize..] {
             assert!((d - 10.0).abs() < 1e-3);
         }
+        // Back-projecting any wall pixel lands on the wall's face (north = 20).
+        let (view, p) = back_project(&pose, s, 3, 2, depth[2 * s as usize + 3]).unwrap();
+        assert_eq!(view, View::Front);
+        assert!((p.north - 20.0).abs() < 1e-3 && p.east < 0.0 && p.down < -10.0, "{p:?}");
+        let (view, p) = back_project(&pose, s, 15, s + 15, depth[(s * s + 15 * s + 15) as usize]).unwrap();
+        assert_eq!(view, View::Down);
+        assert!(
+            p.down.abs() < 1e-3 && p.north < 0.0 && p.east > 0.0,
+            "bottom-right of the down view is behind-right: {p:?}"
+        );
+        assert!(back_project(&pose, s, s, 0, 1.0).is_none());
         // Turning to face south: the wall is behind; the top of the view is sky.
         let back = Pose { yaw_rad: std::f32::consts::PI, ..pose };
         render_mosaic(&w, &[], &back, s, &mut rgb, Some(&mut depth)).unwrap();

@@ -2,7 +2,7 @@
 //!
 //! | split | routes | maps | target categories | seed |
 //! |---|---|---|---|---|
-//! | `train` | 2000 | downtown/suburb/industrial seeds 1–8 (24 maps) | seen | [`Split::seed`] |
+//! | `train` | 2000 | downtown/suburb/industrial seeds 1–8 (24 maps, families interleaved) | seen | [`Split::seed`] |
 //! | `seen` | 300 | the same 24 maps | seen | |
 //! | `unseen-object` | 300 | the same 24 maps | unseen | |
 //! | `unseen-map` | 300 | old-town seeds 1–6 (held-out family) | seen | |
@@ -97,7 +97,8 @@ impl Split {
     pub fn maps(self) -> Vec<MapId> {
         match self {
             Split::UnseenMap => (1..=6).map(|seed| MapId { family: MapFamily::OldTown, seed }).collect(),
-            _ => MapFamily::SEEN.iter().flat_map(|&family| (1..=8).map(move |seed| MapId { family, seed })).collect(),
+            // Families interleaved, so any prefix of the split covers all three.
+            _ => (1..=8).flat_map(|seed| MapFamily::SEEN.iter().map(move |&family| MapId { family, seed })).collect(),
         }
     }
 

@@ -2,8 +2,8 @@
 //! figures come from `aerodpo-sim fly`), and of expert decisions from perturbed
 //! states.
 
-use aerodpo_core::{Axis, Decision, Ned, Pose};
-use aerodpo_sim::{evaluate, fly_episode, Catalog, EndReason, Episode, Expert, GreedyDirection, Pilot, Split};
+use aerodpo_core::{Axis, Decision, Ned};
+use aerodpo_sim::{evaluate, Catalog, EndReason, Episode, Expert, GreedyDirection, Pilot, Split};
 
 #[test]
 fn expert_flies_every_test_split_without_collision() {
@@ -37,15 +37,23 @@ fn expert_recovers_from_perturbed_states() {
         let d = expert.decide(&ep).unwrap();
         ep.step(&d);
     }
-    // Knock the vehicle sideways, turn it around: the expert replans from there.
-    let mut snap_route = route.as_ref().clone();
-    let p = ep.pose();
-    snap_route.start = Pose { position: p.position + Ned::new(3.0, -4.0, -2.0), yaw_rad: p.yaw_rad + 2.0 };
-    let mut ep2 = Episode::new(world, std::sync::Arc::new(snap_route));
-    let mut expert2 = Expert::new();
-    let r = fly_episode(&mut ep2, &mut expert2).unwrap();
-    assert_eq!(r.end, Some(EndReason::Success), "{r:?}");
-    assert!(expert2.replans() >= 1);
+    // Knock the vehicle sideways and turn it around: the expert replans from there.
+    ep.perturb(Ned::new(3.0, -4.0, -2.0), 2.0).unwrap();
+    let replans = expert.replans();
+    let first = expert.decide(&ep).unwrap();
+    assert!(expert.replans() > replans, "a perturbed state triggers a replan");
+    ep.step(&first);
+    while !ep.is_done() {
+        let d = expert.decide(&ep).unwrap();
+        ep.step(&d);
+    }
+    assert_eq!(ep.result().end, Some(EndReason::Success), "{:?}", ep.result());
+    // Perturbing into a building is refused.
+    let mut ep2 = Episode::new(world.clone(), route.clone());
+    let b = world.primitives().iter().find(|p| p.kind == aerodpo_sim::geometry::Kind::Building).unwrap();
+    let bb = b.shape.aabb();
+    let inside = Ned::new((bb.min.x + bb.max.x) / 2.0, (bb.min.y + bb.max.y) / 2.0, -bb.max.z / 2.0);
+    assert!(ep2.perturb(inside - ep2.pose().position, 0.0).is_err());
     // Its decisions are valid codec values.
     let d: Decision = expert.decide(&ep).unwrap();
     for a in Axis::ALL {

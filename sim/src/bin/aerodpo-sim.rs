@@ -437,18 +437,23 @@ fn bench(json: bool, seconds: f64) -> Result<()> {
     let tiny_n = render_rate(96, threads)?;
     let big_n = render_rate(384, threads)?;
     let px = FrameLayout::mosaic(96, false)?.pixels() as f64;
-    // Steps: a fixed forward/turn pattern from a snapshot, restored when it ends.
+    // Steps: replay the expert's own decisions for this route from the start, so the
+    // motions (turns, 5 m moves, climbs) are the ones a real episode executes.
     let start = ep.snapshot();
-    let pattern: Vec<Decision> = ["98 49 51", "60 47 49", "98 50 46", "00 49 75"]
-        .iter()
-        .map(|s| s.parse::<Decision>())
-        .collect::<Result<_, _>>()?;
+    let mut pattern: Vec<Decision> = Vec::new();
+    while !ep.is_done() {
+        let d = ex.decide(&ep)?;
+        ep.step(&d);
+        pattern.push(d);
+    }
+    ep.restore(&start)?;
     let mut k = 0usize;
     let steps_per_s = time(&mut || {
-        if ep.is_done() {
+        if k == pattern.len() {
             ep.restore(&start).expect("same route");
+            k = 0;
         }
-        ep.step(&pattern[k % pattern.len()]);
+        ep.step(&pattern[k]);
         k += 1;
     });
     ep.restore(&start)?;
@@ -456,6 +461,13 @@ fn bench(json: bool, seconds: f64) -> Result<()> {
         ep.step(d);
     }
     let mid = ep.snapshot();
+    let substeps_per_step = {
+        ep.restore(&start)?;
+        for d in &pattern {
+            ep.step(d);
+        }
+        ep.substeps() as f64 / ep.steps().max(1) as f64
+    };
     let t0 = Instant::now();
     let iters = 200_000u32;
     for _ in 0..iters {
@@ -473,6 +485,7 @@ fn bench(json: bool, seconds: f64) -> Result<()> {
         "renders_384_per_s": big_n,
         "rays_384_per_s": big_n * FrameLayout::mosaic(384, false)?.pixels() as f64,
         "steps_per_s": steps_per_s,
+        "substeps_per_step": substeps_per_step,
         "snapshot_restore_ns": snap_ns,
         "threads": threads,
         "map": r.map.to_string(),
