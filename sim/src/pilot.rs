@@ -21,8 +21,9 @@ pub trait Pilot {
 /// The stop decision ` LAND` (bins `00 49 49`).
 pub const LAND: Decision = Decision { bins: ActionBins::STOP, land: true };
 
-/// Hover in place: forward bin 1 (5 cm), no climb, no turn — `00 49 49` would be a stop.
-pub const HOVER: Decision = Decision { bins: ActionBins { forward: 1, down: 49, yaw: 49 }, land: false };
+/// Hold position: no forward move, no climb, the smallest right turn (0.022 rad) —
+/// `00 49 49` itself would be a stop. It counts towards "stuck" like any move < 5 cm.
+pub const HOVER: Decision = Decision { bins: ActionBins { forward: 0, down: 49, yaw: 50 }, land: false };
 
 /// The expert lands once this close to the target, m.
 pub const EXPERT_LAND_RADIUS_M: f32 = 8.0;

@@ -223,7 +223,12 @@ impl Catalog {
     /// The world of a map (generated on first use, then shared).
     pub fn world(&self, map: MapId) -> Arc<World> {
         let cell = self.worlds.lock().unwrap_or_else(|e| e.into_inner()).entry(map).or_default().clone();
-        cell.get_or_init(|| Arc::new(map.generate())).clone()
+        cell.get_or_init(|| {
+            let w = map.generate();
+            tracing::debug!(%map, primitives = w.primitives().len(), "world generated");
+            Arc::new(w)
+        })
+        .clone()
     }
 
     /// Route `index` of `split` (placed and planned on first use, then cached).
@@ -233,6 +238,19 @@ impl Catalog {
         }
         let cell = self.routes.lock().unwrap_or_else(|e| e.into_inner()).entry((split, index)).or_default().clone();
         cell.get_or_init(|| build_route(self, split, index).map(Arc::new)).clone()
+    }
+}
+
+impl Catalog {
+    /// Routes `range` of `split` in order, built in parallel (rayon) on first use.
+    pub fn routes(&self, split: Split, range: std::ops::Range<u32>) -> Result<Vec<Arc<Route>>, RouteError> {
+        use rayon::prelude::*;
+        range.into_par_iter().map(|i| self.route(split, i)).collect()
+    }
+
+    /// Every route of `split`.
+    pub fn all_routes(&self, split: Split) -> Result<Vec<Arc<Route>>, RouteError> {
+        self.routes(split, 0..split.len())
     }
 }
 
@@ -287,6 +305,7 @@ fn build_route(cat: &Catalog, split: Split, index: u32) -> Result<Route, RouteEr
         let goal = V3::new(center.x, center.y, tb.max.z + GOAL_ABOVE_TARGET_M);
         match planner::plan(&world, &objects, start, goal) {
             Ok(plan) => {
+                tracing::debug!(%split, index, %map, length_m = plan.length_m, "route planned");
                 let difficulty = if plan.length_m > HARD_THRESHOLD_M { Difficulty::Hard } else { Difficulty::Easy };
                 return Ok(Route {
                     id: index,
@@ -304,6 +323,7 @@ fn build_route(cat: &Catalog, split: Split, index: u32) -> Result<Route, RouteEr
                 });
             }
             Err(e @ (PlanError::StartBlocked(_) | PlanError::GoalBlocked(_) | PlanError::NoPath { .. })) => {
+                tracing::debug!(%split, index, error = %e, "placement rejected, drawing another");
                 last = e.to_string();
             }
         }
@@ -418,5 +438,22 @@ mod tests {
             assert!((ra.target - ra.reference_end()).norm() < 10.0);
         }
         assert!(matches!(a.route(Split::Seen, 300), Err(RouteError::OutOfRange { .. })));
+    }
+
+    #[test]
+    fn every_test_split_has_its_routes_and_both_difficulties() {
+        assert!(Split::Train.len() >= 2000);
+        let cat = Catalog::new();
+        for split in Split::TEST {
+            assert!(split.len() >= 300);
+            let routes = cat.all_routes(split).unwrap();
+            let easy = routes.iter().filter(|r| r.difficulty == Difficulty::Easy).count();
+            assert!(easy > 0 && easy < routes.len(), "{split}: {easy} easy of {}", routes.len());
+            for r in &routes {
+                assert_eq!(r.difficulty == Difficulty::Hard, r.reference_length_m > HARD_THRESHOLD_M);
+                assert_eq!(r.category.is_unseen(), split == Split::UnseenObject);
+                assert_eq!(r.map.family == MapFamily::OldTown, split == Split::UnseenMap);
+            }
+        }
     }
 }

@@ -1,5 +1,5 @@
-//! Collision on hand-built scenes: a thin pole, an overhang, the ground, and
-//! grazing a corner — each flown through a real episode step.
+//! Collision on hand-built scenes (a thin pole, an overhang, the ground, grazing a
+//! corner) and the other episode-ending rules, each flown through real steps.
 
 use aerodpo_core::{Action, Decision, Ned, Pose};
 use aerodpo_sim::geometry::{Kind, Primitive, Shape, Texture};
@@ -124,4 +124,40 @@ fn grazing_a_corner() {
     fly(&mut ep, 5.0, 0.0, 6);
     assert_eq!(ep.status(), Status::Running);
     assert!(ep.pose().position.north > 29.0);
+}
+
+#[test]
+fn stuck_timeout_stops_and_bounds_end_episodes() {
+    // Turning in place never moves horizontally: the 16th such step is "stuck".
+    let mut ep = episode(vec![], Ned::new(0.0, 0.0, -10.0));
+    for i in 1..=16 {
+        assert_eq!(ep.status(), Status::Running, "step {i}");
+        ep.step(&aerodpo_sim::HOVER);
+    }
+    assert_eq!(ep.status(), Status::Ended(EndReason::Stuck));
+    assert_eq!(ep.steps(), 16);
+    // 200 small forward steps without a stop: timeout (and nothing after it moves).
+    let mut ep = episode(vec![], Ned::new(-60.0, 0.0, -10.0));
+    fly(&mut ep, 0.3, 0.0, 250);
+    assert_eq!(ep.status(), Status::Ended(EndReason::Timeout));
+    assert_eq!(ep.steps(), aerodpo_core::MAX_EPISODE_STEPS);
+    // The flown length is 200 quantized moves (0.3 m → bin 5 → 0.255 m each).
+    let f =
+        Decision::from_action(&Action { forward_m: 0.3, down_m: 0.0, yaw_rad: 0.0 }, false).unwrap().action().forward_m;
+    // (Flown, not commanded: braking leaves millimetre wiggles, so allow 1 %.)
+    let flown = ep.result().path_length_m;
+    assert!(flown >= 200.0 * f - 0.01 && flown <= 200.0 * f * 1.01, "{flown}");
+    // A stop within 20 m of the target succeeds; farther away it is a wrong stop.
+    let land: Decision = "00 49 49 LAND".parse().unwrap();
+    let mut ep = episode(vec![], Ned::new(65.0, 0.0, -10.0));
+    ep.step(&land);
+    let r = ep.result();
+    assert_eq!((r.end, r.success, r.oracle_success), (Some(EndReason::Success), true, true));
+    let mut ep = episode(vec![], Ned::new(30.0, 0.0, -10.0));
+    ep.step(&land);
+    assert_eq!(ep.result().end, Some(EndReason::StoppedFar));
+    // Climbing above the ceiling leaves the flight envelope.
+    let mut ep = episode(vec![], Ned::new(0.0, 0.0, -110.0));
+    fly(&mut ep, 0.0, -5.0, 5);
+    assert_eq!(ep.status(), Status::Ended(EndReason::OutOfBounds));
 }

@@ -28,7 +28,7 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Cmd {
-    /// Route counts per split, with Easy/Hard (plans every route: ~a minute for all splits).
+    /// Route counts per split, with Easy/Hard (plans every route: a few seconds for all splits).
     Splits {
         /// Print JSON instead of a table.
         #[arg(long)]
