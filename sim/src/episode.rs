@@ -192,6 +192,8 @@ pub struct EpisodeResult {
     pub reference_length_m: f32,
     /// Success weighted by path length: `S · L / max(P, L)`, `L = reference − 20 m`.
     pub spl: f32,
+    /// What the body hit, for collisions.
+    pub contact: Option<ContactKind>,
 }
 
 /// Success weighted by path length with TravelUAV's `L = reference − 20 m`.
@@ -537,6 +539,7 @@ impl Episode {
             path_length_m: self.s.path_length_m,
             reference_length_m: self.route.reference_length_m,
             spl: spl(success, self.route.reference_length_m, self.s.path_length_m),
+            contact: self.contact_kind(),
         }
     }
 

@@ -10,6 +10,7 @@ use crate::episode::{EndReason, Episode, EpisodeResult};
 use crate::pilot::Pilot;
 use crate::routes::{Catalog, Difficulty, RouteError, Split};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// Aggregate rates of a set of episodes.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -93,6 +94,16 @@ impl NcfBreakdown {
     }
 }
 
+fn collision_breakdown(results: &[EpisodeResult]) -> BTreeMap<String, f64> {
+    let mut counts: BTreeMap<String, u32> = BTreeMap::new();
+    for r in results {
+        if r.end == Some(EndReason::Collision) {
+            *counts.entry(r.contact.map_or("unknown", |c| c.name()).to_string()).or_insert(0) += 1;
+        }
+    }
+    counts.into_iter().map(|(k, n)| (k, n as f64 / results.len() as f64)).collect()
+}
+
 /// The report of one evaluation: the shape `aerodpo-sim fly --json` prints.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalReport {
@@ -118,6 +129,8 @@ pub struct EvalReport {
     pub hard: Rates,
     /// NCF by kind.
     pub ncf_breakdown: NcfBreakdown,
+    /// Fractions of all episodes ended by hitting each kind of thing (sum = `cr`).
+    pub collision_breakdown: BTreeMap<String, f64>,
     /// Mean steps per episode.
     pub mean_steps: f64,
 }
@@ -143,6 +156,7 @@ impl EvalReport {
             easy: Rates::of(results.iter().filter(|r| r.difficulty == Difficulty::Easy)),
             hard: Rates::of(results.iter().filter(|r| r.difficulty == Difficulty::Hard)),
             ncf_breakdown: NcfBreakdown::of(results),
+            collision_breakdown: collision_breakdown(results),
             mean_steps: steps,
         }
     }
@@ -251,6 +265,7 @@ mod tests {
             path_length_m: path,
             reference_length_m: refl,
             spl: spl(success, refl, path),
+            contact: (end == EndReason::Collision).then_some(crate::world::ContactKind::Ground),
         }
     }
 
@@ -284,6 +299,7 @@ mod tests {
         assert_eq!(r.easy.episodes, 2);
         assert!((r.easy.sr - 0.5).abs() < 1e-9 && (r.easy.cr - 0.5).abs() < 1e-9);
         assert!((r.hard.ncf - 1.0).abs() < 1e-9 && (r.hard.osr - 0.5).abs() < 1e-9);
+        assert_eq!(r.collision_breakdown.get("ground"), Some(&0.25));
         assert!((r.ncf_breakdown.timeout - 0.25).abs() < 1e-9 && (r.ncf_breakdown.stopped_far - 0.25).abs() < 1e-9);
         let j = serde_json::to_value(&r).unwrap();
         for k in ["split", "episodes", "ne", "sr", "osr", "spl", "cr", "ncf", "easy", "hard"] {

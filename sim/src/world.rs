@@ -66,6 +66,26 @@ pub enum ContactKind {
     Object(Kind),
 }
 
+impl ContactKind {
+    /// Lowercase name for reports: `ground`, `building`, `canopy`, `pole`, ...
+    pub const fn name(self) -> &'static str {
+        match self {
+            ContactKind::Ground => "ground",
+            ContactKind::Object(k) => match k {
+                Kind::Building => "building",
+                Kind::Trunk => "trunk",
+                Kind::Canopy => "canopy",
+                Kind::Pole => "pole",
+                Kind::Wall => "wall",
+                Kind::Overhang => "overhang",
+                Kind::Tank => "tank",
+                Kind::Target => "target",
+                Kind::Distractor => "distractor",
+            },
+        }
+    }
+}
+
 /// The lazily built parry3d collision model of a world.
 struct Collider {
     compound: Option<Compound>,
