@@ -122,8 +122,8 @@ struct Active {
 }
 
 /// The whole mutable state of an episode — a plain value; restoring it makes the
-/// future bit-identical.
-#[derive(Debug, Clone, PartialEq)]
+/// future bit-identical. It serializes (serde) so mined states can be stored.
+#[derive(Debug, PartialEq, Serialize, Deserialize)]
 pub struct Snapshot {
     split: Split,
     route: u32,
@@ -136,9 +136,86 @@ pub struct Snapshot {
     trajectory: Vec<Pose>,
     rng: ChaCha8Rng,
     gust: [f32; 3],
+    #[serde(with = "serde_active")]
     active: Option<Active>,
     contact: Option<Contact>,
     substeps: u64,
+}
+
+/// `Active` holds a `V3` (glam) which has no serde here: store it as an array.
+mod serde_active {
+    use super::Active;
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    #[derive(Serialize, Deserialize)]
+    struct Plain {
+        tracker: crate::vehicle::PrimitiveTracker,
+        start: [f32; 3],
+        free_radius: f32,
+        substeps: u32,
+    }
+
+    pub fn serialize<S: Serializer>(a: &Option<Active>, s: S) -> Result<S::Ok, S::Error> {
+        a.as_ref()
+            .map(|a| Plain {
+                tracker: a.tracker,
+                start: a.start.into(),
+                free_radius: a.free_radius,
+                substeps: a.substeps,
+            })
+            .serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Active>, D::Error> {
+        Ok(Option::<Plain>::deserialize(d)?.map(|p| Active {
+            tracker: p.tracker,
+            start: p.start.into(),
+            free_radius: p.free_radius,
+            substeps: p.substeps,
+        }))
+    }
+}
+
+impl Clone for Snapshot {
+    fn clone(&self) -> Self {
+        let mut trajectory = Vec::with_capacity(self.trajectory.capacity().max(self.trajectory.len()));
+        trajectory.extend_from_slice(&self.trajectory);
+        Snapshot {
+            split: self.split,
+            route: self.route,
+            vehicle: self.vehicle,
+            step: self.step,
+            status: self.status,
+            path_length_m: self.path_length_m,
+            min_target_distance_m: self.min_target_distance_m,
+            stuck_run: self.stuck_run,
+            trajectory,
+            rng: self.rng.clone(),
+            gust: self.gust,
+            active: self.active.clone(),
+            contact: self.contact,
+            substeps: self.substeps,
+        }
+    }
+
+    /// Field by field, so the trajectory's buffer is reused: restoring a snapshot
+    /// and recording the ring of recent steps allocate nothing once warmed up.
+    fn clone_from(&mut self, o: &Self) {
+        self.split = o.split;
+        self.route = o.route;
+        self.vehicle = o.vehicle;
+        self.step = o.step;
+        self.status = o.status;
+        self.path_length_m = o.path_length_m;
+        self.min_target_distance_m = o.min_target_distance_m;
+        self.stuck_run = o.stuck_run;
+        self.trajectory.clone_from(&o.trajectory);
+        self.rng.clone_from(&o.rng);
+        self.gust = o.gust;
+        self.active.clone_from(&o.active);
+        self.contact = o.contact;
+        self.substeps = o.substeps;
+    }
 }
 
 impl Snapshot {
@@ -248,7 +325,12 @@ impl Episode {
             path_length_m: 0.0,
             min_target_distance_m: d0,
             stuck_run: 0,
-            trajectory: vec![start],
+            trajectory: {
+                // Room for every step, so recording the trajectory never reallocates.
+                let mut t = Vec::with_capacity(MAX_EPISODE_STEPS as usize + 1);
+                t.push(start);
+                t
+            },
             rng: ChaCha8Rng::seed_from_u64(seed),
             gust: [0.0; 3],
             active: None,
@@ -365,10 +447,17 @@ impl Episode {
         if self.s.active.is_some() {
             return Err(StepError::Sequence("begin_action called while an action is active; call end_action first"));
         }
-        if self.ring.len() == RING_LEN {
-            self.ring.pop_front();
-        }
-        self.ring.push_back(RecentStep { snapshot: self.s.clone(), decision: *decision });
+        let entry = match self.ring.len() == RING_LEN {
+            // Reuse the oldest entry's buffers.
+            true => self.ring.pop_front().map(|mut e| {
+                e.snapshot.clone_from(&self.s);
+                e.decision = *decision;
+                e
+            }),
+            false => None,
+        };
+        let entry = entry.unwrap_or_else(|| RecentStep { snapshot: self.s.clone(), decision: *decision });
+        self.ring.push_back(entry);
         let a: f32 = self.s.rng.gen_range(0.0..std::f32::consts::TAU);
         let m: f32 = self.s.rng.gen_range(0.0..1.0f32).sqrt() * self.params.gust_mps2;
         self.s.gust = [m * a.cos(), m * a.sin(), 0.0];

@@ -49,7 +49,7 @@ pub enum Streets {
 }
 
 /// One contact of the vehicle's body with the world.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Contact {
     /// Fraction of the swept segment travelled when contact happens (0..=1).
     pub fraction: f32,

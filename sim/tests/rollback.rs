@@ -148,3 +148,17 @@ fn rendering_does_not_depend_on_thread_count() {
     assert_eq!(rgb, one.0);
     let _ = Arc::clone(ep.world());
 }
+
+#[test]
+fn snapshots_survive_serialization() {
+    let mut ep = episode(Split::Train, 17);
+    let ds: Vec<Decision> = ["98 49 52", "40 45 49", "00 49 70"].iter().map(|s| s.parse().unwrap()).collect();
+    ep.step(&ds[0]);
+    let snap = ep.snapshot();
+    let json = serde_json::to_string(&snap).unwrap();
+    let back: aerodpo_sim::Snapshot = serde_json::from_str(&json).unwrap();
+    assert_eq!(back, snap);
+    let a = run(&mut ep, &ds[1..]);
+    ep.restore(&back).unwrap();
+    assert_eq!(run(&mut ep, &ds[1..]), a);
+}
