@@ -168,6 +168,53 @@ impl Route {
     pub fn reference_end(&self) -> Ned {
         *self.reference.last().unwrap_or(&self.target)
     }
+
+    /// Which evasions the reference path makes in `world` (its map).
+    pub fn evasions(&self, world: &World) -> Evasions {
+        let pts: Vec<V3> = self.reference.iter().map(|&n| crate::geometry::to_v3(n)).collect();
+        let (Some(&a), Some(&b)) = (pts.first(), pts.last()) else { return Evasions::default() };
+        let top = pts.iter().map(|p| p.z).fold(f32::NEG_INFINITY, f32::max);
+        let ab = V3::new(b.x - a.x, b.y - a.y, 0.0);
+        let lateral = |p: V3| {
+            let l = ab.length();
+            if l < 1e-3 {
+                0.0
+            } else {
+                ((p.x - a.x) * ab.y - (p.y - a.y) * ab.x).abs() / l
+            }
+        };
+        let mut under = false;
+        let mut max_lateral = 0.0f32;
+        let mut ids = Vec::new();
+        for w in pts.windows(2) {
+            let n = ((w[1] - w[0]).length() / 2.0).ceil().max(1.0) as usize;
+            for i in 0..=n {
+                let p = w[0] + (w[1] - w[0]) * (i as f32 / n as f32);
+                max_lateral = max_lateral.max(lateral(p));
+                world.near(p.x, p.y, 0.0, &mut ids);
+                under |= ids.iter().any(|&k| {
+                    let q = &world.primitives()[k as usize];
+                    let bb = q.shape.aabb();
+                    q.kind == Kind::Overhang
+                        && bb.min.z > p.z
+                        && (bb.min.x..=bb.max.x).contains(&p.x)
+                        && (bb.min.y..=bb.max.y).contains(&p.y)
+                });
+            }
+        }
+        Evasions { climb: top > a.z.max(b.z) + 3.0, turn: max_lateral > 5.0, under }
+    }
+}
+
+/// Evasive manoeuvres of a reference path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct Evasions {
+    /// Climbs more than 3 m above both its ends (over something).
+    pub climb: bool,
+    /// Strays more than 5 m sideways from the straight line (around something).
+    pub turn: bool,
+    /// Passes below an overhang, bridge, arch or jib.
+    pub under: bool,
 }
 
 /// Why a route could not be built.
@@ -438,6 +485,33 @@ mod tests {
             assert!((ra.target - ra.reference_end()).norm() < 10.0);
         }
         assert!(matches!(a.route(Split::Seen, 300), Err(RouteError::OutOfRange { .. })));
+    }
+
+    #[test]
+    fn evasions_are_classified() {
+        use crate::geometry::{Shape, Texture};
+        let slab = Primitive {
+            shape: Shape::boxed(20.0, -5.0, 12.0, 24.0, 5.0, 13.0),
+            color: [0; 3],
+            texture: Texture::Plain,
+            kind: Kind::Overhang,
+        };
+        let pal = crate::world::Palette {
+            sky_zenith: [0; 3],
+            sky_horizon: [0; 3],
+            ground: [0; 3],
+            road: [0; 3],
+            line: [0; 3],
+            fog_m: 100.0,
+            sun: [0.0, 0.0, 1.0],
+        };
+        let world = World::from_primitives(60.0, vec![slab], pal, crate::world::Streets::Paved);
+        let mut r = Catalog::new().route(Split::Seen, 0).unwrap().as_ref().clone();
+        let ned = |n: f32, e: f32, alt: f32| Ned::new(n, e, -alt);
+        r.reference = vec![ned(0.0, 0.0, 10.0), ned(40.0, 0.0, 10.0)];
+        assert_eq!(r.evasions(&world), Evasions { climb: false, turn: false, under: true });
+        r.reference = vec![ned(0.0, 0.0, 10.0), ned(20.0, 8.0, 16.0), ned(40.0, 0.0, 10.0)];
+        assert_eq!(r.evasions(&world), Evasions { climb: true, turn: true, under: false });
     }
 
     #[test]

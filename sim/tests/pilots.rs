@@ -60,3 +60,12 @@ fn expert_recovers_from_perturbed_states() {
         assert!(d.bins.get(a) <= 98);
     }
 }
+
+#[test]
+fn parallel_evaluation_equals_sequential() {
+    let cat = Catalog::new();
+    let (a, ra) = evaluate(&cat, Split::Seen, 6, &mut GreedyDirection, |_, _| {}).unwrap();
+    let (b, rb) = aerodpo_sim::evaluate_parallel(&cat, Split::Seen, 6, || GreedyDirection, |_, _| {}).unwrap();
+    assert_eq!(ra, rb);
+    assert_eq!(a, b);
+}

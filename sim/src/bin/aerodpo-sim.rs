@@ -197,6 +197,13 @@ fn splits(json: bool, only: &[String]) -> Result<()> {
         let easy = routes.iter().filter(|r| r.difficulty == Difficulty::Easy).count();
         let mean_len = routes.iter().map(|r| r.reference_length_m as f64).sum::<f64>() / routes.len().max(1) as f64;
         let max_len = routes.iter().map(|r| r.reference_length_m).fold(0.0f32, f32::max);
+        let ev: Vec<_> = routes.iter().map(|r| r.evasions(&cat.world(r.map))).collect();
+        let frac = |f: &dyn Fn(&aerodpo_sim::routes::Evasions) -> bool| {
+            ev.iter().filter(|e| f(e)).count() as f64 / ev.len().max(1) as f64
+        };
+        let evasions = serde_json::json!({
+            "climb": frac(&|e| e.climb), "turn": frac(&|e| e.turn), "under": frac(&|e| e.under),
+        });
         let maps = s.maps();
         let mut families: Vec<String> = maps.iter().map(|m| m.family.to_string()).collect();
         families.dedup();
@@ -212,6 +219,7 @@ fn splits(json: bool, only: &[String]) -> Result<()> {
                 "seed": format!("{:#x}", s.seed()),
                 "mean_reference_m": mean_len,
                 "max_reference_m": max_len,
+                "evasions": evasions,
             }),
         );
     }
