@@ -29,6 +29,7 @@ pub mod llama;
 pub mod model;
 pub mod mosaic;
 pub mod obs;
+pub mod parity;
 pub mod train;
 pub mod vocab;
 

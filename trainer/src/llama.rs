@@ -5,7 +5,7 @@
 //! Token ids are always llama.cpp's: the trainer never tokenizes by itself.
 
 use aerodpo_core::UserTurn;
-use llama_cpp_2::context::params::LlamaContextParams;
+use llama_cpp_2::context::params::{KvCacheType, LlamaContextParams};
 use llama_cpp_2::context::LlamaContext;
 use llama_cpp_2::llama_backend::LlamaBackend;
 use llama_cpp_2::llama_batch::LlamaBatch;
@@ -193,6 +193,61 @@ pub struct Observation {
     pub description: String,
 }
 
+/// Storage of llama.cpp's KV cache.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum KvPrecision {
+    /// F16, llama.cpp's default (what the runtime uses).
+    #[default]
+    F16,
+    /// F32: removes the cache's rounding from a comparison with candle.
+    F32,
+}
+
+impl std::str::FromStr for KvPrecision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "f16" => Ok(Self::F16),
+            "f32" => Ok(Self::F32),
+            _ => Err(format!("unknown KV-cache precision {s:?} (expected f16 or f32)")),
+        }
+    }
+}
+
+/// llama.cpp's flash-attention policy for the text decoder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum FlashAttn {
+    /// llama.cpp decides (on for CPU): fastest, f16 attention, ≈1e-3 relative
+    /// logit deviation from f32 maths.
+    #[default]
+    Auto,
+    /// Plain f32 attention: ≈2e-4 relative deviation.
+    Off,
+    /// Forced on.
+    On,
+}
+
+impl std::str::FromStr for FlashAttn {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "auto" => Ok(Self::Auto),
+            "off" => Ok(Self::Off),
+            "on" => Ok(Self::On),
+            _ => Err(format!("unknown flash-attention policy {s:?} (expected auto, on or off)")),
+        }
+    }
+}
+
+/// Numerics of a llama.cpp session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct SessionOptions {
+    /// KV-cache storage.
+    pub kv: KvPrecision,
+    /// Flash attention policy.
+    pub flash_attn: FlashAttn,
+}
+
 /// A text GGUF + mmproj loaded in llama.cpp.
 pub struct Runner {
     model: LlamaModel,
@@ -231,10 +286,28 @@ impl Runner {
         &self.model
     }
 
-    /// Opens a decoding session (context + mtmd).
+    /// Opens a decoding session (context + mtmd) with llama.cpp's defaults (F16 KV
+    /// cache, flash attention chosen automatically), as a default runtime runs.
     pub fn session(&self, n_ctx: u32) -> Result<Session<'_>, LlamaError> {
+        self.session_with(n_ctx, SessionOptions::default())
+    }
+
+    /// Opens a decoding session with explicit numerics.
+    pub fn session_with(&self, n_ctx: u32, opts: SessionOptions) -> Result<Session<'_>, LlamaError> {
         let b = backend()?;
+        let kv_type = match opts.kv {
+            KvPrecision::F16 => KvCacheType::F16,
+            KvPrecision::F32 => KvCacheType::F32,
+        };
+        let fa = match opts.flash_attn {
+            FlashAttn::Auto => -1,
+            FlashAttn::Off => 0,
+            FlashAttn::On => 1,
+        };
         let params = LlamaContextParams::default()
+            .with_type_k(kv_type)
+            .with_type_v(kv_type)
+            .with_flash_attention_policy(fa)
             .with_n_ctx(std::num::NonZeroU32::new(n_ctx))
             .with_n_batch(n_ctx)
             .with_n_ubatch(n_ctx)

@@ -6,9 +6,9 @@ mod common;
 
 use aerodpo_trainer::checkpoint::{self, LoadError};
 use aerodpo_trainer::infer::greedy;
-use aerodpo_trainer::llama::{Runner, Tokenizer, DEFAULT_THREADS};
+use aerodpo_trainer::llama::{FlashAttn, Runner, SessionOptions, Tokenizer, DEFAULT_THREADS};
 use aerodpo_trainer::train::{action_loss, ActionBatch};
-use aerodpo_trainer::{gguf, init, obs, ModelConfig, MAX_ACTION_TOKENS};
+use aerodpo_trainer::{gguf, init, obs, parity, ModelConfig, MAX_ACTION_TOKENS};
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 
@@ -86,6 +86,15 @@ fn a_few_hundred_steps_overfit_a_tiny_batch_and_llama_cpp_agrees() {
     for (x, t) in o.iter().zip(&targets) {
         assert_eq!(&s.step(x, MAX_ACTION_TOKENS).unwrap().text, t);
     }
+    // Parity holds for the trained model on unseen observations too (f32 attention;
+    // llama.cpp's CPU flash attention computes in f16 and exceeds 1e-2 here).
+    let unseen = obs::observations(77, 40, cfg.mosaic.view_size);
+    let opts = SessionOptions { flash_attn: FlashAttn::Off, ..Default::default() };
+    let mut s = runner.session_with(cfg.text.context_length as u32, opts).unwrap();
+    let r = parity::run(&vm2.model, &tok, &mut s, &unseen, MAX_ACTION_TOKENS, &dev, |_| {}).unwrap();
+    eprintln!("trained parity: {}", serde_json::to_string(&r).unwrap());
+    assert!(r.passes(), "{r:?}");
+    assert!(r.distinct_actions >= 10, "{r:?}");
     // F16 export also loads and decodes the learnt actions.
     let out16 = dir.path().join("gguf16");
     let (m, p) = gguf::export(&cfg2, &gguf::weights_of(&vm2.varmap), &out16, gguf::ExportDType::F16).unwrap();

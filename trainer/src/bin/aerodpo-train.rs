@@ -76,7 +76,48 @@ enum Cmd {
         /// Timed steps (after one warm-up step).
         #[arg(long, default_value_t = 20)]
         steps: usize,
+        /// llama.cpp flash attention: auto, on or off.
+        #[arg(long, default_value = "auto")]
+        flash_attn: llama::FlashAttn,
         /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Check that a model's export runs in llama.cpp exactly as in candle: logits at
+    /// the action positions within 1e-2 relative and identical greedy action texts
+    /// on seeded synthetic observations. Exits 1 when parity fails.
+    Parity {
+        /// Checkpoint directory (model.safetensors + config.toml) to check.
+        #[arg(long, conflicts_with = "config")]
+        checkpoint: Option<PathBuf>,
+        /// Or: a model config, initialised with --seed.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Seed for --config.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Directory with model.gguf + mmproj.gguf to compare against; by default
+        /// the model is exported (F32) to a temporary directory first.
+        #[arg(long)]
+        model_dir: Option<PathBuf>,
+        /// Number of observations.
+        #[arg(long, default_value_t = 200)]
+        observations: usize,
+        /// Seed of the observations.
+        #[arg(long, default_value_t = 2024)]
+        obs_seed: u64,
+        /// llama.cpp threads (n_threads and n_threads_batch).
+        #[arg(long, default_value_t = llama::DEFAULT_THREADS)]
+        threads: i32,
+        /// llama.cpp KV-cache precision: f16 (its default, as the runtime runs) or f32.
+        #[arg(long, default_value = "f16")]
+        kv: llama::KvPrecision,
+        /// llama.cpp flash attention for the text decoder: off (f32 attention, the
+        /// parity configuration), auto (llama.cpp's default: f16 attention on CPU,
+        /// up to ~2e-2 relative logit deviation on trained weights) or on.
+        #[arg(long, default_value = "off")]
+        flash_attn: llama::FlashAttn,
+        /// Print the report as JSON on stdout.
         #[arg(long)]
         json: bool,
     },
@@ -145,11 +186,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             write_config(&out, &cfg)?;
             summary(&cfg, &vm.varmap, &m, &p, json);
         }
-        Cmd::Bench { model_dir, threads, steps, json } => {
+        Cmd::Bench { model_dir, threads, steps, flash_attn, json } => {
             let cfg = ModelConfig::from_file(&model_dir.join(CONFIG_FILE))?;
             let runner =
                 llama::Runner::load(&model_dir.join(gguf::MODEL_FILE), &model_dir.join(gguf::MMPROJ_FILE), threads)?;
-            let mut session = runner.session(cfg.text.context_length as u32)?;
+            let opts = llama::SessionOptions { flash_attn, ..Default::default() };
+            let mut session = runner.session_with(cfg.text.context_length as u32, opts)?;
             let observations = obs::observations(7, steps + 1, cfg.mosaic.view_size);
             session.prompt_logits(&observations[0])?;
             let mut times = Vec::with_capacity(steps);
@@ -166,10 +208,74 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     "{}",
                     serde_json::json!({"model_dir": model_dir, "threads": threads, "steps": steps,
                         "image_step_ms_median": median, "image_step_ms_mean": mean,
-                        "image_step_ms_min": times.first(), "image_tokens": cfg.image_tokens()})
+                        "image_step_ms_min": times.first(), "image_tokens": cfg.image_tokens(),
+                        "flash_attn": format!("{flash_attn:?}").to_lowercase()})
                 );
             } else {
                 println!("image + prompt step through llama.cpp: median {median:.3} ms, mean {mean:.3} ms ({steps} steps, {threads} threads)");
+            }
+        }
+        Cmd::Parity { checkpoint, config, seed, model_dir, observations, obs_seed, threads, kv, flash_attn, json } => {
+            let (cfg, vm) = match (checkpoint, config) {
+                (Some(c), _) => checkpoint::load(&c, &dev)?,
+                (None, Some(c)) => {
+                    let cfg = ModelConfig::from_file(&c)?;
+                    let vm = init::init(&cfg, seed, &dev)?;
+                    (cfg, vm)
+                }
+                (None, None) => anyhow::bail!("give --checkpoint or --config"),
+            };
+            let tmp;
+            let dir = match model_dir {
+                Some(d) => d,
+                None => {
+                    tmp = std::env::temp_dir().join(format!("aerodpo-parity-{}", std::process::id()));
+                    gguf::export(&cfg, &gguf::weights_of(&vm.varmap), &tmp, ExportDType::F32)?;
+                    tmp.clone()
+                }
+            };
+            let tok = llama::Tokenizer::from_gguf(&dir.join(gguf::MODEL_FILE))?;
+            let runner = llama::Runner::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), threads)?;
+            let mut session =
+                runner.session_with(cfg.text.context_length as u32, llama::SessionOptions { kv, flash_attn })?;
+            let obs = obs::observations(obs_seed, observations, cfg.mosaic.view_size);
+            let bar = indicatif::ProgressBar::new(observations as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "parity {bar:40} {pos}/{len} [{elapsed_precise}<{eta_precise}]",
+                )
+                .expect("valid template"),
+            );
+            let report = aerodpo_trainer::parity::run(
+                &vm.model,
+                &tok,
+                &mut session,
+                &obs,
+                aerodpo_trainer::MAX_ACTION_TOKENS,
+                &dev,
+                |i| bar.set_position(i as u64),
+            )?;
+            bar.finish_and_clear();
+            if dir.starts_with(std::env::temp_dir()) {
+                let _ = std::fs::remove_dir_all(&dir);
+            }
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!(
+                    "parity over {} observations: worst relative logit error {:.2e} (mean {:.2e}, tolerance {:.0e}), \
+                     identical actions {}/{}, {} distinct",
+                    report.observations,
+                    report.worst_relative_error,
+                    report.mean_relative_error,
+                    report.tolerance,
+                    report.identical_actions,
+                    report.observations,
+                    report.distinct_actions
+                );
+            }
+            if !report.passes() {
+                return Ok(ExitCode::FAILURE);
             }
         }
         Cmd::Demos { .. } | Cmd::Sft { .. } | Cmd::Eval { .. } => {
@@ -182,6 +288,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .init();
     match run(cli) {
         Ok(c) => c,
         Err(e) => {

@@ -97,7 +97,7 @@ pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
     candle_nn::ops::softmax(x, D::Minus1)
 }
 
-/// GELU, tanh form (what llama.cpp's `ggml_gelu` computes, from an fp16 table on CPU).
+/// GELU, tanh form (what llama.cpp's `ggml_gelu` computes).
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
     x.gelu()
 }
