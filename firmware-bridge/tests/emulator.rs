@@ -1,0 +1,304 @@
+//! The bridge against an independent MAVLink implementation: a pymavlink flight-controller
+//! emulator that answers like PX4 or ArduPilot and checks every frame we send.
+
+mod common;
+
+use aerodpo_bridge::dialect as mav;
+use aerodpo_bridge::{
+    ArmError, AutopilotChoice, BodyVelocity, Bridge, BridgeConfig, BridgeEvent, ClockChoice, CommandError,
+    ConnectError, FlightMode, GeoPoint, MotionTarget, StreamConfig, StreamEvent, StreamStatus, TakeoffError,
+};
+use aerodpo_core::{Action, MotionPrimitive};
+use common::{event_index, eventually, Emu};
+use std::path::PathBuf;
+use std::time::Duration;
+
+fn cfg(addr: &str) -> BridgeConfig {
+    let mut c = BridgeConfig::new(addr.parse().unwrap());
+    c.connect_timeout_s = 10.0;
+    c
+}
+
+fn key_file(name: &str, hex: &str) -> PathBuf {
+    let p = std::env::temp_dir().join(format!("aerodpo-bridge-{}-{name}.key", std::process::id()));
+    std::fs::write(&p, hex).unwrap();
+    p
+}
+
+const KEY_A: &str = "0123456789abcdef0123456789abcdef0123456789abcdef0123456789abcdef";
+const KEY_B: &str = "fedcba9876543210fedcba9876543210fedcba9876543210fedcba9876543210";
+
+fn no_violations(r: &serde_json::Value) {
+    let v = r["violations"].as_array().unwrap();
+    assert!(v.is_empty(), "emulator found violations: {v:#?}\nevents: {}", r["events"]);
+}
+
+#[test]
+fn px4_launch_fly_a_primitive_and_land() {
+    let mut emu = Emu::spawn(&["--flavour", "px4"]);
+    let mut c = cfg(&emu.udp());
+    c.autopilot = AutopilotChoice::Px4;
+    let bridge = Bridge::connect(c).expect("connect");
+    assert_eq!(bridge.autopilot(), aerodpo_bridge::Autopilot::Px4);
+    let stream = bridge.launch(Some(3.0)).expect("launch");
+    let s = bridge.state();
+    assert!(s.armed);
+    assert_eq!(s.mode, Some(FlightMode::External));
+    assert!((s.altitude_m().unwrap() - 3.0).abs() < 0.3, "{s:?}");
+
+    // One AeroVLA action: turn 0.2 rad right, 2 m forward, climb 1 m.
+    let pose = s.pose().unwrap();
+    let prim = MotionPrimitive::new(pose, &Action { forward_m: 2.0, down_m: -1.0, yaw_rad: 0.2 });
+    stream.set_target(MotionTarget::Primitive(prim));
+    let reached = bridge.wait_state(Duration::from_secs(15), |s| {
+        s.position.is_some_and(|p| (p - prim.target_position).norm() < 0.2)
+            && s.attitude.is_some_and(|a| (a.yaw_rad - prim.target_yaw_rad).abs() < 0.05)
+    });
+    assert!(reached.is_some(), "did not reach {prim:?}: {:?}", bridge.state());
+    // Every setpoint respected the horizontal limit (2 m/s) and the altitude band.
+    let st = stream.stats();
+    assert!(st.sent > 40 && st.send_errors == 0, "{st:?}");
+
+    bridge.land().expect("land");
+    assert!(bridge.wait_state(Duration::from_secs(15), |s| !s.armed).is_some(), "did not land");
+    assert_eq!(stream.status(), StreamStatus::Paused);
+
+    let r = emu.report();
+    no_violations(&r);
+    assert_eq!(r["setpoints"]["frames"], serde_json::json!({"1": r["setpoints"]["count"]}));
+    assert_eq!(r["setpoints"]["type_masks"].as_object().unwrap().keys().collect::<Vec<_>>(), vec!["0x09f8"]);
+    // The stream ran before OFFBOARD, OFFBOARD before arming.
+    let start = event_index(&r, "stream_start").unwrap();
+    let offboard = event_index(&r, "mode 0x60000").unwrap();
+    let arm = event_index(&r, "arm").unwrap();
+    assert!(start < offboard && offboard < arm, "{}", r["events"]);
+    // Never a gap long enough for PX4's offboard-loss failsafe.
+    assert!(r["setpoints"]["max_gap_s"].as_f64().unwrap() < 1.0, "{}", r["setpoints"]);
+    assert!(r["setpoints"]["rate_hz"].as_f64().unwrap() > 2.0);
+    assert_eq!(r["offboard_losses"], 0);
+    // Our heartbeat: an onboard controller (18) with no autopilot (8).
+    assert_eq!(r["heartbeats"]["types"], serde_json::json!([[18, 8]]));
+    assert!(r["heartbeats"]["count"].as_u64().unwrap() >= 3);
+    // First try: no command needed a retry.
+    let set_modes: Vec<_> = r["commands"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["command"] == 176)
+        .map(|c| c["confirmation"].clone())
+        .collect();
+    assert!(set_modes.iter().all(|c| c == 0), "{set_modes:?}");
+    // Telemetry was requested (ArduPilot needs it; PX4 accepts it).
+    assert!(r["intervals"].get("32").is_some());
+}
+
+#[test]
+fn ardupilot_over_tcp_sets_origin_then_guided_then_takes_off_and_flies_velocity() {
+    let mut emu = Emu::spawn(&["--flavour", "ardupilot", "--transport", "tcp"]);
+    let mut c = cfg(&emu.tcp());
+    c.ekf_origin = Some(GeoPoint { lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0 });
+    c.stream = StreamConfig { rate_hz: 25.0, decision_timeout_s: 1.0 };
+    let bridge = Bridge::connect(c).expect("connect");
+    assert_eq!(bridge.autopilot(), aerodpo_bridge::Autopilot::ArduPilot);
+    let stream = bridge.launch(Some(4.0)).expect("launch");
+    assert!(bridge.state().ekf_origin.is_some());
+    assert!((bridge.state().altitude_m().unwrap() - 4.0).abs() < 0.3);
+    bridge.drain_events();
+
+    // A body-frame velocity, then silence from the "runtime": the decision timeout holds.
+    stream.set_target(MotionTarget::Velocity(BodyVelocity { forward_mps: 1.0, ..Default::default() }));
+    let mut timed_out = false;
+    let ok = eventually(Duration::from_secs(6), || {
+        timed_out |=
+            bridge.drain_events().iter().any(|e| matches!(e, BridgeEvent::Stream(StreamEvent::DecisionTimeout { .. })));
+        timed_out
+    });
+    assert!(ok, "no decision-timeout hold");
+    let moved = bridge.state().position.unwrap();
+    assert!(moved.horizontal_norm() > 0.3, "the velocity did move the vehicle: {moved:?}");
+    // Holding: the vehicle stops near where the timeout hit.
+    std::thread::sleep(Duration::from_millis(800));
+    let later = bridge.state().position.unwrap();
+    assert!((later - moved).horizontal_norm() < 0.6, "{moved:?} -> {later:?}");
+
+    bridge.land().expect("land");
+    let r = emu.report();
+    no_violations(&r);
+    let origin = event_index(&r, "origin").unwrap();
+    let guided = event_index(&r, "mode 0x4").unwrap();
+    let arm = event_index(&r, "arm").unwrap();
+    let takeoff = event_index(&r, "takeoff").unwrap();
+    assert!(origin < guided && guided < arm && arm < takeoff, "{}", r["events"]);
+    let masks = r["setpoints"]["type_masks"].as_object().unwrap();
+    assert!(masks.contains_key("0x05c7") && masks.contains_key("0x09f8"), "{masks:?}");
+    let frames = r["setpoints"]["frames"].as_object().unwrap();
+    assert!(frames.keys().all(|k| k == "1" || k == "8"), "{frames:?}");
+}
+
+#[test]
+fn ardupilot_without_gps_or_origin_is_refused_before_guided() {
+    let mut emu = Emu::spawn(&["--flavour", "ardupilot"]);
+    let bridge = Bridge::connect(cfg(&emu.udp())).expect("connect");
+    let e = bridge.launch(Some(3.0)).unwrap_err();
+    assert!(matches!(e, TakeoffError::NoOrigin), "{e}");
+    assert!(e.to_string().contains("ekf_origin"), "{e}");
+    let r = emu.report();
+    no_violations(&r);
+    assert!(event_index(&r, "mode").is_none(), "asked for a mode anyway: {}", r["events"]);
+}
+
+#[test]
+fn signing_on_both_sides() {
+    let mut emu = Emu::spawn(&["--flavour", "px4", "--sign-key", KEY_A]);
+    let mut c = cfg(&emu.udp());
+    c.signing_key_file = Some(key_file("a", KEY_A));
+    c.signing_link_id = 2;
+    let bridge = Bridge::connect(c).expect("connect signed");
+    let stream = bridge.start_streaming(StreamConfig::default()).expect("stream");
+    assert!(eventually(Duration::from_secs(5), || stream.stats().sent >= 20));
+    bridge.engage().expect("offboard, signed");
+    let r = emu.report();
+    no_violations(&r);
+    assert!(r["setpoints"]["signed"].as_u64().unwrap() >= 20);
+    assert_eq!(r["setpoints"]["unsigned"], 0);
+    assert_eq!(r["heartbeats"]["unsigned"], 0);
+    assert_eq!(r["bad_signature"], 0);
+}
+
+#[test]
+fn unsigned_peer_is_rejected_when_signing_is_on() {
+    let emu = Emu::spawn(&["--flavour", "px4", "--sign-key", KEY_A, "--send-unsigned"]);
+    let mut c = cfg(&emu.udp());
+    c.connect_timeout_s = 2.5;
+    c.signing_key_file = Some(key_file("a2", KEY_A));
+    let e = Bridge::connect(c).unwrap_err();
+    assert!(matches!(e, ConnectError::NoHeartbeat { .. }), "{e}");
+    assert!(e.to_string().contains("signing"), "{e}");
+}
+
+#[test]
+fn wrong_key_is_rejected_both_ways() {
+    let mut emu = Emu::spawn(&["--flavour", "px4", "--sign-key", KEY_A]);
+    let mut c = cfg(&emu.udp());
+    c.connect_timeout_s = 2.0;
+    c.signing_key_file = Some(key_file("b", KEY_B));
+    let e = Bridge::connect(c).unwrap_err();
+    assert!(matches!(e, ConnectError::NoHeartbeat { .. }), "{e}");
+    let r = emu.report();
+    assert!(r["bad_signature"].as_u64().unwrap() >= 1, "emulator accepted a wrong signature: {r}");
+    assert_eq!(r["heartbeats"]["count"], 0);
+}
+
+#[test]
+fn heartbeat_loss_stops_the_stream_and_resume_restarts_it() {
+    let mut emu = Emu::spawn(&["--flavour", "px4"]);
+    let bridge = Bridge::connect(cfg(&emu.udp())).expect("connect");
+    let stream = bridge.start_streaming(StreamConfig::default()).expect("stream");
+    assert!(eventually(Duration::from_secs(5), || stream.stats().sent >= 10));
+    bridge.drain_events();
+    emu.send("stop_heartbeat");
+    let stopped = eventually(Duration::from_secs(5), || stream.status() == StreamStatus::StoppedFcLost);
+    assert!(stopped, "stream still {:?}", stream.status());
+    let ev = bridge.drain_events();
+    assert!(ev.iter().any(|e| matches!(e, BridgeEvent::FcHeartbeatLost { .. })), "{ev:?}");
+    assert!(ev.iter().any(|e| matches!(e, BridgeEvent::Stream(StreamEvent::StoppedFcLost))), "{ev:?}");
+    let before = emu.report()["setpoints"]["count"].as_u64().unwrap();
+    std::thread::sleep(Duration::from_millis(600));
+    let after = emu.report()["setpoints"]["count"].as_u64().unwrap();
+    assert!(after <= before + 1, "still streaming: {before} -> {after}");
+
+    emu.send("start_heartbeat");
+    assert!(eventually(Duration::from_secs(5), || !bridge.fc_lost()));
+    stream.resume();
+    assert!(eventually(Duration::from_secs(5), || stream.status() == StreamStatus::Sending));
+    let sent = stream.stats().sent;
+    assert!(eventually(Duration::from_secs(5), || stream.stats().sent > sent + 5));
+}
+
+#[test]
+fn lost_acks_are_retried_and_refusals_name_the_command_and_result() {
+    // The first two ARM commands vanish: the third attempt succeeds.
+    let mut emu = Emu::spawn(&["--flavour", "ardupilot", "--gps", "--drop-acks", "400:2"]);
+    let mut c = cfg(&emu.udp());
+    c.command_timeout_s = 0.3;
+    let bridge = Bridge::connect(c).expect("connect");
+    let rep = bridge
+        .command(mav::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+        .expect("third attempt");
+    assert_eq!(rep.attempts, 3);
+    let r = emu.report();
+    let conf: Vec<_> = r["commands"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["command"] == 400)
+        .map(|c| c["confirmation"].as_u64().unwrap())
+        .collect();
+    assert_eq!(conf, vec![0, 1, 2], "confirmation counts attempts");
+    drop(bridge);
+
+    // Never answered: bounded attempts, then NoAck.
+    let emu = Emu::spawn(&["--flavour", "ardupilot", "--gps", "--drop-acks", "400:100"]);
+    let mut c = cfg(&emu.udp());
+    c.command_timeout_s = 0.2;
+    c.command_retries = 2;
+    let bridge = Bridge::connect(c).expect("connect");
+    let e = bridge.arm().unwrap_err();
+    let ArmError::Command { source: CommandError::NoAck { attempts, .. }, .. } = &e else { panic!("{e:?}") };
+    assert_eq!(*attempts, 3);
+    assert!(e.to_string().contains("MAV_CMD_COMPONENT_ARM_DISARM"), "{e}");
+    drop(bridge);
+
+    // A final refusal is not retried and carries the autopilot's reason.
+    let mut emu = Emu::spawn(&["--flavour", "ardupilot", "--gps", "--deny-arm"]);
+    let bridge = Bridge::connect(cfg(&emu.udp())).expect("connect");
+    let e = bridge.arm().unwrap_err();
+    let msg = e.to_string();
+    let ArmError::Command { source: CommandError::Rejected { result, attempts, .. }, .. } = &e else { panic!("{e:?}") };
+    assert_eq!(*result, mav::MavResult::MAV_RESULT_DENIED);
+    assert_eq!(*attempts, 1);
+    assert!(msg.contains("MAV_CMD_COMPONENT_ARM_DISARM") && msg.contains("DENIED"), "{msg}");
+    assert!(msg.contains("Hardware safety switch"), "{msg}");
+    let r = emu.report();
+    assert_eq!(r["commands"].as_array().unwrap().iter().filter(|c| c["command"] == 400).count(), 1);
+}
+
+#[test]
+fn flight_controller_clock_drives_rates_in_accelerated_time() {
+    // The emulator runs 5x faster than real time; on the FC clock the bridge's 20 Hz stream
+    // and 1 Hz heartbeat are 20 Hz and 1 Hz of *simulated* time.
+    let mut emu = Emu::spawn(&["--flavour", "px4", "--time-scale", "5", "--telemetry-hz", "100"]);
+    let mut c = cfg(&emu.udp());
+    c.clock = ClockChoice::FlightController;
+    let bridge = Bridge::connect(c).expect("connect");
+    assert_eq!(bridge.clock().name(), "fc");
+    let stream = bridge.start_streaming(StreamConfig::default()).expect("stream");
+    let t0 = bridge.clock().now();
+    assert!(eventually(Duration::from_secs(10), || bridge.clock().now() >= t0 + Duration::from_secs(8)));
+    let r = emu.report();
+    let sp_rate = r["setpoints"]["rate_hz"].as_f64().unwrap();
+    let hb_rate = r["heartbeats"]["rate_hz"].as_f64().unwrap();
+    // On the wall clock these would be 4 Hz and 0.2 Hz of simulated time.
+    assert!((12.0..=28.0).contains(&sp_rate), "setpoint rate in sim time {sp_rate}");
+    assert!((0.6..=1.6).contains(&hb_rate), "heartbeat rate in sim time {hb_rate}");
+    // The PX4 warm-up rule is checked in simulated time too.
+    bridge.engage().expect("offboard in accelerated time");
+    no_violations(&emu.report());
+    drop(stream);
+}
+
+#[test]
+fn cli_probe_reports_json() {
+    let emu = Emu::spawn(&["--flavour", "ardupilot", "--gps"]);
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_aerodpo-bridge"))
+        .args(["probe", &emu.udp(), "--json", "--duration", "1.5"])
+        .output()
+        .expect("run the CLI");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON on stdout");
+    assert_eq!(v["autopilot"], "ardupilot");
+    assert_eq!(v["armed"], false);
+    assert!(v["position"]["down"].is_number(), "{v}");
+    let lp = v["message_rates_hz"]["LOCAL_POSITION_NED"].as_f64().unwrap();
+    assert!(lp > 5.0, "{v}");
+}

@@ -1,0 +1,470 @@
+#!/usr/bin/env python3
+"""A small flight-controller emulator written with pymavlink, an independent MAVLink 2
+implementation, used by the aerodpo-bridge tests.
+
+It answers like PX4 (OFFBOARD) or ArduPilot Copter (GUIDED), flies a point-mass vehicle
+from the setpoints it receives, and checks the bridge's frames: signing, type_mask,
+coordinate frame, addressing, setpoint and heartbeat rates, and the mode-switch order
+(PX4: setpoints at > 2 Hz for > 1 s before OFFBOARD; ArduPilot: EKF origin before GUIDED
+and arming when there is no GPS, take-off only armed in GUIDED).
+
+Protocol with the test (stdin/stdout, one JSON object per line):
+  stdout, first line:  {"port": N}     the loopback port it listens on
+  stdin commands:      report | stop_heartbeat | start_heartbeat | silence | quit
+  stdout on report:    {"report": {...}}
+
+Time: the emulator's own clock is `time_scale` x wall time; time_boot_ms, the heartbeat
+rate, telemetry rates and the autopilot timeouts all follow it, like a simulator running
+faster than real time.
+"""
+import argparse
+import json
+import math
+import os
+import queue
+import sys
+import threading
+import time
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+PX4_OFFBOARD = 6 << 16
+PX4_LOITER = (4 << 16) | (3 << 24)
+PX4_LAND = (4 << 16) | (6 << 24)
+PX4_TAKEOFF = (4 << 16) | (2 << 24)
+PX4_POSCTL = 3 << 16
+APM_GUIDED, APM_LOITER, APM_LAND, APM_STABILIZE = 4, 5, 9, 0
+
+MASK_POS_YAW = 0x09F8
+MASK_VEL_YAWRATE = 0x05C7
+MASK_POS = 0x0DF8
+ALLOWED_MASKS = {MASK_POS_YAW, MASK_VEL_YAWRATE, MASK_POS}
+
+
+def wrap(a):
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+class Emulator:
+    def __init__(self, args):
+        self.a = args
+        self.px4 = args.flavour == "px4"
+        self.scale = args.time_scale
+        self.t0 = time.monotonic()
+        addr = "udpin:127.0.0.1:0" if args.transport == "udp" else "tcpin:127.0.0.1:0"
+        self.conn = mavutil.mavlink_connection(
+            addr, source_system=args.sysid, source_component=1, dialect="ardupilotmega"
+        )
+        self.conn.mav.robust_parsing = True
+        if args.transport == "udp":
+            self.port = self.conn.port.getsockname()[1]
+        else:
+            self.port = self.conn.listen.getsockname()[1]
+        self.bad_signature = 0
+        self.bad_data = 0
+        if args.sign_key:
+            key = bytes.fromhex(args.sign_key)
+            self.conn.setup_signing(key, sign_outgoing=not args.send_unsigned, allow_unsigned_callback=None, link_id=7)
+        # Vehicle.
+        self.pos = [0.0, 0.0, 0.0]
+        self.vel = [0.0, 0.0, 0.0]
+        self.yaw = 0.3
+        self.armed = False
+        self.mode = PX4_POSCTL if self.px4 else APM_STABILIZE
+        self.origin = None
+        self.takeoff_alt = None
+        # Setpoints.
+        self.sp = None  # (kind, values, sim time)
+        self.sp_times = []
+        self.sp_frames = {}
+        self.sp_masks = {}
+        self.sp_signed = 0
+        self.sp_unsigned = 0
+        self.guided_stopped = False
+        self.last_sp_t = None
+        # Bridge heartbeats.
+        self.hb_times = []
+        self.hb_types = set()
+        self.hb_signed = 0
+        self.hb_unsigned = 0
+        # Checks.
+        self.violations = []
+        self.events = []
+        self.commands = []
+        self.intervals = {}
+        self.offboard_losses = 0
+        self.drop = {}
+        for spec in args.drop_acks or []:
+            cmd, n = spec.split(":")
+            self.drop[int(cmd)] = int(n)
+        self.heartbeat_on = True
+        self.silent = False
+        self.last_hb = -1e9
+        self.last_tel = -1e9
+        self.last_slow = -1e9
+        self.last_step = 0.0
+
+    # -- time ---------------------------------------------------------------------------
+    def now(self):
+        return (time.monotonic() - self.t0) * self.scale
+
+    def boot_ms(self):
+        return int(self.now() * 1000) + 10_000
+
+    def event(self, what):
+        self.events.append([round(self.now(), 3), what])
+
+    # -- sending ------------------------------------------------------------------------
+    def heartbeat(self):
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        ap = mavlink.MAV_AUTOPILOT_PX4 if self.px4 else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+        self.conn.mav.heartbeat_send(
+            mavlink.MAV_TYPE_QUADROTOR, ap, base, self.mode,
+            mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY,
+        )
+
+    def telemetry(self):
+        t = self.boot_ms()
+        self.conn.mav.local_position_ned_send(t, *self.pos, *self.vel)
+        self.conn.mav.attitude_send(t, 0.0, 0.0, self.yaw, 0.0, 0.0, 0.0)
+
+    def slow_telemetry(self):
+        self.conn.mav.system_time_send(0, self.boot_ms())
+        self.conn.mav.sys_status_send(0, 0, 0, 100, 16200, 100, 0, 0, 0, 0, 0, 0, 87)
+
+    def ack(self, cmd, result):
+        self.conn.mav.command_ack_send(cmd, result)
+
+    def text(self, s, severity=mavlink.MAV_SEVERITY_WARNING):
+        self.conn.mav.statustext_send(severity, s.encode()[:50])
+
+    # -- checks -------------------------------------------------------------------------
+    def stream_warm(self):
+        """PX4's rule: setpoints at > 2 Hz for > 1 s before OFFBOARD."""
+        t = self.now()
+        recent = [x for x in self.sp_times if x >= t - 1.0]
+        return len(self.sp_times) > 0 and self.sp_times[0] <= t - 1.0 and len(recent) > 2 and \
+            (self.last_sp_t is not None and t - self.last_sp_t < 0.5)
+
+    def external(self):
+        return self.mode == (PX4_OFFBOARD if self.px4 else APM_GUIDED)
+
+    # -- receiving ----------------------------------------------------------------------
+    def handle(self, m):
+        typ = m.get_type()
+        if typ == "BAD_DATA":
+            reason = getattr(m, "reason", "")
+            if "signature" in str(reason).lower():
+                self.bad_signature += 1
+            else:
+                self.bad_data += 1
+            return
+        signed = bool(getattr(m, "_signed", False))
+        if typ == "HEARTBEAT":
+            self.hb_times.append(self.now())
+            self.hb_types.add((m.type, m.autopilot))
+            if signed:
+                self.hb_signed += 1
+            else:
+                self.hb_unsigned += 1
+        elif typ == "SET_POSITION_TARGET_LOCAL_NED":
+            self.on_setpoint(m, signed)
+        elif typ == "COMMAND_LONG":
+            self.on_command(m)
+        elif typ == "SET_GPS_GLOBAL_ORIGIN":
+            if m.target_system != self.a.sysid:
+                self.violations.append("SET_GPS_GLOBAL_ORIGIN to system %d" % m.target_system)
+            self.origin = (m.latitude, m.longitude, m.altitude)
+            self.event("origin")
+            self.conn.mav.gps_global_origin_send(m.latitude, m.longitude, m.altitude)
+
+    def on_setpoint(self, m, signed):
+        t = self.now()
+        if not self.sp_times:
+            self.event("stream_start")
+        self.sp_times.append(t)
+        self.last_sp_t = t
+        self.sp_frames[m.coordinate_frame] = self.sp_frames.get(m.coordinate_frame, 0) + 1
+        self.sp_masks[m.type_mask] = self.sp_masks.get(m.type_mask, 0) + 1
+        if signed:
+            self.sp_signed += 1
+        else:
+            self.sp_unsigned += 1
+        if m.target_system != self.a.sysid or m.target_component != 1:
+            self.violations.append("setpoint addressed to %d/%d" % (m.target_system, m.target_component))
+        ok_frames = {1, 8} if self.px4 else {1, 7, 8, 9}
+        if m.coordinate_frame not in ok_frames:
+            self.violations.append("setpoint frame %d not accepted" % m.coordinate_frame)
+            if not self.px4:
+                self.guided_stopped = True  # ArduCopter stops guided control
+            return
+        if m.type_mask not in ALLOWED_MASKS:
+            self.violations.append("setpoint type_mask 0x%04x" % m.type_mask)
+            return
+        if m.type_mask == MASK_VEL_YAWRATE:
+            vals = (m.vx, m.vy, m.vz, m.yaw_rate)
+            if m.coordinate_frame != 8:
+                self.violations.append("velocity setpoint in frame %d" % m.coordinate_frame)
+            kind = "vel"
+        else:
+            vals = (m.x, m.y, m.z, m.yaw)
+            if m.coordinate_frame != 1:
+                self.violations.append("position setpoint in frame %d" % m.coordinate_frame)
+            kind = "pos"
+        if not all(math.isfinite(v) for v in vals):
+            self.violations.append("non-finite setpoint %r" % (vals,))
+            return
+        self.sp = (kind, vals, t)
+
+    def on_command(self, m):
+        cmd = m.command
+        rec = {"command": cmd, "confirmation": m.confirmation, "t": round(self.now(), 3)}
+        self.commands.append(rec)
+        if m.target_system != self.a.sysid:
+            self.violations.append("command %d to system %d" % (cmd, m.target_system))
+        if self.drop.get(cmd, 0) > 0:
+            self.drop[cmd] -= 1
+            rec["result"] = "dropped"
+            return
+        r = self.run_command(m)
+        rec["result"] = r
+        self.ack(cmd, r)
+
+    def run_command(self, m):
+        cmd = m.command
+        A = mavlink
+        if cmd == A.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self.intervals[int(m.param1)] = m.param2
+            return A.MAV_RESULT_ACCEPTED
+        if cmd == A.MAV_CMD_REQUEST_MESSAGE:
+            if int(m.param1) == 49 and self.origin is not None:
+                self.conn.mav.gps_global_origin_send(*self.origin)
+            return A.MAV_RESULT_ACCEPTED
+        if cmd == A.MAV_CMD_DO_SET_MODE:
+            if self.px4:
+                custom = (int(m.param2) << 16) | (int(m.param3) << 24)
+            else:
+                custom = int(m.param2)
+            return self.set_mode(custom)
+        if cmd == A.MAV_CMD_COMPONENT_ARM_DISARM:
+            if m.param1 >= 0.5:
+                if self.a.deny_arm:
+                    self.text("PreArm: Hardware safety switch")
+                    return A.MAV_RESULT_DENIED
+                if not self.px4 and self.origin is None and not self.a.gps:
+                    self.violations.append("arm before EKF origin")
+                    self.text("PreArm: Need Position Estimate")
+                    return A.MAV_RESULT_FAILED
+                if self.px4 and self.mode == PX4_OFFBOARD and not self.stream_warm():
+                    self.violations.append("arm in OFFBOARD without a warm stream")
+                    return A.MAV_RESULT_TEMPORARILY_REJECTED
+                self.armed = True
+                self.event("arm")
+            else:
+                self.armed = False
+                self.event("disarm")
+            return A.MAV_RESULT_ACCEPTED
+        if cmd == A.MAV_CMD_NAV_TAKEOFF:
+            if self.px4:
+                return A.MAV_RESULT_UNSUPPORTED  # the bridge takes off by setpoints on PX4
+            if not (self.armed and self.mode == APM_GUIDED):
+                self.violations.append("takeoff when not armed in GUIDED")
+                return A.MAV_RESULT_FAILED
+            self.takeoff_alt = m.param7
+            self.event("takeoff %.1f" % m.param7)
+            return A.MAV_RESULT_ACCEPTED
+        if cmd == A.MAV_CMD_NAV_LAND:
+            return self.set_mode(PX4_LAND if self.px4 else APM_LAND)
+        return A.MAV_RESULT_UNSUPPORTED
+
+    def set_mode(self, custom):
+        A = mavlink
+        if self.px4 and custom == PX4_OFFBOARD:
+            if not self.stream_warm():
+                self.violations.append("OFFBOARD requested before the stream ran > 2 Hz for > 1 s")
+                self.text("Switching to Offboard is currently not possible")
+                return A.MAV_RESULT_TEMPORARILY_REJECTED
+        if not self.px4 and custom == APM_GUIDED and self.origin is None and not self.a.gps:
+            self.violations.append("GUIDED requested before EKF origin")
+            self.text("Mode change to GUIDED failed: requires position")
+            return A.MAV_RESULT_FAILED
+        self.mode = custom
+        self.event("mode 0x%x" % custom)
+        if not self.px4 and custom == APM_GUIDED:
+            self.sp = None
+        return A.MAV_RESULT_ACCEPTED
+
+    # -- physics ------------------------------------------------------------------------
+    def step(self, dt):
+        t = self.now()
+        # Autopilot loss behaviour.
+        if self.px4 and self.mode == PX4_OFFBOARD and self.last_sp_t is not None and t - self.last_sp_t > 1.0:
+            self.mode = PX4_LOITER  # COM_OF_LOSS_T = 1 s, then hold
+            self.offboard_losses += 1
+            self.event("offboard_loss")
+        target_v = [0.0, 0.0, 0.0]
+        yaw_rate = 0.0
+        if not self.armed:
+            self.vel = [0.0, 0.0, 0.0]
+            return
+        if self.mode == (PX4_LAND if self.px4 else APM_LAND):
+            target_v = [0.0, 0.0, 1.0]
+        elif not self.px4 and self.takeoff_alt is not None and self.mode == APM_GUIDED and self.sp is None:
+            err = -self.takeoff_alt - self.pos[2]
+            target_v = [0.0, 0.0, max(-1.0, min(1.0, 2.0 * err))]
+        elif self.external() and self.sp is not None and not self.guided_stopped:
+            kind, v, at = self.sp
+            if kind == "pos":
+                target_v = [2.0 * (v[i] - self.pos[i]) for i in range(3)]
+                yaw_rate = max(-2.0, min(2.0, 4.0 * wrap(v[3] - self.yaw)))
+            else:
+                timeout = 1.0 if self.px4 else 3.0  # GUID_TIMEOUT
+                if t - at < timeout:
+                    c, s = math.cos(self.yaw), math.sin(self.yaw)
+                    target_v = [v[0] * c - v[1] * s, v[0] * s + v[1] * c, v[2]]
+                    yaw_rate = v[3]
+        sp = math.sqrt(sum(x * x for x in target_v))
+        if sp > 3.0:
+            target_v = [x * 3.0 / sp for x in target_v]
+        self.vel = target_v
+        for i in range(3):
+            self.pos[i] += self.vel[i] * dt
+        self.yaw = wrap(self.yaw + yaw_rate * dt)
+        if self.pos[2] >= 0.0:
+            self.pos[2] = 0.0
+            if self.mode == (PX4_LAND if self.px4 else APM_LAND) and self.armed:
+                self.armed = False
+                self.event("landed")
+
+    # -- report -------------------------------------------------------------------------
+    def report(self):
+        def rate(ts):
+            if len(ts) < 2 or ts[-1] <= ts[0]:
+                return 0.0
+            return (len(ts) - 1) / (ts[-1] - ts[0])
+
+        def max_gap(ts):
+            return max((b - a for a, b in zip(ts, ts[1:])), default=0.0)
+
+        return {
+            "flavour": self.a.flavour,
+            "violations": self.violations,
+            "events": self.events,
+            "commands": self.commands,
+            "setpoints": {
+                "count": len(self.sp_times),
+                "rate_hz": rate(self.sp_times),
+                "max_gap_s": max_gap(self.sp_times),
+                "frames": {str(k): v for k, v in self.sp_frames.items()},
+                "type_masks": {"0x%04x" % k: v for k, v in self.sp_masks.items()},
+                "signed": self.sp_signed,
+                "unsigned": self.sp_unsigned,
+                "last_sim_t": self.last_sp_t,
+            },
+            "heartbeats": {
+                "count": len(self.hb_times),
+                "rate_hz": rate(self.hb_times),
+                "types": sorted([list(x) for x in self.hb_types]),
+                "signed": self.hb_signed,
+                "unsigned": self.hb_unsigned,
+            },
+            "bad_signature": self.bad_signature,
+            "bad_data": self.bad_data,
+            "intervals": {str(k): v for k, v in self.intervals.items()},
+            "offboard_losses": self.offboard_losses,
+            "vehicle": {
+                "position": self.pos,
+                "yaw": self.yaw,
+                "armed": self.armed,
+                "mode": self.mode,
+            },
+            "sim_time_s": self.now(),
+        }
+
+    # -- main loop ----------------------------------------------------------------------
+    def run(self):
+        cmds = queue.Queue()
+
+        def reader():
+            for line in sys.stdin:
+                cmds.put(line.strip())
+            cmds.put("quit")
+
+        threading.Thread(target=reader, daemon=True).start()
+        print(json.dumps({"port": self.port}), flush=True)
+        hb_period = 1.0
+        tel_period = 1.0 / self.a.telemetry_hz
+        while True:
+            try:
+                while True:
+                    c = cmds.get_nowait()
+                    if c == "quit":
+                        return
+                    if c == "report":
+                        print(json.dumps({"report": self.report()}), flush=True)
+                    elif c == "stop_heartbeat":
+                        self.heartbeat_on = False
+                        self.event("heartbeat_off")
+                    elif c == "start_heartbeat":
+                        self.heartbeat_on = True
+                        self.event("heartbeat_on")
+                    elif c == "silence":
+                        self.silent = True
+                        self.event("silence")
+            except queue.Empty:
+                pass
+            while True:
+                try:
+                    m = self.conn.recv_msg()
+                except Exception as e:  # a transport hiccup is a finding, not a crash
+                    self.bad_data += 1
+                    m = None
+                    if "Connection" in str(e):
+                        time.sleep(0.01)
+                if m is None:
+                    break
+                self.handle(m)
+            t = self.now()
+            dt = t - self.last_step
+            if dt > 0:
+                self.step(dt)
+                self.last_step = t
+            # Peer address known (UDP) or connection accepted (TCP) before sending.
+            if self.a.transport == "udp":
+                can_send = bool(getattr(self.conn, "clients", None)) or getattr(self.conn, "last_address", None)
+            else:
+                can_send = getattr(self.conn, "port", None) is not None
+            if can_send and not self.silent:
+                if self.heartbeat_on and t - self.last_hb >= hb_period:
+                    self.heartbeat()
+                    self.last_hb = t
+                if t - self.last_tel >= tel_period:
+                    self.telemetry()
+                    self.last_tel = t
+                if t - self.last_slow >= 1.0:
+                    self.slow_telemetry()
+                    self.last_slow = t
+            time.sleep(0.002)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--flavour", choices=["px4", "ardupilot"], required=True)
+    p.add_argument("--transport", choices=["udp", "tcp"], default="udp")
+    p.add_argument("--sysid", type=int, default=1)
+    p.add_argument("--sign-key", help="64 hex digits: require signed frames, sign ours")
+    p.add_argument("--send-unsigned", action="store_true", help="with --sign-key: verify incoming, send unsigned")
+    p.add_argument("--time-scale", type=float, default=1.0, help="simulated seconds per wall second")
+    p.add_argument("--telemetry-hz", type=float, default=30.0, help="LOCAL_POSITION_NED/ATTITUDE rate (sim time)")
+    p.add_argument("--deny-arm", action="store_true", help="refuse arming with MAV_RESULT_DENIED")
+    p.add_argument("--gps", action="store_true", help="ArduPilot: has GPS (no EKF origin needed)")
+    p.add_argument("--drop-acks", action="append", help="CMD:N - ignore the first N COMMAND_LONGs of CMD")
+    Emulator(p.parse_args()).run()
+
+
+if __name__ == "__main__":
+    main()
