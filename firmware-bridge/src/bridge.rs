@@ -1023,3 +1023,27 @@ fn check_watchdog(s: &Shared, fc_timeout: Duration, silence: Option<Duration>) {
         s.emit(BridgeEvent::FcHeartbeatRegained);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn handles_can_be_shared_across_threads() {
+        fn send_sync<T: Send + Sync>() {}
+        send_sync::<Bridge>();
+        send_sync::<SetpointStreamer>();
+        send_sync::<BridgeEvent>();
+    }
+
+    #[test]
+    fn errors_name_the_command_and_result() {
+        let e = CommandError::Rejected {
+            command: mav::MavCmd::MAV_CMD_DO_SET_MODE,
+            result: mav::MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+            attempts: 4,
+        };
+        let s = e.to_string();
+        assert!(s.contains("MAV_CMD_DO_SET_MODE") && s.contains("TEMPORARILY_REJECTED") && s.contains('4'), "{s}");
+    }
+}

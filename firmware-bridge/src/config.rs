@@ -507,6 +507,16 @@ mod tests {
     }
 
     #[test]
+    fn the_example_config_parses_and_validates() {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("bridge.example.toml");
+        let c = BridgeConfig::from_toml_file(&p).unwrap();
+        assert_eq!(c.address, LinkAddress::UdpIn("0.0.0.0:14540".into()));
+        assert_eq!(c, BridgeConfig::new(c.address.clone()), "the example documents the defaults");
+        let e = BridgeConfig::from_toml_file(std::path::Path::new("/nonexistent/bridge.toml")).unwrap_err();
+        assert!(e.to_string().contains("/nonexistent/bridge.toml"), "{e}");
+    }
+
+    #[test]
     fn toml_round_trip_and_validation() {
         let mut c = BridgeConfig::new("udpout:127.0.0.1:14580".parse().unwrap());
         c.ekf_origin = Some(GeoPoint { lat_deg: 47.4, lon_deg: 8.5, alt_m: 400.0 });

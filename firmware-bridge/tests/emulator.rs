@@ -302,3 +302,42 @@ fn cli_probe_reports_json() {
     let lp = v["message_rates_hz"]["LOCAL_POSITION_NED"].as_f64().unwrap();
     assert!(lp > 5.0, "{v}");
 }
+
+#[test]
+fn cli_takeoff_goto_land_on_px4() {
+    let mut emu = Emu::spawn(&["--flavour", "px4"]);
+    let bin = env!("CARGO_BIN_EXE_aerodpo-bridge");
+    let run = |args: &[&str]| {
+        let out = std::process::Command::new(bin).args(args).output().expect("run the CLI");
+        assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).to_string()
+    };
+    let addr = emu.udp();
+    let s: serde_json::Value =
+        serde_json::from_str(&run(&["takeoff", &addr, "--alt", "2.5", "--hold-for", "0.3", "--json"])).unwrap();
+    assert_eq!(s["armed"], true);
+    assert!((s["position"]["down"].as_f64().unwrap() + 2.5).abs() < 0.3, "{s}");
+    // Handed over to the autopilot's hold so that exiting does not trip the loss failsafe.
+    assert_eq!(s["mode_label"], "AUTO.LOITER");
+    let s: serde_json::Value = serde_json::from_str(&run(&[
+        "goto",
+        &addr,
+        "--north",
+        "3",
+        "--east",
+        "-1",
+        "--alt",
+        "3",
+        "--hold-for",
+        "0.2",
+        "--json",
+    ]))
+    .unwrap();
+    assert!((s["position"]["north"].as_f64().unwrap() - 3.0).abs() < 0.5, "{s}");
+    assert!((s["position"]["east"].as_f64().unwrap() + 1.0).abs() < 0.5, "{s}");
+    run(&["land", &addr, "--wait", "--timeout", "20"]);
+    let r = emu.report();
+    no_violations(&r);
+    assert_eq!(r["vehicle"]["armed"], false);
+    assert_eq!(r["offboard_losses"], 0, "{}", r["events"]);
+}
