@@ -19,6 +19,9 @@ pub enum InferError {
     /// The description is not a valid user turn.
     #[error("invalid prompt: {0}")]
     Prompt(#[from] aerodpo_core::PromptError),
+    /// A batch was built from inconsistent inputs.
+    #[error("invalid batch: {0}")]
+    Batch(String),
     /// A tensor operation failed.
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),

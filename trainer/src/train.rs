@@ -34,7 +34,9 @@ impl ActionBatch {
         actions: &[String],
         dev: &Device,
     ) -> Result<Self, InferError> {
-        assert_eq!(obs.len(), actions.len(), "one action per observation");
+        if obs.len() != actions.len() || obs.is_empty() {
+            return Err(InferError::Batch(format!("{} observations and {} actions", obs.len(), actions.len())));
+        }
         let cfg = model.config();
         let s = cfg.vision.image_size;
         let n_img = cfg.image_tokens();
@@ -45,9 +47,12 @@ impl ActionBatch {
         for (o, a) in obs.iter().zip(actions) {
             px.extend(crate::mosaic::preprocess(cfg, &o.rgb, o.width, o.height)?);
             let p = tok.prompt_tokens(&UserTurn::new(o.hint, &o.description)?)?;
-            if let Some(pre) = &prefix {
-                assert_eq!(pre, &p.prefix, "the chat prefix is the same for every turn");
+            if prefix.as_ref().is_some_and(|pre| pre != &p.prefix) {
+                return Err(InferError::Batch("the chat prefix before the image differs between samples".into()));
             }
+            // Targets must be valid action texts (the grammar's language).
+            a.parse::<aerodpo_core::Decision>()
+                .map_err(|e| InferError::Batch(format!("target action {a:?} is not a valid action text: {e}")))?;
             let act = tok.action_tokens(a);
             let start = p.suffix.len();
             let mut sfx = p.suffix;
