@@ -18,7 +18,8 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// Events queued for the user (bounded; the oldest are dropped when nobody reads).
+/// Events queued for the user (bounded; when nobody reads, further events are dropped and
+/// counted, see [`Bridge::events_dropped`]).
 pub const EVENT_QUEUE: usize = 1024;
 
 /// Something the bridge reports.
@@ -63,7 +64,35 @@ pub(crate) struct Shared {
     pub target: (u8, u8),
     events: SyncSender<BridgeEvent>,
     events_dropped: AtomicU64,
+    rx_bad: AtomicU64,
     last_frame_wall: Mutex<Instant>,
+}
+
+/// Detects a bridge clock that stopped advancing (a simulated clock whose simulator died),
+/// so that waits on it end once `link_silence_timeout_s` of wall time passed without a tick.
+struct StallGuard {
+    limit: Option<Duration>,
+    last: Duration,
+    since: Instant,
+}
+
+impl StallGuard {
+    fn new(s: &Shared) -> Self {
+        StallGuard {
+            limit: s.config.link_silence_timeout_s.map(BridgeConfig::secs),
+            last: s.clock.now(),
+            since: Instant::now(),
+        }
+    }
+
+    fn stalled(&mut self, now: Duration) -> bool {
+        if now != self.last {
+            self.last = now;
+            self.since = Instant::now();
+            return false;
+        }
+        self.limit.is_some_and(|l| self.since.elapsed() > l)
+    }
 }
 
 impl Shared {
@@ -97,12 +126,14 @@ impl Shared {
 
     /// Waits (bridge clock) until `f` returns `Some`, the deadline passes, or the bridge stops.
     fn wait_for<T>(&self, deadline: Duration, mut f: impl FnMut(&Telemetry) -> Option<T>) -> Option<T> {
+        let mut stall = StallGuard::new(self);
         let mut g = self.tel();
         loop {
             if let Some(v) = f(&g) {
                 return Some(v);
             }
-            if self.clock.now() >= deadline || self.stop.load(Ordering::Acquire) {
+            let now = self.clock.now();
+            if now >= deadline || self.stop.load(Ordering::Acquire) || stall.stalled(now) {
                 return None;
             }
             g = self
@@ -116,7 +147,12 @@ impl Shared {
     /// Waits on the bridge clock (without a condition).
     fn sleep(&self, d: Duration) {
         let until = self.clock.now() + d;
-        while self.clock.now() < until && !self.stop.load(Ordering::Acquire) {
+        let mut stall = StallGuard::new(self);
+        loop {
+            let now = self.clock.now();
+            if now >= until || self.stop.load(Ordering::Acquire) || stall.stalled(now) {
+                return;
+            }
             self.clock.sleep_until(until);
         }
     }
@@ -477,6 +513,7 @@ impl Bridge {
             target: (tsys, tcomp),
             events: tx,
             events_dropped: AtomicU64::new(0),
+            rx_bad: AtomicU64::new(0),
             last_frame_wall: Mutex::new(Instant::now()),
         });
         for e in early_events {
@@ -549,6 +586,17 @@ impl Bridge {
     /// True while the flight controller's heartbeat is considered lost.
     pub fn fc_lost(&self) -> bool {
         self.shared.fc_lost.load(Ordering::Acquire)
+    }
+
+    /// Events dropped because the queue was full (nobody drained it).
+    pub fn events_dropped(&self) -> u64 {
+        self.shared.events_dropped.load(Ordering::Relaxed)
+    }
+
+    /// Frames the link dropped: bad CRC, unknown message, invalid enum value. (Frames that
+    /// fail signature verification are dropped inside the transport and not counted here.)
+    pub fn bad_frames(&self) -> u64 {
+        self.shared.rx_bad.load(Ordering::Relaxed)
     }
 
     /// Events queued since the last call.
@@ -759,8 +807,10 @@ impl Bridge {
             let span = Duration::from_millis(1200);
             let waited = span + BridgeConfig::secs(self.shared.config.connect_timeout_s);
             let deadline = self.shared.clock.now() + waited;
+            let mut stall = StallGuard::new(&self.shared);
             while !s.is_warm(span, 2.0) {
-                if self.shared.clock.now() >= deadline || self.shared.stop.load(Ordering::Acquire) {
+                let now = self.shared.clock.now();
+                if now >= deadline || self.shared.stop.load(Ordering::Acquire) || stall.stalled(now) {
                     let st = s.stats();
                     return Err(EngageError::NotWarm {
                         waited,
@@ -960,7 +1010,10 @@ fn rx_loop(s: &Shared) {
                     s.emit(BridgeEvent::Telemetry(e));
                 }
             }
-            Recv::Idle | Recv::Bad => {}
+            Recv::Idle => {}
+            Recv::Bad => {
+                s.rx_bad.fetch_add(1, Ordering::Relaxed);
+            }
             Recv::Closed(reason) => {
                 if !closed_reported {
                     s.emit(BridgeEvent::LinkClosed { reason });

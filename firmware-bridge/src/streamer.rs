@@ -363,6 +363,10 @@ fn stream_loop(inner: &StreamerShared, bridge: &Shared, mut core: StreamCore) {
     while !inner.stop.load(Ordering::Acquire) && !bridge.stop.load(Ordering::Acquire) {
         if clock.now() < next {
             clock.sleep_until(next);
+            // A frozen simulated clock must not hide a lost flight controller.
+            if status == StreamStatus::Sending && bridge.fc_lost.load(Ordering::Acquire) {
+                status = stop_for_fc_lost(inner, bridge);
+            }
             continue; // re-check stop flags and the time
         }
         let now = clock.now();
@@ -397,10 +401,7 @@ fn stream_loop(inner: &StreamerShared, bridge: &Shared, mut core: StreamCore) {
             }
         }
         if status == StreamStatus::Sending && bridge.fc_lost.load(Ordering::Acquire) {
-            status = StreamStatus::StoppedFcLost;
-            set_status(inner, status);
-            reset_continuity(inner);
-            bridge.emit(BridgeEvent::Stream(StreamEvent::StoppedFcLost));
+            status = stop_for_fc_lost(inner, bridge);
         }
         if status != StreamStatus::Sending {
             continue;
@@ -426,6 +427,13 @@ fn stream_loop(inner: &StreamerShared, bridge: &Shared, mut core: StreamCore) {
         }
     }
     set_status(inner, StreamStatus::Closed);
+}
+
+fn stop_for_fc_lost(inner: &StreamerShared, bridge: &Shared) -> StreamStatus {
+    set_status(inner, StreamStatus::StoppedFcLost);
+    reset_continuity(inner);
+    bridge.emit(BridgeEvent::Stream(StreamEvent::StoppedFcLost));
+    StreamStatus::StoppedFcLost
 }
 
 fn reset_continuity(inner: &StreamerShared) {

@@ -301,6 +301,8 @@ fn cli_probe_reports_json() {
     assert!(v["position"]["down"].is_number(), "{v}");
     let lp = v["message_rates_hz"]["LOCAL_POSITION_NED"].as_f64().unwrap();
     assert!(lp > 5.0, "{v}");
+    assert_eq!(v["bad_frames"], 0);
+    assert_eq!(v["fc_lost"], false);
 }
 
 #[test]
@@ -335,9 +337,30 @@ fn cli_takeoff_goto_land_on_px4() {
     .unwrap();
     assert!((s["position"]["north"].as_f64().unwrap() - 3.0).abs() < 0.5, "{s}");
     assert!((s["position"]["east"].as_f64().unwrap() + 1.0).abs() < 0.5, "{s}");
+    run(&["hold", &addr]);
     run(&["land", &addr, "--wait", "--timeout", "20"]);
     let r = emu.report();
     no_violations(&r);
     assert_eq!(r["vehicle"]["armed"], false);
     assert_eq!(r["offboard_losses"], 0, "{}", r["events"]);
+}
+
+#[test]
+fn a_silent_simulator_cannot_freeze_the_flight_controller_clock_watchdog() {
+    // On the FC clock, a simulator that stops sending also stops the clock; the wall-clock
+    // silence bound still stops the stream and ends waits with an error instead of hanging.
+    let mut emu = Emu::spawn(&["--flavour", "px4", "--time-scale", "3"]);
+    let mut c = cfg(&emu.udp());
+    c.clock = ClockChoice::FlightController;
+    c.link_silence_timeout_s = Some(1.0);
+    c.command_timeout_s = 0.5;
+    c.command_retries = 1;
+    let bridge = Bridge::connect(c).expect("connect");
+    let stream = bridge.start_streaming(StreamConfig::default()).expect("stream");
+    assert!(eventually(Duration::from_secs(5), || stream.stats().sent >= 10));
+    emu.send("silence");
+    assert!(eventually(Duration::from_secs(5), || stream.status() == StreamStatus::StoppedFcLost));
+    assert!(bridge.fc_lost());
+    let e = bridge.arm().unwrap_err();
+    assert!(matches!(e, ArmError::Command { source: CommandError::NoAck { attempts: 2, .. }, .. }), "{e:?}");
 }

@@ -226,6 +226,9 @@ class Emulator:
         self.commands.append(rec)
         if m.target_system != self.a.sysid:
             self.violations.append("command %d to system %d" % (cmd, m.target_system))
+        if self.silent:
+            rec["result"] = "silent"
+            return
         if self.drop.get(cmd, 0) > 0:
             self.drop[cmd] -= 1
             rec["result"] = "dropped"

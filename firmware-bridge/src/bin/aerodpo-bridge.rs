@@ -353,6 +353,8 @@ fn probe(link: &LinkArgs, duration: f64, json: bool) -> Result<()> {
         "ekf_origin": s.ekf_origin,
         "status_texts": s.status_texts,
         "message_rates_hz": rates,
+        "bad_frames": bridge.bad_frames(),
+        "fc_lost": bridge.fc_lost(),
         "listened_s": duration,
     });
     if json {
