@@ -1,14 +1,291 @@
-//! `aerodpo-fly`: the onboard policy (llama.cpp over GGUF, iceoryx2 frames, MAVLink setpoints)
+//! `aerodpo-fly`: the onboard AeroDPO policy.
 //!
-//! Not built yet: this binary says so and exits non-zero rather than pretend.
+//! * `run --config fly.toml` — fly a mission: camera frames from iceoryx2, the
+//!   GGUF policy through llama.cpp, motion targets to the firmware bridge.
+//! * `once --model DIR --image mosaic.png --object "..." --bearing-deg 30` — one
+//!   decision with per-stage timings (the debugging tool, like `llama-mtmd-cli`).
+//! * `bench --model DIR` — decision latency per stage, plain and fast paths, and
+//!   the ratio to a bare llama-cpp-2 `mtmd` loop on the same prompt.
 
-fn main() -> std::process::ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let msg = "aerodpo-fly: the onboard policy (llama.cpp over GGUF, iceoryx2 frames, MAVLink setpoints)\n\nNOT BUILT YET — this tool is planned but has no working commands in this version.\nIt does nothing and exits with status 2.";
-    if args.iter().any(|a| a == "--help" || a == "-h") {
-        println!("{msg}");
-    } else {
-        eprintln!("{msg}");
+use aerodpo_core::{DirectionHint, UserTurn};
+use aerodpo_runtime::bench::run_bench;
+use aerodpo_runtime::config::FlyConfig;
+use aerodpo_runtime::frames::{FrameSource, IceoryxFrameSource, PngFrameSource};
+use aerodpo_runtime::{DecodeMode, LlamaConfig, LlamaPolicy, Observation, Policy};
+use anyhow::{anyhow, bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(
+    name = "aerodpo-fly",
+    version,
+    about = "The onboard AeroDPO policy: llama.cpp over GGUF, iceoryx2 camera frames, motion targets for the flight controller."
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Fly the mission of a fly.toml (see configs/fly.example.toml).
+    Run {
+        /// The configuration file.
+        #[arg(long)]
+        config: PathBuf,
+        /// Print the validated configuration as JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Decide once on a mosaic PNG and print the decision with per-stage timings.
+    Once {
+        #[command(flatten)]
+        model: ModelArgs,
+        /// The mosaic: square views stacked top to bottom (front over down), RGB or RGBA PNG.
+        #[arg(long)]
+        image: PathBuf,
+        /// Object description used in the prompt.
+        #[arg(long)]
+        object: String,
+        /// Body-frame bearing to the target in degrees (positive = right); picks the fuzzy direction.
+        #[arg(long, allow_hyphen_values = true)]
+        bearing_deg: f64,
+        /// Print JSON on stdout instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Measure decision latency (plain and fast paths) against a bare llama-cpp-2 mtmd loop.
+    Bench {
+        #[command(flatten)]
+        model: ModelArgs,
+        /// Observations measured (seeded synthetic mosaics, hints and descriptions).
+        #[arg(long, default_value_t = 100)]
+        n: usize,
+        /// Observations run first and not measured.
+        #[arg(long, default_value_t = 5)]
+        warmup: usize,
+        /// View size in px (the mosaic is VIEW × 2·VIEW); default: the model card's mosaic, else 96.
+        #[arg(long)]
+        view: Option<u32>,
+        /// Seed of the synthetic observations.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Print JSON on stdout instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Args)]
+struct ModelArgs {
+    /// Model directory: model.gguf, mmproj.gguf, optional adapter*.gguf and model.toml.
+    #[arg(long)]
+    model: PathBuf,
+    /// Decoder threads (default: physical cores).
+    #[arg(long)]
+    threads: Option<u32>,
+    /// Prompt threads (default: physical cores).
+    #[arg(long)]
+    threads_batch: Option<u32>,
+    /// Layers offloaded to the GPU (needs a `cuda` build).
+    #[arg(long, default_value_t = 0)]
+    gpu_layers: u32,
+    /// LoRA scale for one adapter file, NAME=SCALE (repeatable; default 1.0).
+    #[arg(long, value_parser = parse_scale)]
+    adapter_scale: Vec<(String, f32)>,
+    /// Use the plain decoding path instead of the fast one (`once` only).
+    #[arg(long)]
+    plain: bool,
+}
+
+fn parse_scale(s: &str) -> Result<(String, f32), String> {
+    let (n, v) = s.split_once('=').ok_or_else(|| format!("{s:?} is not NAME=SCALE"))?;
+    let v: f32 = v.parse().map_err(|_| format!("{v:?} is not a number"))?;
+    if !v.is_finite() {
+        return Err(format!("{v} is not finite"));
     }
-    std::process::ExitCode::from(2)
+    Ok((n.to_string(), v))
+}
+
+impl ModelArgs {
+    fn config(&self) -> LlamaConfig {
+        LlamaConfig {
+            n_threads: self.threads,
+            n_threads_batch: self.threads_batch,
+            n_gpu_layers: self.gpu_layers,
+            adapter_scales: self.adapter_scale.iter().cloned().collect::<BTreeMap<_, _>>(),
+            mode: if self.plain { DecodeMode::Plain } else { DecodeMode::Fast },
+            ..LlamaConfig::default()
+        }
+    }
+}
+
+/// Exit status for "this build cannot do that yet" (distinct from errors, status 1).
+const EXIT_NOT_WIRED: u8 = 2;
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match real_main(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("aerodpo-fly: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn real_main(cli: Cli) -> Result<ExitCode> {
+    match cli.cmd {
+        Cmd::Run { config, json } => run(config, json),
+        Cmd::Once { model, image, object, bearing_deg, json } => once(model, image, object, bearing_deg, json),
+        Cmd::Bench { model, n, warmup, view, seed, json } => bench(model, n, warmup, view, seed, json),
+    }
+}
+
+fn run(path: PathBuf, json: bool) -> Result<ExitCode> {
+    let cfg = FlyConfig::load(&path)?;
+    let policy = LlamaPolicy::load(&cfg.model.dir, &cfg.llama_config())
+        .with_context(|| format!("loading the model of {}", path.display()))?;
+    let frames = IceoryxFrameSource::open(&cfg.camera.service, Some(cfg.frame_layout()))?;
+    if json {
+        let v = serde_json::json!({
+            "config": path.display().to_string(),
+            "model": policy.files().dir.display().to_string(),
+            "summary": {
+                "architecture": policy.summary().architecture,
+                "n_embd": policy.summary().n_embd,
+                "projector": policy.summary().projector,
+            },
+            "threads": policy.threads(),
+            "decode": policy.mode(),
+            "camera": { "service": frames.service(), "view_size": cfg.camera.view_size, "depth": cfg.camera.depth },
+            "mavlink": { "address": cfg.mavlink.address, "autopilot": cfg.mavlink.autopilot, "setpoint_hz": cfg.mavlink.setpoint_hz },
+            "mission": { "target_ned": cfg.mission.target_ned, "description": cfg.mission.description },
+            "limits": {
+                "decision_timeout_ms": cfg.limits.decision_timeout_ms,
+                "max_steps": cfg.limits.max_steps,
+                "max_altitude_m": cfg.limits.max_altitude_m,
+                "geofence_radius_m": cfg.limits.geofence_radius_m,
+            },
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    }
+    // The policy, the camera and the limits are ready; the link to the flight
+    // controller is the firmware bridge's job and is not part of this build.
+    eprintln!(
+        "aerodpo-fly: MAVLink bridge not wired in this build: cannot open {} ({:?}). Config, model and camera are valid.",
+        cfg.mavlink.address, cfg.mavlink.autopilot
+    );
+    Ok(ExitCode::from(EXIT_NOT_WIRED))
+}
+
+fn once(model: ModelArgs, image: PathBuf, object: String, bearing_deg: f64, json: bool) -> Result<ExitCode> {
+    let mut src = PngFrameSource::open(&image)?;
+    let hint = DirectionHint::from_bearing_deg(bearing_deg)?;
+    let turn = UserTurn::new(hint, &object)?;
+    let mut policy = LlamaPolicy::load(&model.model, &model.config())?;
+    let out = src
+        .latest(Duration::ZERO, |view| {
+            let obs = Observation::from_frame(view, &turn);
+            policy.decide(&obs)
+        })?
+        .ok_or_else(|| anyhow!("{} yielded no frame", image.display()))??;
+    let a = out.decision.action();
+    let pieces: Vec<String> =
+        policy.last_tokens().iter().map(|&t| String::from_utf8_lossy(&policy.piece(t)).into_owned()).collect();
+    if json {
+        let v = serde_json::json!({
+            "decision": out.decision.to_string(),
+            "bins": out.decision.bins,
+            "land": out.decision.land,
+            "stop": out.decision.is_stop(),
+            "action": a,
+            "hint": hint.text().trim_end(),
+            "tokens": policy.last_tokens().iter().map(|t| t.0).collect::<Vec<_>>(),
+            "pieces": pieces,
+            "timings_ms": out.timings,
+            "prompt_tokens": out.prompt_tokens,
+            "generated_tokens": out.generated_tokens,
+            "decode_calls": out.decode_calls,
+            "decode": policy.mode(),
+            "threads": policy.threads(),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        let t = out.timings;
+        println!("decision  {}", out.decision);
+        println!(
+            "action    forward {:.2} m, down {:.2} m, yaw {:.3} rad{}",
+            a.forward_m,
+            a.down_m,
+            a.yaw_rad,
+            if out.decision.is_stop() { " (stop)" } else { "" }
+        );
+        println!("hint      {:?}", hint.text());
+        println!("tokens    {pieces:?}");
+        println!(
+            "timings   tokenize {:.2} ms, encode {:.2} ms, prefill {:.2} ms, decode {:.2} ms, total {:.2} ms",
+            t.tokenize_ms, t.encode_ms, t.prefill_ms, t.decode_ms, t.total_ms
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn bench(model: ModelArgs, n: usize, warmup: usize, view: Option<u32>, seed: u64, json: bool) -> Result<ExitCode> {
+    if model.plain {
+        bail!("--plain has no meaning for bench: it measures both paths");
+    }
+    let files = aerodpo_runtime::ModelFiles::discover(&model.model, &BTreeMap::new())?;
+    let view = view.or_else(|| files.card.as_ref().and_then(|c| c.mosaic).map(|[w, _]| w)).unwrap_or(96);
+    if view == 0 || view > aerodpo_core::frame::MAX_VIEW_SIZE {
+        bail!("--view {view} is outside 1..={}", aerodpo_core::frame::MAX_VIEW_SIZE);
+    }
+    let bar = indicatif::ProgressBar::new((n + warmup) as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {elapsed}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_prefix("bench");
+    let r = run_bench(&model.model, &model.config(), n, warmup, view, seed, |i, _| bar.set_position(i as u64))?;
+    bar.finish_and_clear();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        let row = |name: &str, q: &aerodpo_runtime::bench::StageQuantiles| {
+            println!(
+                "{name:<6} total {:>7.3} / {:>7.3}  tokenize {:>6.3} / {:>6.3}  encode {:>6.3} / {:>6.3}  prefill {:>6.3} / {:>6.3}  decode {:>6.3} / {:>6.3}",
+                q.total_ms.median, q.total_ms.p90, q.tokenize_ms.median, q.tokenize_ms.p90, q.encode_ms.median,
+                q.encode_ms.p90, q.prefill_ms.median, q.prefill_ms.p90, q.decode_ms.median, q.decode_ms.p90
+            )
+        };
+        println!(
+            "{} observations of {}×{} px, threads {:?} (ms, median / p90)",
+            r.observations, r.mosaic[0], r.mosaic[1], r.threads
+        );
+        row("plain", &r.plain);
+        row("fast", &r.fast);
+        println!(
+            "bare   total {:>7.3} / {:>7.3}  tokenize {:>6.3} / {:>6.3}  eval {:>6.3} / {:>6.3}  decode {:>6.3} / {:>6.3}",
+            r.bare.total_ms.median, r.bare.total_ms.p90, r.bare.tokenize_ms.median, r.bare.tokenize_ms.p90,
+            r.bare.eval_ms.median, r.bare.eval_ms.p90, r.bare.decode_ms.median, r.bare.decode_ms.p90
+        );
+        println!(
+            "runtime / bare: plain {:.3}, fast {:.3}; fast == plain on {:.1}%",
+            r.ratio_plain,
+            r.ratio_fast,
+            100.0 * r.agreement
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }

@@ -1,0 +1,302 @@
+//! The latency benchmark behind `aerodpo-fly bench`, and the seeded synthetic
+//! observations it (and the tests) use.
+//!
+//! For each observation: the plain path, then the bare llama-cpp-2 `mtmd` loop on
+//! the same prompt and the same tokens, then the fast path (a second policy on
+//! the same files, so its KV prefix survives between observations). Reported:
+//! median and p90 per stage, and `runtime / bare` of the median totals.
+
+use crate::llama::{BareTimings, DecideError, DecodeMode, LlamaConfig, LlamaPolicy, LoadError};
+use crate::policy::{Observation, Policy, StageTimings};
+use aerodpo_core::{DirectionHint, UserTurn};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::path::Path;
+
+/// Object descriptions used for synthetic observations.
+pub const DESCRIPTIONS: [&str; 8] = [
+    "a red water tower on a flat roof",
+    "a white delivery van parked by the curb",
+    "a blue shipping container next to a crane",
+    "a yellow taxi at the street corner",
+    "a green dome on top of a tall building",
+    "a small park with a fountain",
+    "a black car in the parking lot",
+    "a tall antenna mast with red lights",
+];
+
+/// One synthetic observation (owned).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SyntheticObs {
+    /// RGB8 mosaic.
+    pub rgb: Vec<u8>,
+    /// Width, px.
+    pub width: u32,
+    /// Height, px.
+    pub height: u32,
+    /// Hint.
+    pub hint: DirectionHint,
+    /// Description.
+    pub description: &'static str,
+}
+
+/// A structured random mosaic: a sky-to-ground gradient with boxes ("buildings")
+/// in the front view, and blocks with roads in the down view.
+pub fn random_mosaic(rng: &mut ChaCha8Rng, view: u32) -> Vec<u8> {
+    let (w, h) = (view as usize, 2 * view as usize);
+    let mut px = vec![0u8; w * h * 3];
+    let sky = [rng.gen_range(90..200u8), rng.gen_range(120..220u8), rng.gen_range(180..255u8)];
+    let ground = [rng.gen_range(40..120u8), rng.gen_range(40..120u8), rng.gen_range(30..90u8)];
+    let horizon = rng.gen_range(w / 4..3 * w / 4);
+    for y in 0..w {
+        for x in 0..w {
+            let c = if y < horizon { sky } else { ground };
+            let t = (y * 40 / w) as u8;
+            let i = (y * w + x) * 3;
+            px[i] = c[0].saturating_sub(t);
+            px[i + 1] = c[1].saturating_sub(t);
+            px[i + 2] = c[2].saturating_sub(t / 2);
+        }
+    }
+    let rect = |px: &mut [u8], y0: usize, y1: usize, x0: usize, x1: usize, c: [u8; 3]| {
+        for y in y0..y1.min(h) {
+            for x in x0..x1.min(w) {
+                let i = (y * w + x) * 3;
+                px[i..i + 3].copy_from_slice(&c);
+            }
+        }
+    };
+    for _ in 0..rng.gen_range(2..7) {
+        let bw = rng.gen_range(w / 12..w / 3).max(1);
+        let x0 = rng.gen_range(0..w);
+        let top = rng.gen_range(w / 8..horizon.max(w / 8 + 1));
+        let c = [rng.gen(), rng.gen(), rng.gen()];
+        rect(&mut px, top, w, x0, x0 + bw, c);
+    }
+    // Down view: ground colour, a road grid and roofs.
+    rect(&mut px, w, h, 0, w, ground);
+    let road = [rng.gen_range(60..110u8); 3];
+    let rx = rng.gen_range(0..w);
+    let ry = rng.gen_range(w..h);
+    rect(&mut px, w, h, rx, rx + w / 10 + 1, road);
+    rect(&mut px, ry, ry + w / 10 + 1, 0, w, road);
+    for _ in 0..rng.gen_range(3..9) {
+        let s = rng.gen_range(w / 10..w / 4).max(1);
+        let x0 = rng.gen_range(0..w);
+        let y0 = rng.gen_range(w..h);
+        rect(&mut px, y0, y0 + s, x0, x0 + s, [rng.gen(), rng.gen(), rng.gen()]);
+    }
+    px
+}
+
+/// `n` seeded observations of `view`-sized views with random hints and descriptions.
+pub fn synthetic_observations(seed: u64, n: usize, view: u32) -> Vec<SyntheticObs> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| SyntheticObs {
+            rgb: random_mosaic(&mut rng, view),
+            width: view,
+            height: 2 * view,
+            hint: DirectionHint::ALL[rng.gen_range(0..DirectionHint::ALL.len())],
+            description: DESCRIPTIONS[rng.gen_range(0..DESCRIPTIONS.len())],
+        })
+        .collect()
+}
+
+/// Median and p90 of one quantity, ms.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Quantiles {
+    /// Median.
+    pub median: f64,
+    /// 90th percentile.
+    pub p90: f64,
+}
+
+/// Median and p90 of a sample (nearest rank).
+pub fn quantiles(v: &[f64]) -> Quantiles {
+    if v.is_empty() {
+        return Quantiles::default();
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let at = |q: f64| s[((q * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1];
+    Quantiles { median: at(0.5), p90: at(0.9) }
+}
+
+/// Per-stage quantiles of a path.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct StageQuantiles {
+    /// Template + tokenize + image preprocessing.
+    pub tokenize_ms: Quantiles,
+    /// Vision encoder.
+    pub encode_ms: Quantiles,
+    /// Prompt prefill.
+    pub prefill_ms: Quantiles,
+    /// Action decoding.
+    pub decode_ms: Quantiles,
+    /// Whole decision.
+    pub total_ms: Quantiles,
+}
+
+fn stage_quantiles(t: &[StageTimings]) -> StageQuantiles {
+    let q = |f: fn(&StageTimings) -> f64| quantiles(&t.iter().map(f).collect::<Vec<_>>());
+    StageQuantiles {
+        tokenize_ms: q(|t| t.tokenize_ms),
+        encode_ms: q(|t| t.encode_ms),
+        prefill_ms: q(|t| t.prefill_ms),
+        decode_ms: q(|t| t.decode_ms),
+        total_ms: q(|t| t.total_ms),
+    }
+}
+
+/// Quantiles of the bare loop.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct BareQuantiles {
+    /// Tokenize + preprocessing.
+    pub tokenize_ms: Quantiles,
+    /// Encode + prefill.
+    pub eval_ms: Quantiles,
+    /// Generation.
+    pub decode_ms: Quantiles,
+    /// Whole.
+    pub total_ms: Quantiles,
+}
+
+/// The benchmark result (`aerodpo-fly bench --json`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BenchReport {
+    /// Model directory.
+    pub model: String,
+    /// Observations measured (after warm-up).
+    pub observations: usize,
+    /// Mosaic size.
+    pub mosaic: [u32; 2],
+    /// Threads (decoder, batch).
+    pub threads: [u32; 2],
+    /// Plain path.
+    pub plain: StageQuantiles,
+    /// Fast path.
+    pub fast: StageQuantiles,
+    /// Bare llama-cpp-2 mtmd loop.
+    pub bare: BareQuantiles,
+    /// Median plain total / median bare total.
+    pub ratio_plain: f64,
+    /// Median fast total / median bare total.
+    pub ratio_fast: f64,
+    /// Fraction of observations where the fast path gave the plain path's decision.
+    pub agreement: f64,
+    /// Mean action tokens per decision.
+    pub mean_tokens: f64,
+    /// Mean decoder calls per decision: plain, fast.
+    pub mean_decode_calls: [f64; 2],
+    /// Mean prompt positions reused from the KV cache by the fast path.
+    pub mean_reused_tokens: f64,
+}
+
+/// Why the benchmark failed.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    /// Loading failed.
+    #[error(transparent)]
+    Load(#[from] LoadError),
+    /// A decision failed.
+    #[error(transparent)]
+    Decide(#[from] DecideError),
+    /// Bad arguments.
+    #[error("{0}")]
+    Args(String),
+}
+
+/// Runs the benchmark: `warmup` + `n` observations of `view`-px views.
+pub fn run_bench(
+    dir: &Path,
+    cfg: &LlamaConfig,
+    n: usize,
+    warmup: usize,
+    view: u32,
+    seed: u64,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<BenchReport, BenchError> {
+    if n == 0 {
+        return Err(BenchError::Args("need at least one observation".into()));
+    }
+    let mut plain = LlamaPolicy::load(dir, &LlamaConfig { mode: DecodeMode::Plain, ..cfg.clone() })?;
+    let mut fast = LlamaPolicy::load(dir, &LlamaConfig { mode: DecodeMode::Fast, ..cfg.clone() })?;
+    plain.set_expected_size(None);
+    fast.set_expected_size(None);
+    let obs = synthetic_observations(seed, warmup + n, view);
+    let (mut tp, mut tf, mut tb) = (Vec::new(), Vec::new(), Vec::<BareTimings>::new());
+    let (mut agree, mut toks, mut calls_p, mut calls_f, mut reused) = (0usize, 0usize, 0usize, 0usize, 0usize);
+    for (i, o) in obs.iter().enumerate() {
+        let turn = UserTurn::new(o.hint, o.description).map_err(DecideError::from)?;
+        let ob = Observation::new(&o.rgb, o.width, o.height, &turn).map_err(|e| BenchError::Args(e.to_string()))?;
+        let p = plain.decide(&ob)?;
+        let tokens = plain.last_tokens().to_vec();
+        let prompt = plain.prompt_text(&ob)?;
+        let b = plain.bare_reference(&prompt, &ob, &tokens)?;
+        let f = fast.decide(&ob)?;
+        progress(i + 1, obs.len());
+        if i < warmup {
+            continue;
+        }
+        tp.push(p.timings);
+        tf.push(f.timings);
+        tb.push(b);
+        agree += usize::from(p.decision == f.decision);
+        toks += p.generated_tokens as usize;
+        calls_p += p.decode_calls as usize;
+        calls_f += f.decode_calls as usize;
+        reused += f.reused_tokens as usize;
+    }
+    let bq = |f: fn(&BareTimings) -> f64| quantiles(&tb.iter().map(f).collect::<Vec<_>>());
+    let bare = BareQuantiles {
+        tokenize_ms: bq(|t| t.tokenize_ms),
+        eval_ms: bq(|t| t.eval_ms),
+        decode_ms: bq(|t| t.decode_ms),
+        total_ms: bq(|t| t.total_ms),
+    };
+    let (plain_q, fast_q) = (stage_quantiles(&tp), stage_quantiles(&tf));
+    let m = n as f64;
+    Ok(BenchReport {
+        model: dir.display().to_string(),
+        observations: n,
+        mosaic: [view, 2 * view],
+        threads: {
+            let (a, b) = plain.threads();
+            [a, b]
+        },
+        ratio_plain: plain_q.total_ms.median / bare.total_ms.median,
+        ratio_fast: fast_q.total_ms.median / bare.total_ms.median,
+        plain: plain_q,
+        fast: fast_q,
+        bare,
+        agreement: agree as f64 / m,
+        mean_tokens: toks as f64 / m,
+        mean_decode_calls: [calls_p as f64 / m, calls_f as f64 / m],
+        mean_reused_tokens: reused as f64 / m,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_nearest_rank() {
+        let v: Vec<f64> = (1..=10).map(f64::from).collect();
+        assert_eq!(quantiles(&v), Quantiles { median: 5.0, p90: 9.0 });
+        assert_eq!(quantiles(&[3.0]), Quantiles { median: 3.0, p90: 3.0 });
+        assert_eq!(quantiles(&[]), Quantiles::default());
+    }
+
+    #[test]
+    fn synthetic_observations_are_seeded() {
+        let a = synthetic_observations(7, 3, 32);
+        let b = synthetic_observations(7, 3, 32);
+        assert_eq!(a, b);
+        assert_ne!(a[0].rgb, a[1].rgb);
+        assert_eq!(a[0].rgb.len(), 32 * 64 * 3);
+        assert_ne!(synthetic_observations(8, 1, 32)[0].rgb, a[0].rgb);
+    }
+}

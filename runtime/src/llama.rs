@@ -1,0 +1,839 @@
+//! [`LlamaPolicy`]: the GGUF policy through llama.cpp (`llama-cpp-2` with `mtmd`).
+//!
+//! One decision: apply the GGUF's chat template to the user turn (image first),
+//! tokenize it with the mmproj's tokenizer, evaluate the image and the text, and
+//! greedily decode under the action grammar. Two decoding paths give the same
+//! decision:
+//!
+//! * [`DecodeMode::Plain`] — the whole prompt every step, llama.cpp's grammar
+//!   sampler (`ACTION_GBNF`) chained with greedy, one token per decoder call,
+//!   until end of generation.
+//! * [`DecodeMode::Fast`] — the constant prompt head (everything before the image)
+//!   stays in the KV cache across steps; the action automaton of
+//!   [`crate::action_tokens`] takes forced tokens without looking at logits and
+//!   decodes them together with the chosen token in one batch; generation stops
+//!   as soon as the text is final.
+
+use crate::action_tokens::{ActionText, ActionVocab, Next};
+use crate::model_dir::{ModelDirError, ModelFiles, ModelSummary};
+use crate::policy::{Observation, Policy, PolicyOutput, StageTimings};
+use aerodpo_core::grammar::{ACTION_GBNF, ACTION_GBNF_ROOT};
+use aerodpo_core::{Decision, ParseError, PromptError};
+use llama_cpp_2::context::params::LlamaContextParams;
+use llama_cpp_2::context::LlamaContext;
+use llama_cpp_2::llama_backend::LlamaBackend;
+use llama_cpp_2::llama_batch::LlamaBatch;
+use llama_cpp_2::model::params::LlamaModelParams;
+use llama_cpp_2::model::{LlamaChatMessage, LlamaChatTemplate, LlamaLoraAdapter, LlamaModel};
+use llama_cpp_2::mtmd::{
+    mtmd_default_marker, MtmdBitmap, MtmdContext, MtmdContextParams, MtmdInputChunkType, MtmdInputChunks, MtmdInputText,
+};
+use llama_cpp_2::sampling::LlamaSampler;
+use llama_cpp_2::token::logit_bias::LlamaLogitBias;
+use llama_cpp_2::token::LlamaToken;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::ffi::CString;
+use std::num::NonZeroU32;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use std::time::Instant;
+
+/// How the action tokens are decoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DecodeMode {
+    /// Whole prompt, grammar sampler, one token per call.
+    Plain,
+    /// Prefix KV reuse, forced tokens batched, early stop.
+    #[default]
+    Fast,
+}
+
+/// Settings of a [`LlamaPolicy`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct LlamaConfig {
+    /// Decoder threads (default: physical cores).
+    pub n_threads: Option<u32>,
+    /// Prompt/batch threads (default: physical cores; llama.cpp's own default of 4
+    /// oversubscribes small boards badly).
+    pub n_threads_batch: Option<u32>,
+    /// Layers offloaded to the GPU (0 = CPU only; needs the `cuda` feature).
+    pub n_gpu_layers: u32,
+    /// Context length (prompt + action), tokens.
+    pub n_ctx: u32,
+    /// Batch size for prompt evaluation.
+    pub n_batch: u32,
+    /// LoRA scales by adapter file name (override `model.toml`; default 1.0).
+    pub adapter_scales: BTreeMap<String, f32>,
+    /// Decoding path.
+    pub mode: DecodeMode,
+}
+
+impl Default for LlamaConfig {
+    fn default() -> Self {
+        LlamaConfig {
+            n_threads: None,
+            n_threads_batch: None,
+            n_gpu_layers: 0,
+            n_ctx: 2048,
+            n_batch: 512,
+            adapter_scales: BTreeMap::new(),
+            mode: DecodeMode::Fast,
+        }
+    }
+}
+
+/// The number of physical cores (hyper-threads counted once), at least 1.
+pub fn physical_cores() -> u32 {
+    let logical = std::thread::available_parallelism().map(|n| n.get() as u32).unwrap_or(1);
+    let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") else { return logical };
+    let mut cores = std::collections::BTreeSet::new();
+    let (mut phys, mut core) = (None, None);
+    for line in info.lines().chain(std::iter::once("")) {
+        if line.trim().is_empty() {
+            if let (Some(p), Some(c)) = (phys.take(), core.take()) {
+                cores.insert((p, c));
+            }
+            continue;
+        }
+        let mut kv = line.splitn(2, ':');
+        let (k, v) = (kv.next().unwrap_or("").trim(), kv.next().unwrap_or("").trim());
+        match k {
+            "physical id" => phys = v.parse::<u32>().ok(),
+            "core id" => core = v.parse::<u32>().ok(),
+            _ => {}
+        }
+    }
+    // Containers may see fewer CPUs than the package has cores.
+    let n = if cores.is_empty() { logical } else { (cores.len() as u32).min(logical) };
+    n.max(1)
+}
+
+/// Why a [`LlamaPolicy`] could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// The model directory is incomplete or its files do not fit together.
+    #[error(transparent)]
+    ModelDir(#[from] ModelDirError),
+    /// llama.cpp's backend could not be initialised.
+    #[error("llama.cpp backend: {0}")]
+    Backend(String),
+    /// A setting is out of range.
+    #[error("invalid setting: {0}")]
+    Config(String),
+    /// llama.cpp refused the text model.
+    #[error("llama.cpp could not load the text model {path} (run with RUST_LOG=llama_cpp_2=info for its log)")]
+    Model {
+        /// The file.
+        path: PathBuf,
+    },
+    /// llama.cpp refused a LoRA adapter.
+    #[error(
+        "llama.cpp could not load the LoRA adapter {path} for {model} (run with RUST_LOG=llama_cpp_2=info for its log)"
+    )]
+    Adapter {
+        /// The adapter.
+        path: PathBuf,
+        /// The base.
+        model: PathBuf,
+    },
+    /// More adapters than llama-cpp-2's safe API can apply at once.
+    #[error(
+        "{dir} holds {n} adapter*.gguf files; this runtime applies at most one (merge them, or remove the extras)"
+    )]
+    TooManyAdapters {
+        /// The directory.
+        dir: PathBuf,
+        /// How many.
+        n: usize,
+    },
+    /// The model has no chat template.
+    #[error("{path} carries no tokenizer.chat_template")]
+    NoChatTemplate {
+        /// The model file.
+        path: PathBuf,
+    },
+    /// llama.cpp could not create a context.
+    #[error("llama.cpp could not create a context of {n_ctx} tokens for {path}")]
+    Context {
+        /// The model.
+        path: PathBuf,
+        /// The requested context.
+        n_ctx: u32,
+    },
+    /// mtmd refused the projector.
+    #[error("mtmd could not load the projector {mmproj} for {model} (run with RUST_LOG=llama_cpp_2=info for its log)")]
+    Mmproj {
+        /// The projector.
+        mmproj: PathBuf,
+        /// The model.
+        model: PathBuf,
+    },
+    /// The projector has no vision encoder.
+    #[error("{mmproj} has no vision encoder")]
+    NoVision {
+        /// The projector.
+        mmproj: PathBuf,
+    },
+    /// The grammar could not be built against this vocabulary.
+    #[error("the action grammar could not be built for {path}: {reason}")]
+    Grammar {
+        /// The model.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// The vocabulary cannot spell an action.
+    #[error("the vocabulary of {path} cannot spell action texts: {reason}")]
+    Vocab {
+        /// The model.
+        path: PathBuf,
+        /// What is missing.
+        reason: String,
+    },
+}
+
+/// Why one decision failed (the policy stays usable).
+#[derive(Debug, thiserror::Error)]
+pub enum DecideError {
+    /// The user turn could not be put into the prompt.
+    #[error("prompt: {0}")]
+    Prompt(#[from] PromptError),
+    /// The observation image does not match what the model was configured for.
+    #[error("observation image is {got_w}×{got_h} px but this policy expects {want_w}×{want_h}")]
+    FrameSize {
+        /// Width given.
+        got_w: u32,
+        /// Height given.
+        got_h: u32,
+        /// Width expected.
+        want_w: u32,
+        /// Height expected.
+        want_h: u32,
+    },
+    /// llama.cpp's chat template failed.
+    #[error("chat template: {0}")]
+    Template(String),
+    /// mtmd could not tokenize the prompt or preprocess the image.
+    #[error("mtmd tokenize: {0}")]
+    Tokenize(String),
+    /// The prompt does not fit in the context.
+    #[error("the prompt needs {need} positions plus the action but the context holds {n_ctx}")]
+    ContextFull {
+        /// Positions needed.
+        need: u32,
+        /// Context size.
+        n_ctx: u32,
+    },
+    /// Image encoding or prompt evaluation failed.
+    #[error("prompt evaluation: {0}")]
+    Eval(String),
+    /// A decoder call failed.
+    #[error("decode: {0}")]
+    Decode(String),
+    /// The grammar admitted nothing (a vocabulary defect).
+    #[error("the action grammar admits no token after {text:?}")]
+    Stuck {
+        /// The text so far.
+        text: String,
+    },
+    /// The generated text is not an action (cannot happen under the grammar; kept as a guard).
+    #[error("generated {text:?}, which is not an action: {source}")]
+    Parse {
+        /// The text.
+        text: String,
+        /// The parser's reason.
+        source: ParseError,
+    },
+}
+
+static BACKEND: OnceLock<Result<LlamaBackend, String>> = OnceLock::new();
+
+/// The process-wide llama.cpp backend (initialised once; llama.cpp's log goes to `tracing`).
+pub fn backend() -> Result<&'static LlamaBackend, LoadError> {
+    BACKEND
+        .get_or_init(|| {
+            llama_cpp_2::send_logs_to_tracing(llama_cpp_2::LogOptions::default());
+            LlamaBackend::init().map_err(|e| e.to_string())
+        })
+        .as_ref()
+        .map_err(|e| LoadError::Backend(e.clone()))
+}
+
+/// The cached prompt head (everything before the image) and its KV length.
+#[derive(Debug)]
+struct Prefix {
+    text: String,
+    n_pos: i32,
+}
+
+/// The llama.cpp policy. See the module docs.
+pub struct LlamaPolicy {
+    // Field order is drop order: everything that points into `model` goes first.
+    plain_sampler: LlamaSampler,
+    mtmd: MtmdContext,
+    ctx: LlamaContext<'static>,
+    _adapters: Vec<LlamaLoraAdapter>,
+    model: Box<LlamaModel>,
+    batch: LlamaBatch<'static>,
+    files: ModelFiles,
+    summary: ModelSummary,
+    template: LlamaChatTemplate,
+    marker: String,
+    vocab: ActionVocab,
+    bias: BTreeMap<i32, f32>,
+    prefix: Option<Prefix>,
+    prefix_ok: Option<bool>,
+    expect_size: Option<(u32, u32)>,
+    n_ctx: u32,
+    n_batch: u32,
+    n_threads: u32,
+    n_threads_batch: u32,
+    mode: DecodeMode,
+    last_tokens: Vec<LlamaToken>,
+    prompt: String,
+}
+
+// SAFETY: every llama.cpp object here is owned by the policy and used only
+// through `&mut self`; `LlamaContext`, `MtmdContext`, `LlamaModel` and the
+// sampler are `Send` in llama-cpp-2 (the sampler and adapter are plain heap
+// objects not tied to a thread).
+unsafe impl Send for LlamaPolicy {}
+
+impl std::fmt::Debug for LlamaPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LlamaPolicy")
+            .field("dir", &self.files.dir)
+            .field("summary", &self.summary)
+            .field("mode", &self.mode)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Largest number of tokens an action can take (one byte per token, plus end of generation).
+const MAX_ACTION_TOKENS: usize = aerodpo_core::action::MAX_ACTION_TEXT_LEN + 1;
+
+impl LlamaPolicy {
+    /// Loads the model directory `dir` (see [`crate::model_dir`]).
+    pub fn load(dir: &Path, cfg: &LlamaConfig) -> Result<Self, LoadError> {
+        let files = ModelFiles::discover(dir, &cfg.adapter_scales)?;
+        Self::load_files(files, cfg)
+    }
+
+    /// Loads already discovered files.
+    pub fn load_files(files: ModelFiles, cfg: &LlamaConfig) -> Result<Self, LoadError> {
+        if cfg.n_ctx < 64 || cfg.n_batch == 0 {
+            return Err(LoadError::Config(format!("n_ctx {} must be ≥ 64 and n_batch ≥ 1", cfg.n_ctx)));
+        }
+        let summary = files.check()?;
+        if files.adapters.len() > 1 {
+            return Err(LoadError::TooManyAdapters { dir: files.dir.clone(), n: files.adapters.len() });
+        }
+        let backend = backend()?;
+        let cores = physical_cores();
+        let n_threads = cfg.n_threads.unwrap_or(cores).max(1);
+        let n_threads_batch = cfg.n_threads_batch.unwrap_or(cores).max(1);
+        let mp = LlamaModelParams::default().with_n_gpu_layers(cfg.n_gpu_layers).with_use_mmap(true);
+        let mut model = Box::new(
+            LlamaModel::load_from_file(backend, &files.model, &mp)
+                .map_err(|_| LoadError::Model { path: files.model.clone() })?,
+        );
+        // Adapters must be created before any context borrows the model.
+        let mut adapters = Vec::new();
+        for a in &files.adapters {
+            adapters.push(
+                model
+                    .lora_adapter_init(&a.path)
+                    .map_err(|_| LoadError::Adapter { path: a.path.clone(), model: files.model.clone() })?,
+            );
+        }
+        // SAFETY: the model lives in a Box that `LlamaPolicy` owns and never moves
+        // out of or lends mutably again; every borrower (context, projector,
+        // sampler) is declared before `model` and therefore dropped before it.
+        let model_ref: &'static LlamaModel = unsafe { &*(model.as_ref() as *const LlamaModel) };
+        let template =
+            model_ref.chat_template(None).map_err(|_| LoadError::NoChatTemplate { path: files.model.clone() })?;
+        // Never run past the trained context (the prompt is far shorter anyway).
+        let n_train = model_ref.n_ctx_train();
+        let n_ctx = if n_train > 0 { cfg.n_ctx.min(n_train) } else { cfg.n_ctx };
+        let cp = LlamaContextParams::default()
+            .with_n_ctx(NonZeroU32::new(n_ctx))
+            .with_n_batch(cfg.n_batch)
+            .with_n_ubatch(cfg.n_batch)
+            .with_n_threads(n_threads as i32)
+            .with_n_threads_batch(n_threads_batch as i32)
+            // Keep llama.cpp's own decode timers: they split encode from prefill.
+            .with_no_perf(false);
+        let mut ctx =
+            model_ref.new_context(backend, cp).map_err(|_| LoadError::Context { path: files.model.clone(), n_ctx })?;
+        for (a, f) in adapters.iter_mut().zip(&files.adapters) {
+            ctx.lora_adapter_set(a, f.scale)
+                .map_err(|_| LoadError::Adapter { path: f.path.clone(), model: files.model.clone() })?;
+        }
+        let marker = mtmd_default_marker().to_string();
+        let mp = MtmdContextParams {
+            use_gpu: cfg.n_gpu_layers > 0,
+            print_timings: false,
+            n_threads: n_threads_batch as i32,
+            media_marker: CString::new(marker.clone()).map_err(|e| LoadError::Config(e.to_string()))?,
+            image_min_tokens: -1,
+            image_max_tokens: -1,
+        };
+        let path_str =
+            files.mmproj.to_str().ok_or_else(|| LoadError::Config(format!("{:?} is not UTF-8", files.mmproj)))?;
+        let mtmd = MtmdContext::init_from_file(path_str, model_ref, &mp)
+            .map_err(|_| LoadError::Mmproj { mmproj: files.mmproj.clone(), model: files.model.clone() })?;
+        if !mtmd.support_vision() {
+            return Err(LoadError::NoVision { mmproj: files.mmproj.clone() });
+        }
+        let vocab_handle = model_ref.vocab();
+        let vocab = ActionVocab::new(model_ref.tokens(true).map(|(t, piece)| (t.0, piece, vocab_handle.is_eog(t))));
+        for d in b"0123456789 " {
+            if !model_ref.tokens(true).any(|(t, p)| p == [*d] && !vocab_handle.is_eog(t)) {
+                return Err(LoadError::Vocab {
+                    path: files.model.clone(),
+                    reason: format!("no single-character token for {:?}", *d as char),
+                });
+            }
+        }
+        let plain_sampler = build_plain_sampler(model_ref, &BTreeMap::new())
+            .map_err(|reason| LoadError::Grammar { path: files.model.clone(), reason })?;
+        let expect_size = files.card.as_ref().and_then(|c| c.mosaic).map(|[w, h]| (w, h));
+        Ok(LlamaPolicy {
+            plain_sampler,
+            mtmd,
+            ctx,
+            _adapters: adapters,
+            model,
+            batch: LlamaBatch::new(MAX_ACTION_TOKENS.max(cfg.n_batch as usize), 1),
+            files,
+            summary,
+            template,
+            marker,
+            vocab,
+            bias: BTreeMap::new(),
+            prefix: None,
+            prefix_ok: None,
+            expect_size,
+            n_ctx,
+            n_batch: cfg.n_batch,
+            n_threads,
+            n_threads_batch,
+            mode: cfg.mode,
+            last_tokens: Vec::with_capacity(MAX_ACTION_TOKENS),
+            prompt: String::with_capacity(1024),
+        })
+    }
+
+    /// The files loaded.
+    pub fn files(&self) -> &ModelFiles {
+        &self.files
+    }
+    /// What the header check found.
+    pub fn summary(&self) -> &ModelSummary {
+        &self.summary
+    }
+    /// The decoding path.
+    pub fn mode(&self) -> DecodeMode {
+        self.mode
+    }
+    /// Switches the decoding path (the KV prefix is dropped).
+    pub fn set_mode(&mut self, mode: DecodeMode) {
+        self.mode = mode;
+        self.prefix = None;
+    }
+    /// Threads used (decoder, batch).
+    pub fn threads(&self) -> (u32, u32) {
+        (self.n_threads, self.n_threads_batch)
+    }
+    /// Requires every observation to be `width × height` (e.g. the mosaic the model was trained on).
+    pub fn set_expected_size(&mut self, size: Option<(u32, u32)>) {
+        self.expect_size = size;
+    }
+    /// The tokens of the last action (end of generation excluded).
+    pub fn last_tokens(&self) -> &[LlamaToken] {
+        &self.last_tokens
+    }
+    /// The model (for tokenizing or inspecting the vocabulary).
+    pub fn model(&self) -> &LlamaModel {
+        &self.model
+    }
+    /// The piece of a token as the grammar sees it.
+    pub fn piece(&self, t: LlamaToken) -> Vec<u8> {
+        self.model.vocab().token_to_piece(t, true, None)
+    }
+    /// The tokens that can spell an action text (digits, space, pieces of ` LAND`), end of generation excluded.
+    pub fn action_token_ids(&self) -> Vec<LlamaToken> {
+        self.model.tokens(true).filter(|(t, _)| self.vocab.piece(t.0).is_some()).map(|(t, _)| t).collect()
+    }
+
+    /// Adds `bias` to the logits of the given tokens before every greedy choice
+    /// (both paths). Used to steer a random-init model to varied actions in
+    /// tests and benches; empty by default. Non-finite biases are rejected.
+    pub fn set_logit_bias(&mut self, bias: &[(LlamaToken, f32)]) -> Result<(), LoadError> {
+        let n_vocab = self.model.n_vocab();
+        let mut m = BTreeMap::new();
+        for &(t, b) in bias {
+            if !b.is_finite() || t.0 < 0 || t.0 >= n_vocab {
+                return Err(LoadError::Config(format!("logit bias {b} for token {} is not usable", t.0)));
+            }
+            m.insert(t.0, b);
+        }
+        // SAFETY (lifetime): see `load_files`; the sampler is dropped before the model.
+        let model_ref: &'static LlamaModel = unsafe { &*(self.model.as_ref() as *const LlamaModel) };
+        self.plain_sampler = build_plain_sampler(model_ref, &m)
+            .map_err(|reason| LoadError::Grammar { path: self.files.model.clone(), reason })?;
+        self.bias = m;
+        Ok(())
+    }
+
+    /// The full prompt text of `obs` (chat template applied, image marker first).
+    pub fn prompt_text(&self, obs: &Observation<'_>) -> Result<String, DecideError> {
+        let content = obs.turn().with_image_marker(&self.marker)?;
+        let msg = LlamaChatMessage::new("user".into(), content).map_err(|e| DecideError::Template(e.to_string()))?;
+        self.model.apply_chat_template(&self.template, &[msg], true).map_err(|e| DecideError::Template(e.to_string()))
+    }
+
+    fn check_obs(&self, obs: &Observation<'_>) -> Result<(), DecideError> {
+        if let Some((w, h)) = self.expect_size {
+            if (obs.width(), obs.height()) != (w, h) {
+                return Err(DecideError::FrameSize { got_w: obs.width(), got_h: obs.height(), want_w: w, want_h: h });
+            }
+        }
+        Ok(())
+    }
+
+    fn tokenize(
+        &self,
+        text: &str,
+        add_special: bool,
+        bitmap: Option<&MtmdBitmap>,
+    ) -> Result<MtmdInputChunks, DecideError> {
+        let bitmaps: Vec<&MtmdBitmap> = bitmap.into_iter().collect();
+        self.mtmd
+            .tokenize(MtmdInputText { text: text.to_string(), add_special, parse_special: true }, &bitmaps)
+            .map_err(|e| DecideError::Tokenize(e.to_string()))
+    }
+
+    /// Evaluates `chunks` from `n_past`; returns the new position and (encode, prefill) ms.
+    fn eval(&mut self, chunks: &MtmdInputChunks, n_past: i32, logits: bool) -> Result<(i32, f64, f64), DecideError> {
+        let need = n_past as u32 + chunks.total_positions() as u32 + MAX_ACTION_TOKENS as u32;
+        if need > self.n_ctx {
+            return Err(DecideError::ContextFull { need, n_ctx: self.n_ctx });
+        }
+        let before = self.ctx.timings();
+        let t0 = Instant::now();
+        let n = chunks
+            .eval_chunks(&mut self.mtmd, &mut self.ctx, n_past, 0, self.n_batch as i32, logits)
+            .map_err(|e| DecideError::Eval(e.to_string()))?;
+        self.ctx.synchronize();
+        let wall = t0.elapsed().as_secs_f64() * 1e3;
+        let after = self.ctx.timings();
+        // llama.cpp times its own decoder calls; the rest of the evaluation is the
+        // vision encoder (plus negligible glue).
+        let dec = (after.t_p_eval_ms() - before.t_p_eval_ms()) + (after.t_eval_ms() - before.t_eval_ms());
+        let prefill = dec.clamp(0.0, wall);
+        Ok((n, wall - prefill, prefill))
+    }
+
+    fn decode_one(&mut self, tokens: &[LlamaToken], n_past: i32) -> Result<(), DecideError> {
+        self.batch.clear();
+        for (i, &t) in tokens.iter().enumerate() {
+            self.batch
+                .add(t, n_past + i as i32, &[0], i + 1 == tokens.len())
+                .map_err(|e| DecideError::Decode(e.to_string()))?;
+        }
+        self.ctx.decode(&mut self.batch).map_err(|e| DecideError::Decode(e.to_string()))
+    }
+
+    fn finish(&self, text: &str) -> Result<Decision, DecideError> {
+        Decision::parse(text).map_err(|source| DecideError::Parse { text: text.to_string(), source })
+    }
+
+    fn decide_plain(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, DecideError> {
+        let t0 = Instant::now();
+        self.prompt = self.prompt_text(obs)?;
+        let bitmap = MtmdBitmap::from_image_data(obs.width(), obs.height(), obs.rgb())
+            .map_err(|e| DecideError::Tokenize(e.to_string()))?;
+        let chunks = self.tokenize(&self.prompt, true, Some(&bitmap))?;
+        let tokenize_ms = t0.elapsed().as_secs_f64() * 1e3;
+        self.ctx.clear_kv_cache();
+        self.prefix = None;
+        let (mut n_past, encode_ms, prefill_ms) = self.eval(&chunks, 0, true)?;
+        let t1 = Instant::now();
+        self.plain_sampler.reset();
+        self.last_tokens.clear();
+        let mut text = ActionText::default();
+        let mut calls = 0u32;
+        loop {
+            let tok = self.plain_sampler.sample(&self.ctx, -1);
+            if self.model.vocab().is_eog(tok) {
+                break;
+            }
+            let piece = self.model.vocab().token_to_piece(tok, true, None);
+            if !text.push(&piece) || self.last_tokens.len() >= MAX_ACTION_TOKENS {
+                let mut s = text.as_str().to_string();
+                s.push_str(&String::from_utf8_lossy(&piece));
+                return Err(DecideError::Stuck { text: s });
+            }
+            self.last_tokens.push(tok);
+            self.decode_one(&[tok], n_past)?;
+            n_past += 1;
+            calls += 1;
+        }
+        let decision = self.finish(text.as_str())?;
+        let decode_ms = t1.elapsed().as_secs_f64() * 1e3;
+        Ok(PolicyOutput {
+            decision,
+            timings: StageTimings {
+                tokenize_ms,
+                encode_ms,
+                prefill_ms,
+                decode_ms,
+                total_ms: t0.elapsed().as_secs_f64() * 1e3,
+            },
+            prompt_tokens: chunks.total_positions() as u32,
+            reused_tokens: 0,
+            generated_tokens: self.last_tokens.len() as u32,
+            decode_calls: calls,
+        })
+    }
+
+    /// Checks once that tokenizing the head and the rest separately gives the
+    /// same tokens as tokenizing the whole prompt (true for every template that
+    /// puts the image after a special token or a newline; checked, not assumed).
+    fn split_is_exact(&self, full: &str, head: &str, tail: &str, bitmap: &MtmdBitmap) -> Result<bool, DecideError> {
+        let whole = self.tokenize(full, true, Some(bitmap))?;
+        let h = self.tokenize(head, true, None)?;
+        let t = self.tokenize(tail, false, Some(bitmap))?;
+        let flat = |c: &MtmdInputChunks| -> Vec<(bool, Vec<i32>, usize)> {
+            (0..c.len())
+                .filter_map(|i| c.get(i))
+                .map(|ch| {
+                    let text = ch.chunk_type() == MtmdInputChunkType::Text;
+                    (text, ch.text_tokens().map(|t| t.iter().map(|x| x.0).collect()).unwrap_or_default(), ch.n_tokens())
+                })
+                .collect()
+        };
+        let mut joined = flat(&h);
+        let mut rest = flat(&t);
+        // A text chunk of the head and a leading text chunk of the tail are one chunk in `whole`.
+        if let (Some(last), Some(first)) = (joined.last_mut(), rest.first()) {
+            if last.0 && first.0 {
+                last.1.extend_from_slice(&first.1);
+                last.2 += first.2;
+                rest.remove(0);
+            }
+        }
+        joined.extend(rest);
+        Ok(joined == flat(&whole) && h.len() == 1)
+    }
+
+    fn decide_fast(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, DecideError> {
+        let t0 = Instant::now();
+        let full = self.prompt_text(obs)?;
+        let Some(cut) = full.find(&self.marker) else {
+            return Err(DecideError::Template("the chat template dropped the image marker".into()));
+        };
+        let bitmap = MtmdBitmap::from_image_data(obs.width(), obs.height(), obs.rgb())
+            .map_err(|e| DecideError::Tokenize(e.to_string()))?;
+        let (head, tail) = full.split_at(cut);
+        if self.prefix_ok.is_none() {
+            self.prefix_ok = Some(self.split_is_exact(&full, head, tail, &bitmap)?);
+            if self.prefix_ok == Some(false) {
+                tracing::warn!("prompt head does not tokenize apart from the image; KV prefix reuse disabled");
+            }
+        }
+        let reuse = self.prefix_ok == Some(true) && !head.is_empty();
+        let (chunks, mut tokenize_ms, mut prefill_ms, mut encode_ms, start, reused);
+        if reuse {
+            let head_chunks = if self.prefix.as_ref().is_some_and(|p| p.text == head) {
+                None
+            } else {
+                Some(self.tokenize(head, true, None)?)
+            };
+            chunks = self.tokenize(tail, false, Some(&bitmap))?;
+            tokenize_ms = t0.elapsed().as_secs_f64() * 1e3;
+            prefill_ms = 0.0;
+            encode_ms = 0.0;
+            if let Some(hc) = head_chunks {
+                self.ctx.clear_kv_cache();
+                self.prefix = None;
+                let (n, e, p) = self.eval(&hc, 0, false)?;
+                encode_ms += e;
+                prefill_ms += p;
+                self.prefix = Some(Prefix { text: head.to_string(), n_pos: n });
+                reused = 0;
+            } else {
+                reused = self.prefix.as_ref().map_or(0, |p| p.n_pos as u32);
+            }
+            start = self.prefix.as_ref().map_or(0, |p| p.n_pos);
+            // Drop everything after the head (the previous step's image, text and action).
+            self.ctx
+                .clear_kv_cache_seq(Some(0), Some(start as u32), None)
+                .map_err(|e| DecideError::Eval(e.to_string()))?;
+        } else {
+            chunks = self.tokenize(&full, true, Some(&bitmap))?;
+            tokenize_ms = t0.elapsed().as_secs_f64() * 1e3;
+            prefill_ms = 0.0;
+            encode_ms = 0.0;
+            self.ctx.clear_kv_cache();
+            self.prefix = None;
+            start = 0;
+            reused = 0;
+        }
+        let (mut n_past, e, p) = self.eval(&chunks, start, true)?;
+        encode_ms += e;
+        prefill_ms += p;
+        tokenize_ms = tokenize_ms.max(0.0);
+        let t1 = Instant::now();
+        self.last_tokens.clear();
+        let mut text = ActionText::default();
+        let mut pending: [LlamaToken; MAX_ACTION_TOKENS] = [LlamaToken(0); MAX_ACTION_TOKENS];
+        let mut calls = 0u32;
+        loop {
+            // Choose from the logits of the last decoded position.
+            let logits = self.ctx.get_logits_ith(-1);
+            let bias = &self.bias;
+            let Some(tok) = self.vocab.choose(&text, logits, |id| bias.get(&id).copied().unwrap_or(0.0)) else {
+                return Err(DecideError::Stuck { text: text.as_str().to_string() });
+            };
+            if self.vocab.is_eog(tok) {
+                break;
+            }
+            let mut n = 0;
+            let mut push = |t: i32, text: &mut ActionText, n: &mut usize| -> bool {
+                let ok = self.vocab.piece(t).is_some_and(|p| text.push(p));
+                pending[*n] = LlamaToken(t);
+                *n += 1;
+                ok
+            };
+            if !push(tok, &mut text, &mut n) {
+                return Err(DecideError::Stuck { text: text.as_str().to_string() });
+            }
+            // Take every forced token without looking at logits.
+            let done = loop {
+                match self.vocab.next(&text) {
+                    Next::Forced(f) => {
+                        if !push(f, &mut text, &mut n) {
+                            return Err(DecideError::Stuck { text: text.as_str().to_string() });
+                        }
+                    }
+                    Next::Done => break true,
+                    Next::Choose => break false,
+                    Next::Stuck => return Err(DecideError::Stuck { text: text.as_str().to_string() }),
+                }
+            };
+            self.last_tokens.extend_from_slice(&pending[..n]);
+            if done {
+                break;
+            }
+            self.decode_one(&pending[..n], n_past)?;
+            n_past += n as i32;
+            calls += 1;
+        }
+        let decision = self.finish(text.as_str())?;
+        let decode_ms = t1.elapsed().as_secs_f64() * 1e3;
+        Ok(PolicyOutput {
+            decision,
+            timings: StageTimings {
+                tokenize_ms,
+                encode_ms,
+                prefill_ms,
+                decode_ms,
+                total_ms: t0.elapsed().as_secs_f64() * 1e3,
+            },
+            prompt_tokens: chunks.total_positions() as u32,
+            reused_tokens: reused,
+            generated_tokens: self.last_tokens.len() as u32,
+            decode_calls: calls,
+        })
+    }
+}
+
+fn build_plain_sampler(model: &'static LlamaModel, bias: &BTreeMap<i32, f32>) -> Result<LlamaSampler, String> {
+    let grammar = LlamaSampler::grammar(model, ACTION_GBNF, ACTION_GBNF_ROOT).map_err(|e| e.to_string())?;
+    let mut chain = Vec::with_capacity(3);
+    if !bias.is_empty() {
+        let b: Vec<LlamaLogitBias> = bias.iter().map(|(&t, &v)| LlamaLogitBias::new(LlamaToken(t), v)).collect();
+        chain.push(LlamaSampler::logit_bias(model.n_vocab(), &b));
+    }
+    chain.push(grammar);
+    chain.push(LlamaSampler::greedy());
+    Ok(LlamaSampler::chain_simple(chain))
+}
+
+impl Policy for LlamaPolicy {
+    type Error = DecideError;
+
+    fn decide(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, DecideError> {
+        self.check_obs(obs)?;
+        let r = match self.mode {
+            DecodeMode::Plain => self.decide_plain(obs),
+            DecodeMode::Fast => self.decide_fast(obs),
+        };
+        if r.is_err() {
+            // Leave no half-evaluated state behind: the next call starts clean.
+            self.ctx.clear_kv_cache();
+            self.prefix = None;
+        }
+        r
+    }
+
+    fn begin_episode(&mut self) {
+        // The head is constant across episodes too; nothing to reset. Kept explicit
+        // so a policy with per-episode state has the hook.
+    }
+}
+
+/// Timings of the bare reference loop (see [`LlamaPolicy::bare_reference`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct BareTimings {
+    /// Tokenization and image preprocessing, ms.
+    pub tokenize_ms: f64,
+    /// Image encode + prompt evaluation, ms.
+    pub eval_ms: f64,
+    /// Generation, ms.
+    pub decode_ms: f64,
+    /// Everything, ms.
+    pub total_ms: f64,
+}
+
+impl LlamaPolicy {
+    /// The minimal llama-cpp-2 `mtmd` loop a user would write by hand, on this
+    /// policy's model and context, for comparison: the given prompt text, one
+    /// `tokenize` + `eval_chunks`, then plain greedy sampling without grammar,
+    /// feeding `tokens` (the runtime's action tokens, so both do the same work)
+    /// one decoder call each, and a last greedy sample where generation would end.
+    pub fn bare_reference(
+        &mut self,
+        prompt: &str,
+        obs: &Observation<'_>,
+        tokens: &[LlamaToken],
+    ) -> Result<BareTimings, DecideError> {
+        let t0 = Instant::now();
+        let bitmap = MtmdBitmap::from_image_data(obs.width(), obs.height(), obs.rgb())
+            .map_err(|e| DecideError::Tokenize(e.to_string()))?;
+        let chunks = self
+            .mtmd
+            .tokenize(MtmdInputText { text: prompt.to_string(), add_special: true, parse_special: true }, &[&bitmap])
+            .map_err(|e| DecideError::Tokenize(e.to_string()))?;
+        let t1 = Instant::now();
+        self.ctx.clear_kv_cache();
+        self.prefix = None;
+        let n_past = chunks
+            .eval_chunks(&mut self.mtmd, &mut self.ctx, 0, 0, self.n_batch as i32, true)
+            .map_err(|e| DecideError::Eval(e.to_string()))?;
+        let t2 = Instant::now();
+        let mut greedy = LlamaSampler::greedy();
+        for (i, &t) in tokens.iter().enumerate() {
+            let _ = greedy.sample(&self.ctx, -1);
+            self.decode_one(&[t], n_past + i as i32)?;
+        }
+        let _ = greedy.sample(&self.ctx, -1);
+        let t3 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok(BareTimings { tokenize_ms: ms(t0, t1), eval_ms: ms(t1, t2), decode_ms: ms(t2, t3), total_ms: ms(t0, t3) })
+    }
+}

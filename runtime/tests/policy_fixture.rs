@@ -1,0 +1,252 @@
+//! The llama.cpp policy on the committed random-init fixture: loading, deciding,
+//! plain == fast on 200 observations, LoRA adapters, and clear errors for bad inputs.
+
+mod common;
+
+use aerodpo_core::{Decision, DirectionHint, UserTurn};
+use aerodpo_runtime::bench::synthetic_observations;
+use aerodpo_runtime::gguf::GgufError;
+use aerodpo_runtime::llama::{DecideError, DecodeMode, LlamaConfig, LlamaPolicy, LoadError};
+use aerodpo_runtime::model_dir::ModelDirError;
+use aerodpo_runtime::policy::{Observation, ObservationError, Policy};
+use common::*;
+use llama_cpp_2::token::LlamaToken;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::HashSet;
+
+/// One thread each: tests run in parallel on small CI machines, and ggml's
+/// spinning thread pool degrades badly when oversubscribed.
+fn cfg(mode: DecodeMode) -> LlamaConfig {
+    LlamaConfig { n_threads: Some(1), n_threads_batch: Some(1), mode, ..LlamaConfig::default() }
+}
+
+fn load(mode: DecodeMode) -> LlamaPolicy {
+    LlamaPolicy::load(&fixture_dir(), &cfg(mode)).unwrap()
+}
+
+fn decide(
+    p: &mut LlamaPolicy,
+    rgb: &[u8],
+    w: u32,
+    h: u32,
+    hint: DirectionHint,
+    desc: &str,
+) -> Result<Decision, DecideError> {
+    let turn = UserTurn::new(hint, desc).unwrap();
+    let obs = Observation::new(rgb, w, h, &turn).unwrap();
+    p.decide(&obs).map(|o| o.decision)
+}
+
+#[test]
+fn loads_decides_and_the_output_always_parses() {
+    let mut p = load(DecodeMode::Fast);
+    assert_eq!(p.summary().architecture, "qwen3");
+    assert_eq!(p.summary().projector, "mlp");
+    assert!(p.summary().has_chat_template);
+    assert_eq!(p.threads(), (1, 1));
+    for (i, o) in synthetic_observations(11, 12, 96).iter().enumerate() {
+        let turn = UserTurn::new(o.hint, o.description).unwrap();
+        let obs = Observation::new(&o.rgb, o.width, o.height, &turn).unwrap();
+        if i == 0 {
+            // The prompt contract: one ChatML user turn, image first.
+            let want = format!(
+                "<|im_start|>user\n<__media__>Fly {}and find the target. {}\nAction: <|im_end|>\n<|im_start|>assistant\n",
+                o.hint.text(),
+                o.description
+            );
+            assert_eq!(p.prompt_text(&obs).unwrap(), want);
+        }
+        let out = p.decide(&obs).unwrap();
+        // The tokens spell exactly the decision's text, which the strict parser accepts.
+        let text: String = p.last_tokens().iter().map(|&t| String::from_utf8_lossy(&p.piece(t)).into_owned()).collect();
+        assert_eq!(text, out.decision.to_string());
+        assert_eq!(Decision::parse(&text).unwrap(), out.decision);
+        assert_eq!(out.generated_tokens as usize, p.last_tokens().len());
+        assert!(out.prompt_tokens > 144, "image tokens + text: {}", out.prompt_tokens);
+        assert!(out.timings.total_ms >= out.timings.decode_ms);
+        if i > 0 {
+            assert!(out.reused_tokens > 0, "the prompt head stays in the KV cache");
+        }
+    }
+}
+
+/// The fast path decides exactly like the plain path (same tokens too) on 200
+/// observations: 100 as the model stands, 100 with random logit biases on the
+/// action tokens so that the random-init model produces varied actions.
+#[test]
+fn fast_path_equals_plain_path_on_200_observations() {
+    let mut plain = load(DecodeMode::Plain);
+    let mut fast = load(DecodeMode::Fast);
+    let action_tokens: Vec<LlamaToken> = plain.action_token_ids();
+    assert!(action_tokens.len() >= 11, "digits, space and LAND pieces: {}", action_tokens.len());
+    let mut rng = ChaCha8Rng::seed_from_u64(2024);
+    let obs = synthetic_observations(5, 200, 96);
+    let mut seen = HashSet::new();
+    let (mut lands, mut forced_batches) = (0, 0);
+    for (i, o) in obs.iter().enumerate() {
+        let bias: Vec<(LlamaToken, f32)> = if i < 100 {
+            Vec::new()
+        } else {
+            action_tokens.iter().map(|&t| (t, rng.gen_range(-4.0..4.0f32))).collect()
+        };
+        plain.set_logit_bias(&bias).unwrap();
+        fast.set_logit_bias(&bias).unwrap();
+        let turn = UserTurn::new(o.hint, o.description).unwrap();
+        let ob = Observation::new(&o.rgb, o.width, o.height, &turn).unwrap();
+        let a = plain.decide(&ob).unwrap();
+        let b = fast.decide(&ob).unwrap();
+        assert_eq!(a.decision, b.decision, "observation {i}");
+        assert_eq!(plain.last_tokens(), fast.last_tokens(), "observation {i}");
+        assert!(b.decode_calls <= a.decode_calls, "observation {i}");
+        forced_batches += usize::from(b.decode_calls < a.decode_calls);
+        lands += usize::from(a.decision.land);
+        seen.insert(a.decision);
+    }
+    assert!(seen.len() >= 20, "only {} distinct decisions", seen.len());
+    assert!(lands > 0 && lands < 200, "LAND in {lands} of 200");
+    assert!(forced_batches > 0, "the fast path never saved a decoder call");
+}
+
+#[test]
+fn wrong_frames_are_clear_errors_and_the_policy_stays_usable() {
+    let mut p = load(DecodeMode::Fast);
+    let o = &synthetic_observations(3, 1, 96)[0];
+    let turn = UserTurn::new(o.hint, o.description).unwrap();
+    let before = decide(&mut p, &o.rgb, 96, 192, o.hint, o.description).unwrap();
+    // Bytes that do not match the claimed size.
+    let e = Observation::new(&o.rgb[..1000], 96, 192, &turn).unwrap_err();
+    assert!(matches!(e, ObservationError::SizeMismatch { want: 55296, got: 1000, .. }), "{e}");
+    assert!(Observation::new(&[], 0, 0, &turn).is_err());
+    // A well-formed frame of another size than the model was trained on.
+    p.set_expected_size(Some((96, 192)));
+    let small = vec![0u8; 48 * 96 * 3];
+    let e = decide(&mut p, &small, 48, 96, o.hint, o.description).unwrap_err();
+    assert!(e.to_string().contains("48×96") && e.to_string().contains("96×192"), "{e}");
+    // Nothing was disturbed: the same observation gives the same decision.
+    assert_eq!(decide(&mut p, &o.rgb, 96, 192, o.hint, o.description).unwrap(), before);
+    let mut plain = load(DecodeMode::Plain);
+    assert_eq!(decide(&mut plain, &o.rgb, 96, 192, o.hint, o.description).unwrap(), before);
+}
+
+#[test]
+fn truncated_and_foreign_files_are_named_errors() {
+    // Truncated model.gguf.
+    let d = fixture_copy();
+    let m = d.path().join("model.gguf");
+    let bytes = std::fs::read(&m).unwrap();
+    std::fs::write(&m, &bytes[..bytes.len() / 2]).unwrap();
+    match LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)) {
+        Err(e @ LoadError::ModelDir(ModelDirError::Gguf(GgufError::Truncated { .. }))) => {
+            assert!(e.to_string().contains("model.gguf") && e.to_string().contains("truncated"), "{e}");
+        }
+        other => panic!("expected a truncation error, got {other:?}"),
+    }
+    // Truncated inside the header.
+    std::fs::write(&m, &bytes[..40]).unwrap();
+    assert!(matches!(
+        LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)),
+        Err(LoadError::ModelDir(ModelDirError::Gguf(GgufError::Truncated { .. })))
+    ));
+    // Not a GGUF at all.
+    std::fs::write(&m, b"hello, this is not a model").unwrap();
+    assert!(matches!(
+        LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)),
+        Err(LoadError::ModelDir(ModelDirError::Gguf(GgufError::NotGguf { .. })))
+    ));
+    // The projector given as the text model, and vice versa.
+    std::fs::copy(fixture_dir().join("mmproj.gguf"), &m).unwrap();
+    let e = LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap_err();
+    assert!(matches!(e, LoadError::ModelDir(ModelDirError::WrongKind { .. })), "{e}");
+    std::fs::copy(fixture_dir().join("model.gguf"), &m).unwrap();
+    std::fs::copy(fixture_dir().join("model.gguf"), d.path().join("mmproj.gguf")).unwrap();
+    let e = LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap_err();
+    assert!(e.to_string().contains("mmproj.gguf") && e.to_string().contains("clip"), "{e}");
+    // A missing projector.
+    std::fs::remove_file(d.path().join("mmproj.gguf")).unwrap();
+    let e = LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap_err();
+    assert!(matches!(e, LoadError::ModelDir(ModelDirError::Missing { file: "mmproj.gguf", .. })), "{e}");
+    // And the process is intact: the real fixture still loads and decides.
+    let mut p = load(DecodeMode::Fast);
+    let o = &synthetic_observations(4, 1, 96)[0];
+    decide(&mut p, &o.rgb, 96, 192, o.hint, o.description).unwrap();
+}
+
+#[test]
+fn a_projector_for_another_text_width_is_rejected() {
+    let d = fixture_copy();
+    // Keep the first 32 output rows of the projector's last layer: a valid
+    // projector for a 32-wide text model.
+    rewrite_gguf(&fixture_dir().join("mmproj.gguf"), &d.path().join("mmproj.gguf"), |t, data| match t.name.as_str() {
+        "mm.2.weight" => (vec![t.dims[0], 32], data[..(t.dims[0] * 32) as usize].to_vec()),
+        "mm.2.bias" => (vec![32], data[..32].to_vec()),
+        _ => (t.dims.clone(), data),
+    });
+    match LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)) {
+        Err(e @ LoadError::ModelDir(ModelDirError::MmprojMismatch { mmproj_embd: 32, n_embd: 64, .. })) => {
+            assert!(e.to_string().contains("another text model"), "{e}");
+        }
+        other => panic!("expected a projector mismatch, got {other:?}"),
+    }
+    // The rewrite itself is faithful: without the edit the copy loads.
+    rewrite_gguf(&fixture_dir().join("mmproj.gguf"), &d.path().join("mmproj.gguf"), |t, data| (t.dims.clone(), data));
+    LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap();
+}
+
+#[test]
+fn lora_adapters_load_apply_and_mismatches_are_rejected() {
+    let obs = synthetic_observations(9, 12, 96);
+    let decisions = |p: &mut LlamaPolicy| -> Vec<Decision> {
+        obs.iter().map(|o| decide(p, &o.rgb, 96, 192, o.hint, o.description).unwrap()).collect()
+    };
+    let base = decisions(&mut load(DecodeMode::Fast));
+    let targets = block_weights("ffn_down.weight");
+    assert_eq!(targets.len(), 2);
+
+    // A zero-initialised adapter (lora_b = 0) changes nothing.
+    let d = fixture_copy();
+    write_lora(&d.path().join("adapter.gguf"), "qwen3", &targets, 8, |_| 0.0);
+    let mut p = LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap();
+    assert_eq!(p.files().adapters.len(), 1);
+    assert_eq!(p.files().adapters[0].scale, 1.0);
+    assert_eq!(decisions(&mut p), base);
+    drop(p);
+
+    // A strong adapter changes decisions at scale 1, and none at scale 0.
+    write_lora(&d.path().join("adapter.gguf"), "qwen3", &targets, 8, |i| ((i * 13 % 7) as f32 - 3.0) * 2.0);
+    let strong = decisions(&mut LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap());
+    assert_ne!(strong, base, "the adapter had no effect");
+    let mut c = cfg(DecodeMode::Fast);
+    c.adapter_scales.insert("adapter.gguf".into(), 0.0);
+    assert_eq!(decisions(&mut LlamaPolicy::load(d.path(), &c).unwrap()), base);
+    // The same through model.toml.
+    std::fs::write(d.path().join("model.toml"), "name = \"t\"\n[adapter_scales]\n\"adapter.gguf\" = 0.0\n").unwrap();
+    assert_eq!(decisions(&mut LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap()), base);
+    std::fs::remove_file(d.path().join("model.toml")).unwrap();
+    // A scale for an adapter that is not there.
+    let mut c = cfg(DecodeMode::Fast);
+    c.adapter_scales.insert("adapter-x.gguf".into(), 1.0);
+    assert!(matches!(LlamaPolicy::load(d.path(), &c), Err(LoadError::ModelDir(ModelDirError::UnknownAdapter { .. }))));
+
+    // An adapter for another architecture.
+    write_lora(&d.path().join("adapter.gguf"), "llama", &targets, 8, |_| 0.0);
+    let e = LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap_err();
+    assert!(matches!(e, LoadError::ModelDir(ModelDirError::AdapterMismatch { .. })), "{e}");
+    assert!(e.to_string().contains("\"llama\""), "{e}");
+    // An adapter for a base of another width.
+    let wide: Vec<(String, u64, u64)> = targets.iter().map(|(n, i, o)| (n.clone(), i * 2, *o)).collect();
+    write_lora(&d.path().join("adapter.gguf"), "qwen3", &wide, 8, |_| 0.0);
+    let e = LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap_err();
+    assert!(e.to_string().contains("input width 320") && e.to_string().contains("ffn_down"), "{e}");
+    // An adapter for tensors the base does not have.
+    write_lora(&d.path().join("adapter.gguf"), "qwen3", &[("blk.9.attn_q.weight".into(), 64, 64)], 8, |_| 0.0);
+    let e = LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap_err();
+    assert!(e.to_string().contains("blk.9.attn_q.weight"), "{e}");
+    // Two adapters: more than this runtime applies.
+    write_lora(&d.path().join("adapter.gguf"), "qwen3", &targets, 8, |_| 0.0);
+    write_lora(&d.path().join("adapter-2.gguf"), "qwen3", &targets, 8, |_| 0.0);
+    assert!(matches!(
+        LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)),
+        Err(LoadError::TooManyAdapters { n: 2, .. })
+    ));
+}
