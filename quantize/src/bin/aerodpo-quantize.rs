@@ -1,14 +1,123 @@
-//! `aerodpo-quantize`: GGUF quantization through llama.cpp, judged by flight behaviour
-//!
-//! Not built yet: this binary says so and exits non-zero rather than pretend.
+//! `aerodpo-quantize`: GGUF quantization through llama.cpp, judged by what the policy does.
 
-fn main() -> std::process::ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let msg = "aerodpo-quantize: GGUF quantization through llama.cpp, judged by flight behaviour\n\nNOT BUILT YET — this tool is planned but has no working commands in this version.\nIt does nothing and exits with status 2.";
-    if args.iter().any(|a| a == "--help" || a == "-h") {
-        println!("{msg}");
-    } else {
-        eprintln!("{msg}");
+use aerodpo_quantize::modeldir::quantize_model_dir;
+use aerodpo_quantize::{parse_types, quantize_file, QuantType};
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// Quantize AeroDPO GGUF models (text decoder and mmproj) with llama.cpp's own
+/// quantizer, reporting every tensor that fell back to another type and why.
+///
+/// Quantize one file:    aerodpo-quantize IN.gguf OUT.gguf --type q8_0
+/// Quantize a model dir: aerodpo-quantize model DIR --types q8_0,q4_k_m --out DIR
+#[derive(Parser, Debug)]
+#[command(version, args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Cmd>,
+    #[command(flatten)]
+    file: FileArgs,
+}
+
+#[derive(Args, Debug)]
+struct FileArgs {
+    /// Input GGUF (a text model or an mmproj). It is only read.
+    #[arg(required = true)]
+    input: Option<PathBuf>,
+    /// Output GGUF; written to a temporary file beside it and renamed when complete.
+    #[arg(required = true)]
+    output: Option<PathBuf>,
+    /// Target type: f16, q8_0 (INT8), q4_0, q4_k_m, q5_k_m.
+    #[arg(long = "type", short = 't', required = true)]
+    ty: Option<QuantType>,
+    /// Quantization threads (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Quantize a model directory (model.gguf, mmproj.gguf, adapters) into
+    /// OUT/<name>-<type>/ per type, and list the forms in the source's README.md.
+    Model {
+        /// The model directory.
+        dir: PathBuf,
+        /// Comma-separated types, e.g. q8_0,q4_k_m.
+        #[arg(long, default_value = "q8_0,q4_k_m")]
+        types: String,
+        /// Where the quantized directories go.
+        #[arg(long)]
+        out: PathBuf,
+        /// Quantize mmproj.gguf too (default: copy it unchanged, as the real deployment keeps bf16).
+        #[arg(long)]
+        quantize_mmproj: bool,
+        /// Quantization threads (0 = all cores).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        /// Print the reports as JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// NOT BUILT YET: per-type action agreement, |Δbin|, latency and closed-loop
+    /// SR/CR on observations recorded from the world. Exits with status 2.
+    Report {
+        /// Arguments of the future report.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        rest: Vec<String>,
+    },
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        Some(Cmd::Model { dir, types, out, quantize_mmproj, threads, json }) => {
+            let types = parse_types(&types)?;
+            let reports = quantize_model_dir(&dir, &types, &out, quantize_mmproj, threads)
+                .with_context(|| format!("quantizing model directory {}", dir.display()))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&reports)?);
+            } else {
+                for r in &reports {
+                    println!("{}: {}", r.dir.display(), r.model.summary());
+                    if let Some(m) = &r.mmproj {
+                        println!("  mmproj: {}", m.summary());
+                    }
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Cmd::Report { .. }) => {
+            eprintln!(
+                "aerodpo-quantize report: NOT BUILT YET (needs the world and a trained policy); nothing was done."
+            );
+            Ok(ExitCode::from(2))
+        }
+        None => {
+            let f = cli.file;
+            let (Some(input), Some(output), Some(ty)) = (f.input, f.output, f.ty) else {
+                bail!("usage: aerodpo-quantize IN.gguf OUT.gguf --type TYPE (see --help)");
+            };
+            let r = quantize_file(&input, &output, ty, f.threads)?;
+            if f.json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!("{}", r.summary());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
     }
-    std::process::ExitCode::from(2)
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("aerodpo-quantize: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
 }
