@@ -259,7 +259,7 @@ fn parse_fallbacks(log: &str) -> Vec<Fallback> {
         let wanted = why
             .split("required for type")
             .nth(1)
-            .map(|w| w.trim().trim_end_matches(|c| c == ')' || c == ' ').trim().to_string())
+            .map(|w| w.trim().trim_end_matches([')', ' ']).trim().to_string())
             .unwrap_or_default();
         let reason = why.split('(').next().unwrap_or(why).split_whitespace().collect::<Vec<_>>().join(" ");
         let reason =
