@@ -319,6 +319,9 @@ pub enum OriginError {
         /// Attempts made.
         attempts: u32,
     },
+    /// ArduPilot reports no EKF origin (no GPS) and none is configured.
+    #[error("ArduPilot reports no EKF origin and none is configured (set `ekf_origin`): LOCAL_NED setpoints would be meaningless")]
+    Missing,
 }
 
 /// Why the stream could not start.
@@ -362,6 +365,9 @@ pub enum EngageError {
     /// The mode switch failed.
     #[error(transparent)]
     Mode(#[from] ModeError),
+    /// ArduPilot: the EKF origin is missing or could not be set.
+    #[error(transparent)]
+    Origin(#[from] OriginError),
 }
 
 /// Why a take-off (or the launch sequence) failed; names the step.
@@ -370,9 +376,6 @@ pub enum TakeoffError {
     /// Setting the EKF origin failed.
     #[error("take-off: {0}")]
     Origin(#[from] OriginError),
-    /// ArduPilot without GPS and no origin configured or reported.
-    #[error("take-off: ArduPilot reports no EKF origin and none is configured (set `ekf_origin`): LOCAL_NED setpoints would be meaningless")]
-    NoOrigin,
     /// Starting the stream failed.
     #[error("take-off: {0}")]
     Stream(#[from] StreamError),
@@ -798,11 +801,14 @@ impl Bridge {
         self.streamer.lock().ok()?.clone()
     }
 
-    /// Hands control to the bridge: PX4 — waits until the stream has run > 2 Hz for > 1 s,
-    /// then OFFBOARD; ArduPilot — GUIDED (after the EKF origin where needed).
+    /// Hands control to the bridge: PX4 — needs a running stream, waits until it has run
+    /// > 2 Hz for > 1 s, then OFFBOARD; ArduPilot — sets the EKF origin where needed, then GUIDED.
     pub fn engage(&self) -> Result<(), EngageError> {
-        let s = self.streamer().ok_or(EngageError::NoStream)?;
+        if self.autopilot == Autopilot::ArduPilot {
+            self.ensure_origin()?;
+        }
         if self.autopilot.needs_stream_before_mode_switch() {
+            let s = self.streamer().ok_or(EngageError::NoStream)?;
             // Margin over PX4's rule: 1.2 s of stream at > 2 Hz.
             let span = Duration::from_millis(1200);
             let waited = span + BridgeConfig::secs(self.shared.config.connect_timeout_s);
@@ -826,7 +832,7 @@ impl Bridge {
         Ok(())
     }
 
-    fn ensure_origin(&self) -> Result<(), TakeoffError> {
+    fn ensure_origin(&self) -> Result<(), OriginError> {
         if self.autopilot != Autopilot::ArduPilot {
             return Ok(());
         }
@@ -845,7 +851,7 @@ impl Bridge {
         ));
         match self.wait_state(t, |s| s.ekf_origin.is_some()) {
             Some(_) => Ok(()),
-            None => Err(TakeoffError::NoOrigin),
+            None => Err(OriginError::Missing),
         }
     }
 
@@ -871,8 +877,7 @@ impl Bridge {
                 Ok(s)
             }
             Autopilot::ArduPilot => {
-                self.ensure_origin()?;
-                self.set_mode(FlightMode::External)?;
+                self.engage()?;
                 self.arm()?;
                 self.takeoff(alt)?;
                 match self.streamer() {

@@ -15,6 +15,9 @@ use std::fmt;
 use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
 
+/// A `time_boot_ms` this much older than the newest one seen means the controller rebooted.
+pub const REBOOT_JUMP_MS: u32 = 5_000;
+
 /// The longest wall-clock time one `sleep_until` call blocks.
 pub const MAX_SLEEP_SLICE: Duration = Duration::from_millis(50);
 
@@ -74,8 +77,10 @@ impl Clock for WallClock {
 /// The flight controller's time, from the `time_boot_ms` fields of its telemetry.
 ///
 /// It starts at zero and advances by the differences of the observed `time_boot_ms`, only
-/// when telemetry arrives (no extrapolation) — the semantics a lockstep simulator wants. A reboot of the flight controller (time going
-/// backwards) does not make this clock go backwards: it continues from where it was.
+/// when telemetry arrives (no extrapolation) — the semantics a lockstep simulator wants.
+/// Stamps slightly older than the newest (out-of-order messages) are ignored; a reboot of
+/// the flight controller (time going back by more than [`REBOOT_JUMP_MS`]) does not make
+/// this clock go backwards: it continues from where it was.
 #[derive(Debug, Default)]
 pub struct FcClock {
     inner: Mutex<FcClockState>,
@@ -121,16 +126,21 @@ impl Clock for FcClock {
     fn observe_fc_time(&self, time_boot_ms: u32) {
         let Ok(mut s) = self.inner.lock() else { return };
         match s.last_raw_ms {
-            // Usual case: forward by the raw difference.
-            Some(last) if time_boot_ms >= last => s.now_ms += u64::from(time_boot_ms - last),
-            // The flight controller rebooted (or messages came out of order): keep
-            // monotonic time and restart the raw reference without jumping.
-            Some(_) => {}
+            // Forward: advance by the difference to the newest time seen.
+            Some(last) if time_boot_ms > last => {
+                s.now_ms += u64::from(time_boot_ms - last);
+                s.last_raw_ms = Some(time_boot_ms);
+            }
+            // Far backwards: the flight controller rebooted. Keep our time monotonic and
+            // count forward from the new boot time, without a jump.
+            Some(last) if last - time_boot_ms > REBOOT_JUMP_MS => s.last_raw_ms = Some(time_boot_ms),
+            // Slightly older (messages from different sources out of order) or equal: it
+            // must not count twice, so it is ignored.
+            Some(_) => return,
             // First observation: the clock does not jump (a jump would age every timestamp
             // taken before it at once); it counts forward from here.
-            None => {}
+            None => s.last_raw_ms = Some(time_boot_ms),
         }
-        s.last_raw_ms = Some(time_boot_ms);
         drop(s);
         self.advanced.notify_all();
     }
@@ -204,11 +214,15 @@ mod tests {
         assert_eq!(c.now(), Duration::ZERO, "no jump at the first observation");
         c.observe_fc_time(5_250);
         assert_eq!(c.now(), Duration::from_millis(250));
+        // Out-of-order messages from two sources do not count twice.
+        c.observe_fc_time(5_240);
+        c.observe_fc_time(5_260);
+        assert_eq!(c.now(), Duration::from_millis(260));
         // Reboot: raw time restarts near zero, our clock does not go back.
         c.observe_fc_time(10);
-        assert_eq!(c.now(), Duration::from_millis(250));
+        assert_eq!(c.now(), Duration::from_millis(260));
         c.observe_fc_time(110);
-        assert_eq!(c.now(), Duration::from_millis(350));
+        assert_eq!(c.now(), Duration::from_millis(360));
     }
 
     #[test]

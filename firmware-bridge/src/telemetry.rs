@@ -383,7 +383,11 @@ impl Telemetry {
             mav::MavMessage::STATUSTEXT(t) => {
                 let text = match t.text.to_str() {
                     Ok(s) => s.to_string(),
-                    Err(_) => String::from_utf8_lossy(t.text.as_ref()).trim_end_matches('\0').to_string(),
+                    Err(_) => {
+                        let raw: &[u8] = &t.text[..];
+                        let end = raw.iter().position(|b| *b == 0).unwrap_or(raw.len());
+                        String::from_utf8_lossy(&raw[..end]).into_owned()
+                    }
                 };
                 let st = StatusText { severity: t.severity as u8, text, at_s: secs(now) };
                 if self.status.len() == STATUS_TEXT_HISTORY {

@@ -6,7 +6,8 @@ mod common;
 use aerodpo_bridge::dialect as mav;
 use aerodpo_bridge::{
     ArmError, AutopilotChoice, BodyVelocity, Bridge, BridgeConfig, BridgeEvent, ClockChoice, CommandError,
-    ConnectError, FlightMode, GeoPoint, MotionTarget, StreamConfig, StreamEvent, StreamStatus, TakeoffError,
+    ConnectError, EngageError, FlightMode, GeoPoint, MotionTarget, OriginError, StreamConfig, StreamEvent,
+    StreamStatus, TakeoffError,
 };
 use aerodpo_core::{Action, MotionPrimitive};
 use common::{event_index, eventually, Emu};
@@ -140,7 +141,7 @@ fn ardupilot_without_gps_or_origin_is_refused_before_guided() {
     let mut emu = Emu::spawn(&["--flavour", "ardupilot"]);
     let bridge = Bridge::connect(cfg(&emu.udp())).expect("connect");
     let e = bridge.launch(Some(3.0)).unwrap_err();
-    assert!(matches!(e, TakeoffError::NoOrigin), "{e}");
+    assert!(matches!(e, TakeoffError::Engage(EngageError::Origin(OriginError::Missing))), "{e}");
     assert!(e.to_string().contains("ekf_origin"), "{e}");
     let r = emu.report();
     no_violations(&r);
