@@ -217,11 +217,15 @@ pub struct StreamConfig {
     /// A target older than this (for a primitive: this long after its motion ended) is
     /// replaced by a hold at the current position, s.
     pub decision_timeout_s: f64,
+    /// Run the stream thread under `SCHED_FIFO` with this priority (1–99; Linux, needs
+    /// `CAP_SYS_NICE` or an rtprio limit). `None` keeps the normal scheduler. If the OS refuses,
+    /// the stream runs normally and [`crate::StreamStats::realtime`] says so.
+    pub realtime_priority: Option<u8>,
 }
 
 impl Default for StreamConfig {
     fn default() -> Self {
-        StreamConfig { rate_hz: 20.0, decision_timeout_s: 2.0 }
+        StreamConfig { rate_hz: 20.0, decision_timeout_s: 2.0, realtime_priority: None }
     }
 }
 
@@ -441,6 +445,15 @@ impl BridgeConfig {
                 why: "must be above 2 Hz (offboard needs > 2 Hz) and at most 50 Hz",
             });
         }
+        if let Some(p) = self.stream.realtime_priority {
+            if !(1..=99).contains(&p) {
+                return Err(ConfigError::Field {
+                    field: "stream.realtime_priority",
+                    value: p.to_string(),
+                    why: "must be 1..=99 (SCHED_FIFO priority)",
+                });
+            }
+        }
         if self.command_retries > 20 {
             return Err(ConfigError::Field {
                 field: "command_retries",
@@ -523,6 +536,11 @@ mod tests {
         let text = toml::to_string(&c).unwrap();
         let back: BridgeConfig = toml::from_str(&text).unwrap();
         assert_eq!(back, c);
+        assert!(c.validate().is_ok());
+        c.stream.realtime_priority = Some(0);
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("stream.realtime_priority"), "{e}");
+        c.stream.realtime_priority = Some(50);
         assert!(c.validate().is_ok());
         c.stream.rate_hz = 2.0;
         let e = c.validate().unwrap_err().to_string();

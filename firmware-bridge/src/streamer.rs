@@ -180,6 +180,8 @@ pub struct StreamStats {
     pub recent_rate_hz: f64,
     /// The last setpoint sent.
     pub last_setpoint: Option<Setpoint>,
+    /// The stream thread runs under `SCHED_FIFO` (asked for and granted).
+    pub realtime: bool,
 }
 
 struct Slot {
@@ -354,7 +356,29 @@ fn set_status(inner: &StreamerShared, s: StreamStatus) {
     inner.status.store(v, Ordering::Release);
 }
 
+/// Puts the calling thread under `SCHED_FIFO` at `priority`; false when the OS refuses.
+#[cfg(target_os = "linux")]
+fn make_realtime(priority: u8) -> bool {
+    let param = libc::sched_param { sched_priority: i32::from(priority) };
+    // SAFETY: plain syscall on the calling thread (pid 0) with a valid, initialised parameter.
+    unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn make_realtime(_priority: u8) -> bool {
+    false
+}
+
 fn stream_loop(inner: &StreamerShared, bridge: &Shared, mut core: StreamCore) {
+    if let Some(p) = inner.config.realtime_priority {
+        let ok = make_realtime(p);
+        if !ok {
+            tracing::warn!(priority = p, "SCHED_FIFO refused; the setpoint stream runs under the normal scheduler");
+        }
+        if let Ok(mut g) = inner.stats.lock() {
+            g.0.realtime = ok;
+        }
+    }
     let clock = &bridge.clock;
     let period = inner.config.period();
     let mut next = clock.now();
@@ -448,7 +472,7 @@ mod tests {
     use aerodpo_core::{Action, MotionPrimitive, Ned};
 
     fn cfg() -> StreamConfig {
-        StreamConfig { rate_hz: 20.0, decision_timeout_s: 1.0 }
+        StreamConfig { rate_hz: 20.0, decision_timeout_s: 1.0, realtime_priority: None }
     }
 
     #[test]

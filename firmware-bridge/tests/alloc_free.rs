@@ -49,7 +49,7 @@ fn a_stream_tick_and_its_send_allocate_nothing() {
     let mut conn = mavlink::connect::<mav::MavMessage>(&format!("udpout:{}", rx.local_addr().unwrap())).unwrap();
     conn.setup_signing(Some(mavlink::SigningConfig::new([3u8; 32], 1, true, false)));
     let header = MavHeader { system_id: 1, component_id: 191, sequence: 0 };
-    let cfg = StreamConfig { rate_hz: 50.0, decision_timeout_s: 0.3 };
+    let cfg = StreamConfig { rate_hz: 50.0, decision_timeout_s: 0.3, realtime_priority: None };
     let start = Pose { position: Ned::new(0.0, 0.0, -5.0), yaw_rad: 0.0 };
     let mut core = StreamCore::new(&cfg, Limits::default(), Duration::from_secs(1), start, Duration::ZERO);
     let prim = MotionPrimitive::new(start, &Action { forward_m: 3.0, down_m: -1.0, yaw_rad: 0.2 });

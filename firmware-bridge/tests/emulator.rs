@@ -98,7 +98,7 @@ fn ardupilot_over_tcp_sets_origin_then_guided_then_takes_off_and_flies_velocity(
     let mut emu = Emu::spawn(&["--flavour", "ardupilot", "--transport", "tcp"]);
     let mut c = cfg(&emu.tcp());
     c.ekf_origin = Some(GeoPoint { lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0 });
-    c.stream = StreamConfig { rate_hz: 25.0, decision_timeout_s: 1.0 };
+    c.stream = StreamConfig { rate_hz: 25.0, decision_timeout_s: 1.0, ..StreamConfig::default() };
     let bridge = Bridge::connect(c).expect("connect");
     assert_eq!(bridge.autopilot(), aerodpo_bridge::Autopilot::ArduPilot);
     let stream = bridge.launch(Some(4.0)).expect("launch");

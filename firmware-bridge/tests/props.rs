@@ -120,7 +120,7 @@ proptest! {
         start in finite_ned(),
         steps in prop::collection::vec((prop::option::of(target()), finite_ned(), -3.2f32..3.2, 1u32..4), 1..50),
     ) {
-        let cfg = StreamConfig { rate_hz: rate, decision_timeout_s: 0.5 };
+        let cfg = StreamConfig { rate_hz: rate, decision_timeout_s: 0.5, realtime_priority: None };
         let keepalive = Duration::from_secs_f32(keepalive_s);
         let mut now = Duration::ZERO;
         let mut core = StreamCore::new(&cfg, l, keepalive, Pose { position: start, yaw_rad: 0.0 }, now);

@@ -113,6 +113,9 @@ enum Cmd {
         /// Busy threads competing for the CPU while measuring.
         #[arg(long, default_value_t = 1)]
         load_threads: usize,
+        /// Run the stream thread under SCHED_FIFO at this priority (1-99; needs CAP_SYS_NICE).
+        #[arg(long)]
+        realtime_priority: Option<u8>,
         /// Print one JSON object instead of text.
         #[arg(long)]
         json: bool,
@@ -282,7 +285,9 @@ fn run(cli: Cli) -> Result<()> {
             eprintln!("landing");
             Ok(())
         }
-        Cmd::Bench { rate, seconds, load_threads, json } => bench(rate, seconds, load_threads, json),
+        Cmd::Bench { rate, seconds, load_threads, realtime_priority, json } => {
+            bench(rate, seconds, load_threads, realtime_priority, json)
+        }
     }
 }
 
@@ -437,7 +442,7 @@ fn loopback_fc(stop: Arc<AtomicBool>) -> Result<(u16, std::thread::JoinHandle<Ve
     Ok((port, h))
 }
 
-fn bench(rate: f64, seconds: f64, load_threads: usize, json: bool) -> Result<()> {
+fn bench(rate: f64, seconds: f64, load_threads: usize, realtime_priority: Option<u8>, json: bool) -> Result<()> {
     if !(rate > 2.0 && rate <= 50.0) {
         bail!("--rate must be above 2 and at most 50 Hz, got {rate}");
     }
@@ -447,7 +452,7 @@ fn bench(rate: f64, seconds: f64, load_threads: usize, json: bool) -> Result<()>
     let stop = Arc::new(AtomicBool::new(false));
     let (port, fc) = loopback_fc(stop.clone())?;
     let mut cfg = BridgeConfig::new(format!("udpout:127.0.0.1:{port}").parse()?);
-    cfg.stream = StreamConfig { rate_hz: rate, decision_timeout_s: seconds + 10.0 };
+    cfg.stream = StreamConfig { rate_hz: rate, decision_timeout_s: seconds + 10.0, realtime_priority };
     let bridge = Bridge::connect(cfg)?;
     let stream = bridge.start_streaming(bridge.config().stream)?;
     // Competing load: each thread spins a core flat out.
@@ -479,6 +484,7 @@ fn bench(rate: f64, seconds: f64, load_threads: usize, json: bool) -> Result<()>
     pb.finish_and_clear();
     let t_end = bridge.clock().now();
     let status = stream.status();
+    let realtime = stream.stats().realtime;
     load_stop.store(true, Ordering::Relaxed);
     for l in loads {
         let _ = l.join();
@@ -503,6 +509,8 @@ fn bench(rate: f64, seconds: f64, load_threads: usize, json: bool) -> Result<()>
         "sent": sends.len(),
         "seconds": seconds,
         "load_threads": load_threads,
+        "realtime_priority": realtime_priority,
+        "realtime_granted": realtime,
         "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         "send_jitter_ms": send_j,
         "receive_jitter_ms": recv_j,
