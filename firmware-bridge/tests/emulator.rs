@@ -365,3 +365,18 @@ fn a_silent_simulator_cannot_freeze_the_flight_controller_clock_watchdog() {
     let e = bridge.arm().unwrap_err();
     assert!(matches!(e, ArmError::Command { source: CommandError::NoAck { attempts: 2, .. }, .. }), "{e:?}");
 }
+
+#[test]
+fn serial_transport_over_a_pseudo_terminal() {
+    let mut emu = Emu::spawn(&["--flavour", "ardupilot", "--gps", "--transport", "serial"]);
+    let dev = emu.device.clone().expect("pty path");
+    let bridge = Bridge::connect(cfg(&format!("serial:{dev}:921600"))).expect("connect over serial");
+    assert_eq!(bridge.autopilot(), aerodpo_bridge::Autopilot::ArduPilot);
+    assert!(bridge.wait_state(Duration::from_secs(5), |s| s.pose().is_some()).is_some());
+    bridge.set_mode(FlightMode::External).expect("GUIDED over serial");
+    let stream = bridge.start_streaming(StreamConfig::default()).expect("stream");
+    assert!(eventually(Duration::from_secs(5), || stream.stats().sent >= 20));
+    let r = emu.report();
+    no_violations(&r);
+    assert!(r["setpoints"]["count"].as_u64().unwrap() >= 15, "{}", r["setpoints"]);
+}

@@ -9,7 +9,7 @@ coordinate frame, addressing, setpoint and heartbeat rates, and the mode-switch 
 and arming when there is no GPS, take-off only armed in GUIDED).
 
 Protocol with the test (stdin/stdout, one JSON object per line):
-  stdout, first line:  {"port": N}     the loopback port it listens on
+  stdout, first line:  {"port": N, "device": PATH|null}   loopback port (udp/tcp) or pty (serial)
   stdin commands:      report | stop_heartbeat | start_heartbeat | silence | quit
   stdout on report:    {"report": {...}}
 
@@ -43,6 +43,33 @@ MASK_POS = 0x0DF8
 ALLOWED_MASKS = {MASK_POS_YAW, MASK_VEL_YAWRATE, MASK_POS}
 
 
+class mavpty(mavutil.mavfile):
+    """A pseudo-terminal pair standing in for a UART: the bridge opens the slave as a
+    serial port, the emulator reads and writes the master."""
+
+    def __init__(self, source_system):
+        import fcntl
+        import tty
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        fl = fcntl.fcntl(self.master, fcntl.F_GETFL)
+        fcntl.fcntl(self.master, fcntl.F_SETFL, fl | os.O_NONBLOCK)
+        self.device = os.ttyname(self.slave)
+        mavutil.mavfile.__init__(self, self.master, self.device, source_system=source_system, source_component=1)
+
+    def recv(self, n=None):
+        try:
+            return os.read(self.master, 4096)
+        except (BlockingIOError, OSError):
+            return b""
+
+    def write(self, buf):
+        try:
+            os.write(self.master, buf)
+        except (BlockingIOError, OSError):
+            pass
+
+
 def wrap(a):
     return (a + math.pi) % (2 * math.pi) - math.pi
 
@@ -53,15 +80,21 @@ class Emulator:
         self.px4 = args.flavour == "px4"
         self.scale = args.time_scale
         self.t0 = time.monotonic()
-        addr = "udpin:127.0.0.1:0" if args.transport == "udp" else "tcpin:127.0.0.1:0"
-        self.conn = mavutil.mavlink_connection(
-            addr, source_system=args.sysid, source_component=1, dialect="ardupilotmega"
-        )
-        self.conn.mav.robust_parsing = True
-        if args.transport == "udp":
-            self.port = self.conn.port.getsockname()[1]
+        self.device = None
+        if args.transport == "serial":
+            self.conn = mavpty(args.sysid)
+            self.device = self.conn.device
+            self.port = 0
         else:
-            self.port = self.conn.listen.getsockname()[1]
+            addr = "udpin:127.0.0.1:0" if args.transport == "udp" else "tcpin:127.0.0.1:0"
+            self.conn = mavutil.mavlink_connection(
+                addr, source_system=args.sysid, source_component=1, dialect="ardupilotmega"
+            )
+            if args.transport == "udp":
+                self.port = self.conn.port.getsockname()[1]
+            else:
+                self.port = self.conn.listen.getsockname()[1]
+        self.conn.mav.robust_parsing = True
         self.bad_signature = 0
         self.bad_data = 0
         if args.sign_key:
@@ -398,7 +431,7 @@ class Emulator:
             cmds.put("quit")
 
         threading.Thread(target=reader, daemon=True).start()
-        print(json.dumps({"port": self.port}), flush=True)
+        print(json.dumps({"port": self.port, "device": self.device}), flush=True)
         hb_period = 1.0
         tel_period = 1.0 / self.a.telemetry_hz
         while True:
@@ -439,8 +472,10 @@ class Emulator:
             # Peer address known (UDP) or connection accepted (TCP) before sending.
             if self.a.transport == "udp":
                 can_send = bool(getattr(self.conn, "clients", None)) or getattr(self.conn, "last_address", None)
-            else:
+            elif self.a.transport == "tcp":
                 can_send = getattr(self.conn, "port", None) is not None
+            else:
+                can_send = bool(self.hb_times)  # a UART has no peer address: wait to hear the bridge
             if can_send and not self.silent:
                 if self.heartbeat_on and t - self.last_hb >= hb_period:
                     self.heartbeat()
@@ -457,7 +492,7 @@ class Emulator:
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--flavour", choices=["px4", "ardupilot"], required=True)
-    p.add_argument("--transport", choices=["udp", "tcp"], default="udp")
+    p.add_argument("--transport", choices=["udp", "tcp", "serial"], default="udp")
     p.add_argument("--sysid", type=int, default=1)
     p.add_argument("--sign-key", help="64 hex digits: require signed frames, sign ours")
     p.add_argument("--send-unsigned", action="store_true", help="with --sign-key: verify incoming, send unsigned")

@@ -41,6 +41,8 @@ pub struct Emu {
     lines: Receiver<String>,
     /// The loopback port it listens on.
     pub port: u16,
+    /// The pseudo-terminal standing in for a UART (`--transport serial`).
+    pub device: Option<String>,
 }
 
 impl Emu {
@@ -67,10 +69,11 @@ impl Emu {
                 }
             }
         });
-        let mut emu = Emu { child, stdin, lines: rx, port: 0 };
+        let mut emu = Emu { child, stdin, lines: rx, port: 0, device: None };
         let first = emu.line(Duration::from_secs(20)).expect("emulator printed no port within 20 s");
         let v: serde_json::Value = serde_json::from_str(&first).expect("port line is JSON");
         emu.port = v["port"].as_u64().expect("port") as u16;
+        emu.device = v["device"].as_str().map(str::to_string);
         emu
     }
 
