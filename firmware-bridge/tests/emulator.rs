@@ -56,7 +56,6 @@ fn px4_launch_fly_a_primitive_and_land() {
             && s.attitude.is_some_and(|a| (a.yaw_rad - prim.target_yaw_rad).abs() < 0.05)
     });
     assert!(reached.is_some(), "did not reach {prim:?}: {:?}", bridge.state());
-    // Every setpoint respected the horizontal limit (2 m/s) and the altitude band.
     let st = stream.stats();
     assert!(st.sent > 40 && st.send_errors == 0, "{st:?}");
 
@@ -73,6 +72,13 @@ fn px4_launch_fly_a_primitive_and_land() {
     let offboard = event_index(&r, "mode 0x60000").unwrap();
     let arm = event_index(&r, "arm").unwrap();
     assert!(start < offboard && offboard < arm, "{}", r["events"]);
+    // On the wire: consecutive setpoints moved at most speed × 2 periods (2 m/s and 1 m/s
+    // at 20 Hz), and every altitude stayed in the band [1, 60] m.
+    let sp = &r["setpoints"];
+    assert!(sp["max_horizontal_step_m"].as_f64().unwrap() <= 0.2 + 1e-3, "{sp}");
+    assert!(sp["max_vertical_step_m"].as_f64().unwrap() <= 0.1 + 1e-3, "{sp}");
+    let z = sp["z_range_m"].as_array().unwrap();
+    assert!(z[0].as_f64().unwrap() >= -60.0 - 1e-3 && z[1].as_f64().unwrap() <= -1.0 + 1e-3, "{sp}");
     // Never a gap long enough for PX4's offboard-loss failsafe.
     assert!(r["setpoints"]["max_gap_s"].as_f64().unwrap() < 1.0, "{}", r["setpoints"]);
     assert!(r["setpoints"]["rate_hz"].as_f64().unwrap() > 2.0);
@@ -134,6 +140,8 @@ fn ardupilot_over_tcp_sets_origin_then_guided_then_takes_off_and_flies_velocity(
     assert!(masks.contains_key("0x05c7") && masks.contains_key("0x09f8"), "{masks:?}");
     let frames = r["setpoints"]["frames"].as_object().unwrap();
     assert!(frames.keys().all(|k| k == "1" || k == "8"), "{frames:?}");
+    // The velocity stayed within the 2 m/s horizontal limit on the wire.
+    assert!(r["setpoints"]["max_horizontal_speed_mps"].as_f64().unwrap() <= 2.0 + 1e-3);
 }
 
 #[test]

@@ -117,6 +117,11 @@ class Emulator:
         self.sp_unsigned = 0
         self.guided_stopped = False
         self.last_sp_t = None
+        self.last_pos_sp = None
+        self.max_h_step = 0.0
+        self.max_v_step = 0.0
+        self.z_range = [None, None]
+        self.max_h_speed_sp = 0.0
         # Bridge heartbeats.
         self.hb_times = []
         self.hb_types = set()
@@ -251,6 +256,17 @@ class Emulator:
         if not all(math.isfinite(v) for v in vals):
             self.violations.append("non-finite setpoint %r" % (vals,))
             return
+        if kind == "pos":
+            if self.last_pos_sp is not None:
+                px, py, pz = self.last_pos_sp
+                self.max_h_step = max(self.max_h_step, math.hypot(vals[0] - px, vals[1] - py))
+                self.max_v_step = max(self.max_v_step, abs(vals[2] - pz))
+            self.last_pos_sp = vals[:3]
+            lo, hi = self.z_range
+            self.z_range = [vals[2] if lo is None else min(lo, vals[2]), vals[2] if hi is None else max(hi, vals[2])]
+        else:
+            self.last_pos_sp = None
+            self.max_h_speed_sp = max(self.max_h_speed_sp, math.hypot(vals[0], vals[1]))
         self.sp = (kind, vals, t)
 
     def on_command(self, m):
@@ -400,6 +416,10 @@ class Emulator:
                 "signed": self.sp_signed,
                 "unsigned": self.sp_unsigned,
                 "last_sim_t": self.last_sp_t,
+                "max_horizontal_step_m": self.max_h_step,
+                "max_vertical_step_m": self.max_v_step,
+                "z_range_m": self.z_range,
+                "max_horizontal_speed_mps": self.max_h_speed_sp,
             },
             "heartbeats": {
                 "count": len(self.hb_times),
