@@ -97,11 +97,8 @@ pub fn save(dir: &Path, cfg: &ModelConfig, varmap: &candle_nn::VarMap) -> Result
     std::fs::create_dir_all(dir).map_err(|e| err(dir, e.to_string()))?;
     let weights = crate::gguf::weights_of(varmap);
     let wpath = dir.join(WEIGHTS_FILE);
-    let bytes = safetensors::serialize(
-        weights.iter().map(|(k, v)| (k.clone(), v.clone())).collect::<Vec<_>>().iter().map(|(k, v)| (k.as_str(), v)),
-        None,
-    )
-    .map_err(|e| err(&wpath, e.to_string()))?;
+    let bytes = safetensors::serialize(weights.iter().map(|(k, v)| (k.as_str(), v)), None)
+        .map_err(|e| err(&wpath, e.to_string()))?;
     crate::fsutil::write_atomic(&wpath, &bytes).map_err(|e| err(&wpath, e.to_string()))?;
     let cpath = dir.join(CONFIG_FILE);
     crate::fsutil::write_atomic(&cpath, cfg.to_toml_string().as_bytes()).map_err(|e| err(&cpath, e.to_string()))

@@ -18,6 +18,8 @@ use std::ffi::CString;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+pub use crate::obs::Observation;
+
 /// Threads for llama.cpp (both `n_threads` and `n_threads_batch`): its default of
 /// 4 batch threads is hundreds of times slower on a 2-core machine.
 pub const DEFAULT_THREADS: i32 = 2;
@@ -176,21 +178,6 @@ fn chat_prompt(model: &LlamaModel, path: &Path, turn: &UserTurn<'_>) -> Result<S
     let content = turn.with_image_marker(mtmd_default_marker()).map_err(|e| LlamaError::Prompt(e.to_string()))?;
     let msg = LlamaChatMessage::new("user".into(), content).map_err(|e| terr(e.to_string()))?;
     model.apply_chat_template(&tmpl, &[msg], true).map_err(|e| terr(e.to_string()))
-}
-
-/// One observation as the model sees it.
-#[derive(Debug, Clone)]
-pub struct Observation {
-    /// RGB8 mosaic, row-major, `width × height × 3`.
-    pub rgb: Vec<u8>,
-    /// Width, px.
-    pub width: usize,
-    /// Height, px.
-    pub height: usize,
-    /// Direction hint.
-    pub hint: aerodpo_core::DirectionHint,
-    /// Object description.
-    pub description: String,
 }
 
 /// Storage of llama.cpp's KV cache.

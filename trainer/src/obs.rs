@@ -2,10 +2,24 @@
 //! and smoke tests, drawn without the world: a sky/ground gradient front view
 //! with random boxes over a top-down view of random rectangles.
 
-use crate::llama::Observation;
 use aerodpo_core::DirectionHint;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+/// One observation as the model sees it.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    /// RGB8 mosaic, row-major, `width × height × 3`.
+    pub rgb: Vec<u8>,
+    /// Width, px.
+    pub width: usize,
+    /// Height, px.
+    pub height: usize,
+    /// Direction hint.
+    pub hint: aerodpo_core::DirectionHint,
+    /// Object description.
+    pub description: String,
+}
 
 /// Object descriptions the generator picks from.
 pub const DESCRIPTIONS: &[&str] = &[

@@ -109,3 +109,23 @@ pub fn action_loss(model: &TinyVla, batch: &ActionBatch) -> candle_core::Result<
     let picked = logp.gather(&batch.targets.unsqueeze(1)?, 1)?;
     picked.mean_all()?.neg()
 }
+
+/// Summed log-probability of each sample's action tokens, `(B,)` (differentiable):
+/// the sequence score DPO compares between chosen and rejected actions.
+pub fn action_logps(model: &TinyVla, batch: &ActionBatch) -> candle_core::Result<Tensor> {
+    let logits = action_logits(model, batch)?;
+    let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
+    let picked = logp.gather(&batch.targets.unsqueeze(1)?, 1)?; // (R, 1)
+                                                                // (B, R) indicator of which rows belong to which sample.
+    let r: usize = batch.lengths.iter().sum();
+    let mut m = vec![0f32; batch.lengths.len() * r];
+    let mut off = 0;
+    for (b, &n) in batch.lengths.iter().enumerate() {
+        for k in off..off + n {
+            m[b * r + k] = 1.0;
+        }
+        off += n;
+    }
+    let m = Tensor::from_vec(m, (batch.lengths.len(), r), picked.device())?;
+    m.matmul(&picked)?.squeeze(1)
+}

@@ -8,7 +8,7 @@
 mod common;
 
 use aerodpo_trainer::infer::greedy;
-use aerodpo_trainer::llama::{FlashAttn, Runner, SessionOptions, Tokenizer, DEFAULT_THREADS};
+use aerodpo_trainer::llama::{FlashAttn, Runner, SessionOptions, Tokenizer};
 use aerodpo_trainer::{checkpoint, gguf, init, obs, parity, ModelConfig, MAX_ACTION_TOKENS};
 use candle_core::Device;
 
@@ -20,7 +20,7 @@ fn candle_matches_llama_cpp_on_200_observations() {
     // The fixture is `init --seed 0` (checked byte for byte in tests/fixture.rs).
     let vm = init::init(&cfg, 0, &dev).unwrap();
     let tok = Tokenizer::from_gguf(&dir.join(gguf::MODEL_FILE)).unwrap();
-    let runner = Runner::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), DEFAULT_THREADS).unwrap();
+    let runner = Runner::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), common::TEST_THREADS).unwrap();
     let observations = obs::observations(2024, 200, cfg.mosaic.view_size);
     // f32 attention (flash attention off): the parity configuration.
     let opts = SessionOptions { flash_attn: FlashAttn::Off, ..Default::default() };

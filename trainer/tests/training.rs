@@ -6,8 +6,8 @@ mod common;
 
 use aerodpo_trainer::checkpoint::{self, LoadError};
 use aerodpo_trainer::infer::greedy;
-use aerodpo_trainer::llama::{FlashAttn, Runner, SessionOptions, Tokenizer, DEFAULT_THREADS};
-use aerodpo_trainer::train::{action_loss, ActionBatch};
+use aerodpo_trainer::llama::{FlashAttn, Runner, SessionOptions, Tokenizer};
+use aerodpo_trainer::train::{action_logps, action_loss, ActionBatch};
 use aerodpo_trainer::{gguf, init, obs, parity, ModelConfig, MAX_ACTION_TOKENS};
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
@@ -33,9 +33,15 @@ fn one_step_gives_every_weight_a_gradient() {
     let cfg = fixture_config();
     let vm = init::init(&cfg, 3, &dev).unwrap();
     let tok = Tokenizer::for_config(&cfg).unwrap();
-    let o = obs::observations(5, 2, cfg.mosaic.view_size);
-    let batch = ActionBatch::new(&vm.model, &tok, &o, &actions(2), &dev).unwrap();
+    let o = obs::observations(5, 3, cfg.mosaic.view_size);
+    let batch = ActionBatch::new(&vm.model, &tok, &o, &actions(3), &dev).unwrap();
     let loss = action_loss(&vm.model, &batch).unwrap();
+    // The per-sample scores sum to the same total as the mean loss.
+    let logps = action_logps(&vm.model, &batch).unwrap().to_vec1::<f32>().unwrap();
+    let rows: usize = batch.lengths.iter().sum();
+    let total = -logps.iter().sum::<f32>() / rows as f32;
+    assert!((total - loss.to_scalar::<f32>().unwrap()).abs() < 1e-4, "{total} vs {loss}");
+    assert_eq!(batch.lengths, vec![9, 9, 10]); // "FF DD YY" + end; the third lands
     let grads = loss.backward().unwrap();
     let data = vm.varmap.data().lock().unwrap();
     let mut names: Vec<_> = data.keys().cloned().collect();
@@ -46,6 +52,18 @@ fn one_step_gives_every_weight_a_gradient() {
         let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(norm.is_finite() && norm > 0.0, "{name}: gradient norm² {norm}");
     }
+}
+
+#[test]
+fn batches_reject_invalid_targets() {
+    let dev = Device::Cpu;
+    let cfg = fixture_config();
+    let vm = init::build(&cfg, &dev).unwrap();
+    let tok = Tokenizer::for_config(&cfg).unwrap();
+    let o = obs::observations(5, 2, cfg.mosaic.view_size);
+    let e = ActionBatch::new(&vm.model, &tok, &o, &["12 34 99".into(), "00 49 49".into()], &dev).unwrap_err();
+    assert!(e.to_string().contains("12 34 99"), "{e}");
+    assert!(ActionBatch::new(&vm.model, &tok, &o, &["00 49 49".into()], &dev).is_err());
 }
 
 #[test]
@@ -81,7 +99,7 @@ fn a_few_hundred_steps_overfit_a_tiny_batch_and_llama_cpp_agrees() {
     assert_eq!(cfg2, cfg);
     let out = dir.path().join("gguf");
     let (m, p) = gguf::export(&cfg2, &gguf::weights_of(&vm2.varmap), &out, gguf::ExportDType::F32).unwrap();
-    let runner = Runner::load(&m, &p, DEFAULT_THREADS).unwrap();
+    let runner = Runner::load(&m, &p, common::TEST_THREADS).unwrap();
     let mut s = runner.session(cfg.text.context_length as u32).unwrap();
     for (x, t) in o.iter().zip(&targets) {
         assert_eq!(&s.step(x, MAX_ACTION_TOKENS).unwrap().text, t);
@@ -99,7 +117,7 @@ fn a_few_hundred_steps_overfit_a_tiny_batch_and_llama_cpp_agrees() {
     let out16 = dir.path().join("gguf16");
     let (m, p) = gguf::export(&cfg2, &gguf::weights_of(&vm2.varmap), &out16, gguf::ExportDType::F16).unwrap();
     assert!(std::fs::metadata(&m).unwrap().len() < std::fs::metadata(out.join(gguf::MODEL_FILE)).unwrap().len());
-    let runner = Runner::load(&m, &p, DEFAULT_THREADS).unwrap();
+    let runner = Runner::load(&m, &p, common::TEST_THREADS).unwrap();
     let mut s = runner.session(cfg.text.context_length as u32).unwrap();
     let agree = o.iter().zip(&targets).filter(|(x, t)| &s.step(x, MAX_ACTION_TOKENS).unwrap().text == *t).count();
     assert!(agree + 1 >= o.len(), "F16 export decodes {agree}/{} learnt actions", o.len());
