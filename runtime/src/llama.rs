@@ -556,11 +556,37 @@ impl LlamaPolicy {
         self.prompt = self.prompt_text(obs)?;
         let bitmap = MtmdBitmap::from_image_data(obs.width(), obs.height(), obs.rgb())
             .map_err(|e| DecideError::Tokenize(e.to_string()))?;
-        let chunks = self.tokenize(&self.prompt, true, Some(&bitmap))?;
+        // The head (template text before the image) is evaluated as its own call
+        // so that llama.cpp's decode timer stops before the vision encoder runs;
+        // the tokens are the same as the whole prompt's (checked once).
+        let full = std::mem::take(&mut self.prompt);
+        let cut = full.find(&self.marker);
+        if let (None, Some(c)) = (self.prefix_ok, cut) {
+            self.prefix_ok = Some(self.split_is_exact(&full, &full[..c], &full[c..], &bitmap)?);
+        }
+        let parts = match cut {
+            Some(c) if c > 0 && self.prefix_ok == Some(true) => {
+                Some((self.tokenize(&full[..c], true, None)?, self.tokenize(&full[c..], false, Some(&bitmap))?))
+            }
+            _ => None,
+        };
+        let whole = if parts.is_none() { Some(self.tokenize(&full, true, Some(&bitmap))?) } else { None };
+        self.prompt = full;
         let tokenize_ms = t0.elapsed().as_secs_f64() * 1e3;
         self.ctx.clear_kv_cache();
         self.prefix = None;
-        let (mut n_past, encode_ms, prefill_ms) = self.eval(&chunks, 0, true)?;
+        let (mut n_past, encode_ms, prefill_ms, n_prompt) = match (&parts, &whole) {
+            (Some((h, rest)), _) => {
+                let (n0, e0, p0) = self.eval(h, 0, false)?;
+                let (n1, e1, p1) = self.eval(rest, n0, true)?;
+                (n1, e0 + e1, p0 + p1, n1)
+            }
+            (None, Some(w)) => {
+                let (n, e, p) = self.eval(w, 0, true)?;
+                (n, e, p, n)
+            }
+            (None, None) => unreachable!("one of the two tokenizations is always made"),
+        };
         let t1 = Instant::now();
         self.plain_sampler.reset();
         self.last_tokens.clear();
@@ -593,7 +619,7 @@ impl LlamaPolicy {
                 decode_ms,
                 total_ms: t0.elapsed().as_secs_f64() * 1e3,
             },
-            prompt_tokens: chunks.total_positions() as u32,
+            prompt_tokens: n_prompt as u32,
             reused_tokens: 0,
             generated_tokens: self.last_tokens.len() as u32,
             decode_calls: calls,
