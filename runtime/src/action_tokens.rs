@@ -141,6 +141,16 @@ impl ActionVocab {
         }
     }
 
+    /// Every kept token id (end-of-generation tokens included), ascending.
+    pub fn ids(&self) -> impl Iterator<Item = i32> + '_ {
+        self.entries.iter().map(|e| e.id)
+    }
+
+    /// The kept tokens the automaton admits after `text` (end of generation included), ascending.
+    pub fn allowed_ids(&self, text: &ActionText) -> Vec<i32> {
+        self.entries.iter().filter(|e| self.allowed(text, e)).map(|e| e.id).collect()
+    }
+
     /// The piece of a kept token.
     pub fn piece(&self, id: i32) -> Option<&[u8]> {
         let i = self.entries.binary_search_by_key(&id, |e| e.id).ok()?;

@@ -29,6 +29,8 @@ use llama_cpp_2::mtmd::{
     mtmd_default_marker, MtmdBitmap, MtmdContext, MtmdContextParams, MtmdInputChunkType, MtmdInputChunks, MtmdInputText,
 };
 use llama_cpp_2::sampling::LlamaSampler;
+use llama_cpp_2::token::data::LlamaTokenData;
+use llama_cpp_2::token::data_array::LlamaTokenDataArray;
 use llama_cpp_2::token::logit_bias::LlamaLogitBias;
 use llama_cpp_2::token::LlamaToken;
 use serde::{Deserialize, Serialize};
@@ -468,6 +470,31 @@ impl LlamaPolicy {
         self.model.tokens(true).filter(|(t, _)| self.vocab.piece(t.0).is_some()).map(|(t, _)| t).collect()
     }
 
+    /// The tokens llama.cpp's action grammar admits after accepting `prefix`,
+    /// over the whole vocabulary (end of generation included), ascending.
+    pub fn grammar_allowed(&self, prefix: &[LlamaToken]) -> Result<Vec<LlamaToken>, LoadError> {
+        // SAFETY (lifetime): the sampler is dropped at the end of this call, before the model.
+        let model_ref: &'static LlamaModel = unsafe { &*(self.model.as_ref() as *const LlamaModel) };
+        let mut g = LlamaSampler::grammar(model_ref, ACTION_GBNF, ACTION_GBNF_ROOT)
+            .map_err(|e| LoadError::Grammar { path: self.files.model.clone(), reason: e.to_string() })?;
+        for &t in prefix {
+            g.accept(t);
+        }
+        let data = (0..self.model.n_vocab()).map(|i| LlamaTokenData::new(LlamaToken(i), 0.0, 0.0)).collect();
+        let mut arr = LlamaTokenDataArray::new(data, false);
+        arr.apply_sampler(&mut g);
+        Ok(arr.data.iter().filter(|d| d.logit().is_finite()).map(|d| d.id()).collect())
+    }
+
+    /// The tokens the fast path's automaton admits after `text`, ascending (`None` if `text` is no action prefix).
+    pub fn automaton_allowed(&self, text: &str) -> Option<Vec<LlamaToken>> {
+        let mut t = ActionText::default();
+        if !text.is_empty() && !t.push(text.as_bytes()) {
+            return None;
+        }
+        Some(self.vocab.allowed_ids(&t).into_iter().map(LlamaToken).collect())
+    }
+
     /// Adds `bias` to the logits of the given tokens before every greedy choice
     /// (both paths). Used to steer a random-init model to varied actions in
     /// tests and benches; empty by default. Non-finite biases are rejected.
@@ -593,7 +620,25 @@ impl LlamaPolicy {
         let mut text = ActionText::default();
         let mut calls = 0u32;
         loop {
-            let tok = self.plain_sampler.sample(&self.ctx, -1);
+            // llama.cpp's logit-bias, grammar and greedy samplers, applied to the
+            // tokens whose pieces can occur in an action text at all (plus end of
+            // generation): every other token is rejected by the grammar anyway, so
+            // the choice is the same as over the whole vocabulary (see
+            // `grammar_allowed` and its test) without walking it per token.
+            let logits = self.ctx.get_logits_ith(-1);
+            let data: Vec<LlamaTokenData> = self
+                .vocab
+                .ids()
+                .filter_map(|id| logits.get(id as usize).map(|&l| LlamaTokenData::new(LlamaToken(id), l, 0.0)))
+                .collect();
+            let mut arr = LlamaTokenDataArray::new(data, false);
+            arr.apply_sampler(&mut self.plain_sampler);
+            let Some(tok) =
+                arr.selected_token().filter(|t| arr.data.iter().any(|d| d.id() == *t && d.logit().is_finite()))
+            else {
+                return Err(DecideError::Stuck { text: text.as_str().to_string() });
+            };
+            self.plain_sampler.accept(tok);
             if self.model.vocab().is_eog(tok) {
                 break;
             }

@@ -250,3 +250,41 @@ fn lora_adapters_load_apply_and_mismatches_are_rejected() {
         Err(LoadError::TooManyAdapters { n: 2, .. })
     ));
 }
+
+/// The fast path's automaton admits exactly the tokens llama.cpp's grammar
+/// sampler admits over the whole vocabulary, at every step of several texts —
+/// which is also why the plain path may apply the grammar to that subset only.
+#[test]
+fn automaton_admits_exactly_what_the_llama_grammar_admits() {
+    let p = load(DecodeMode::Plain);
+    let pieces: Vec<(LlamaToken, Vec<u8>)> = p.action_token_ids().into_iter().map(|t| (t, p.piece(t))).collect();
+    for text in ["94 88 88 LAND", "09 49 00", "98 00 98 LAND", "00 99", "90 89 19"] {
+        // Spell the text with the longest matching pieces.
+        let (mut toks, mut bounds, mut i) = (Vec::new(), vec![0usize], 0usize);
+        let b = text.as_bytes();
+        while i < b.len() {
+            let Some((t, n)) = pieces
+                .iter()
+                .filter(|(_, pc)| b[i..].starts_with(pc))
+                .map(|(t, pc)| (*t, pc.len()))
+                .max_by_key(|&(t, n)| (n, std::cmp::Reverse(t.0)))
+            else {
+                break;
+            };
+            toks.push(t);
+            i += n;
+            bounds.push(i);
+        }
+        for (k, &end) in bounds.iter().enumerate() {
+            let prefix = &text[..end];
+            let Some(auto) = p.automaton_allowed(prefix) else {
+                // "00 99": the grammar rejected the '9' after '9'; stop at the last valid prefix.
+                assert!(!aerodpo_runtime::action_tokens::is_action_prefix(prefix.as_bytes()));
+                break;
+            };
+            let gram = p.grammar_allowed(&toks[..k]).unwrap();
+            assert_eq!(auto, gram, "after {prefix:?}");
+            assert!(!gram.is_empty());
+        }
+    }
+}
