@@ -591,28 +591,30 @@ impl LlamaPolicy {
         if let (None, Some(c)) = (self.prefix_ok, cut) {
             self.prefix_ok = Some(self.split_is_exact(&full, &full[..c], &full[c..], &bitmap)?);
         }
-        let parts = match cut {
+        enum Prompt {
+            Split(MtmdInputChunks, MtmdInputChunks),
+            Whole(MtmdInputChunks),
+        }
+        let chunks = match cut {
             Some(c) if c > 0 && self.prefix_ok == Some(true) => {
-                Some((self.tokenize(&full[..c], true, None)?, self.tokenize(&full[c..], false, Some(&bitmap))?))
+                Prompt::Split(self.tokenize(&full[..c], true, None)?, self.tokenize(&full[c..], false, Some(&bitmap))?)
             }
-            _ => None,
+            _ => Prompt::Whole(self.tokenize(&full, true, Some(&bitmap))?),
         };
-        let whole = if parts.is_none() { Some(self.tokenize(&full, true, Some(&bitmap))?) } else { None };
         self.prompt = full;
         let tokenize_ms = t0.elapsed().as_secs_f64() * 1e3;
         self.ctx.clear_kv_cache();
         self.prefix = None;
-        let (mut n_past, encode_ms, prefill_ms, n_prompt) = match (&parts, &whole) {
-            (Some((h, rest)), _) => {
+        let (mut n_past, encode_ms, prefill_ms, n_prompt) = match &chunks {
+            Prompt::Split(h, rest) => {
                 let (n0, e0, p0) = self.eval(h, 0, false)?;
                 let (n1, e1, p1) = self.eval(rest, n0, true)?;
                 (n1, e0 + e1, p0 + p1, n1)
             }
-            (None, Some(w)) => {
+            Prompt::Whole(w) => {
                 let (n, e, p) = self.eval(w, 0, true)?;
                 (n, e, p, n)
             }
-            (None, None) => unreachable!("one of the two tokenizations is always made"),
         };
         let t1 = Instant::now();
         self.plain_sampler.reset();

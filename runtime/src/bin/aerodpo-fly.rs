@@ -135,6 +135,9 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
+    // iceoryx2 reports a missing config file as a warning; only errors matter here
+    // (override with IOX2_LOG_LEVEL).
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     let cli = Cli::parse();
     match real_main(cli) {
         Ok(code) => code,
