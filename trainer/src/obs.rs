@@ -51,7 +51,7 @@ pub fn random_observation(rng: &mut ChaCha8Rng, view: usize) -> Observation {
     let (w, h) = (view, 2 * view);
     let mut img = vec![0u8; w * h * 3];
     // Front view: sky gradient above a horizon, ground below.
-    let horizon = rng.gen_range(view / 4..3 * view / 4);
+    let horizon = rng.gen_range(view / 4..=3 * view / 4);
     let sky: [u8; 3] = [rng.gen_range(90..160), rng.gen_range(140..200), rng.gen_range(200..255)];
     for y in 0..view {
         for x in 0..w {
@@ -69,10 +69,11 @@ pub fn random_observation(rng: &mut ChaCha8Rng, view: usize) -> Observation {
     // Buildings (front) and roofs (down view).
     for (y_lo, y_hi) in [(0, view), (view, h)] {
         for _ in 0..rng.gen_range(2..7) {
-            let bw = rng.gen_range(4..view / 2);
-            let bh = rng.gen_range(4..view / 2);
-            let x0 = rng.gen_range(0..w - bw);
-            let y0 = if y_lo == 0 { horizon.saturating_sub(bh / 2).max(y_lo) } else { rng.gen_range(y_lo..y_hi - bh) };
+            // Box sides in 1..=view/2 (any view size works, even tiny ones).
+            let bw = rng.gen_range(1..=(view / 2).max(1));
+            let bh = rng.gen_range(1..=(view / 2).max(1));
+            let x0 = rng.gen_range(0..=w - bw);
+            let y0 = if y_lo == 0 { horizon.saturating_sub(bh / 2) } else { rng.gen_range(y_lo..=y_hi - bh) };
             let c = [rng.gen(), rng.gen(), rng.gen()];
             fill_rect(&mut img, w, x0, y0, x0 + bw, (y0 + bh).min(y_hi), c);
         }
@@ -86,4 +87,22 @@ pub fn random_observation(rng: &mut ChaCha8Rng, view: usize) -> Observation {
 pub fn observations(seed: u64, n: usize, view: usize) -> Vec<Observation> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..n).map(|_| random_observation(&mut rng, view)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn observations_are_seeded_and_any_size_works() {
+        let a = observations(4, 3, 96);
+        let b = observations(4, 3, 96);
+        assert_eq!(a[2].rgb, b[2].rgb);
+        assert_ne!(a[0].rgb, a[1].rgb);
+        assert_eq!(a[0].rgb.len(), 96 * 192 * 3);
+        for v in [1, 2, 3, 7] {
+            let o = observations(1, 5, v);
+            assert_eq!(o[4].rgb.len(), v * 2 * v * 3);
+        }
+    }
 }

@@ -113,6 +113,10 @@ fn a_few_hundred_steps_overfit_a_tiny_batch_and_llama_cpp_agrees() {
     eprintln!("trained parity: {}", serde_json::to_string(&r).unwrap());
     assert!(r.passes(), "{r:?}");
     assert!(r.distinct_actions >= 10, "{r:?}");
+    // For the record: llama.cpp's default numerics (CPU flash attention in f16).
+    let mut sd = runner.session(cfg.text.context_length as u32).unwrap();
+    let rd = parity::run(&vm2.model, &tok, &mut sd, &unseen, MAX_ACTION_TOKENS, &dev, |_| {}).unwrap();
+    eprintln!("trained parity, llama.cpp defaults: {}", serde_json::to_string(&rd).unwrap());
     // F16 export also loads and decodes the learnt actions.
     let out16 = dir.path().join("gguf16");
     let (m, p) = gguf::export(&cfg2, &gguf::weights_of(&vm2.varmap), &out16, gguf::ExportDType::F16).unwrap();
