@@ -21,6 +21,8 @@
 pub mod checkpoint;
 pub mod config;
 pub mod decode;
+pub mod demos;
+pub mod eval;
 mod fsutil;
 pub mod gguf;
 pub mod infer;
@@ -30,6 +32,7 @@ pub mod model;
 pub mod mosaic;
 pub mod obs;
 pub mod parity;
+pub mod sft;
 pub mod train;
 pub mod vocab;
 

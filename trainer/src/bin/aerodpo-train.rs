@@ -1,12 +1,15 @@
 //! `aerodpo-train`: the offline trainer of the AeroDPO policy.
 //!
-//! Built: `init` (random-init model as GGUF + mmproj), `export` (checkpoint → GGUF),
-//! `info` (parameter counts and file sizes), `bench` (one image step through
-//! llama.cpp). Planned and not built yet: `demos`, `sft`, `eval` (they say so and
-//! exit with status 2).
+//! `init` (random-init model as GGUF + mmproj), `export` (checkpoint → GGUF),
+//! `bench` (one image step through llama.cpp), `parity`, `demos` (expert
+//! demonstrations as Parquet), `sft` (behaviour cloning + export) and `eval`
+//! (closed-loop metrics of an exported model through the runtime).
 
+use aerodpo_sim::{Pilot, Split};
 use aerodpo_trainer::checkpoint::{self, CONFIG_FILE};
+use aerodpo_trainer::demos::{self, DemoOptions};
 use aerodpo_trainer::gguf::{self, ExportDType};
+use aerodpo_trainer::sft::{self, SftOptions};
 use aerodpo_trainer::{init, llama, obs, ModelConfig};
 use anyhow::{Context, Result};
 use candle_core::Device;
@@ -121,21 +124,158 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Not built yet: record expert demonstrations in the world.
+    /// Record expert demonstrations (mosaic, prompt, action text) as Parquet shards,
+    /// with expert-relabelled perturbed states for recoveries. Resumable: rerun the
+    /// same command after a kill and only the missing shards are recorded.
     Demos {
-        #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-        rest: Vec<String>,
+        /// Split the routes come from: train, seen, unseen-object or unseen-map.
+        #[arg(long, default_value = "train")]
+        split: String,
+        /// Number of routes (from --start).
+        #[arg(long)]
+        routes: u32,
+        /// First route.
+        #[arg(long, default_value_t = 0)]
+        start: u32,
+        /// Output directory (demos-NNNNN.parquet, options.json, manifest.json).
+        #[arg(long)]
+        out: PathBuf,
+        /// Routes per shard (the unit of resumption).
+        #[arg(long, default_value_t = 10)]
+        shard_routes: u32,
+        /// Side of one camera view in px (the mosaic is view x 2*view); must match the model.
+        #[arg(long, default_value_t = 96)]
+        view_size: u32,
+        /// Probability, per expert step, of also recording an expert-labelled perturbed state.
+        #[arg(long, default_value_t = 0.3)]
+        perturb_prob: f32,
+        /// Largest horizontal displacement of a perturbed state, m.
+        #[arg(long, default_value_t = 4.0)]
+        perturb_xy: f32,
+        /// Largest vertical displacement of a perturbed state, m.
+        #[arg(long, default_value_t = 2.0)]
+        perturb_z: f32,
+        /// Largest yaw perturbation, rad.
+        #[arg(long, default_value_t = 0.8)]
+        perturb_yaw: f32,
+        /// Seed of the perturbations (same seed and options, same bytes).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print a JSON summary on stdout.
+        #[arg(long)]
+        json: bool,
     },
-    /// Not built yet: supervised fine-tuning on demonstrations.
+    /// Supervised fine-tuning on demonstrations (loss on the action tokens only),
+    /// AdamW with warmup + cosine, gradient clipping, checkpoints; then export
+    /// model.gguf + mmproj.gguf into OUT/model, loss.png and metrics.json into OUT.
     Sft {
-        #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-        rest: Vec<String>,
+        /// Directory of demonstration shards (from `demos`).
+        #[arg(long)]
+        data: PathBuf,
+        /// Model config (TOML), e.g. configs/tiny.toml.
+        #[arg(long)]
+        config: PathBuf,
+        /// Run directory (checkpoints, loss.png, metrics.json, model/).
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue the run in --out from its last checkpoint (same options and data required).
+        #[arg(long)]
+        resume: bool,
+        /// Start from this checkpoint instead of a seeded random init.
+        #[arg(long)]
+        init: Option<PathBuf>,
+        /// Optimiser steps.
+        #[arg(long, default_value_t = 1000)]
+        steps: u64,
+        /// Samples per step.
+        #[arg(long, default_value_t = 8)]
+        batch_size: usize,
+        /// Peak learning rate.
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        /// Final learning rate of the cosine decay.
+        #[arg(long, default_value_t = 5e-5)]
+        min_lr: f64,
+        /// Linear warmup steps.
+        #[arg(long, default_value_t = 50)]
+        warmup: u64,
+        /// AdamW weight decay (matrices only).
+        #[arg(long, default_value_t = 0.01)]
+        weight_decay: f64,
+        /// Global gradient-norm clip.
+        #[arg(long, default_value_t = 1.0)]
+        grad_clip: f64,
+        /// Seed of the init and of the sample order.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Steps between checkpoints (and validation losses).
+        #[arg(long, default_value_t = 100)]
+        checkpoint_every: u64,
+        /// Hold out every n-th route for validation (0: none).
+        #[arg(long, default_value_t = 10)]
+        val_every_route: u32,
+        /// At most this many validation samples.
+        #[arg(long, default_value_t = 64)]
+        val_max: usize,
+        /// Storage of the exported GGUF matrices: f32 or f16.
+        #[arg(long, default_value = "f16")]
+        dtype: ExportDType,
+        /// Print the final report as JSON on stdout.
+        #[arg(long)]
+        json: bool,
     },
-    /// Not built yet: closed-loop evaluation in the world.
+    /// Closed-loop evaluation of an exported model (model.gguf + mmproj.gguf) in the
+    /// world through the runtime's LlamaPolicy; prints TravelUAV metrics in the JSON
+    /// shape of `aerodpo-sim fly`.
     Eval {
-        #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-        rest: Vec<String>,
+        /// Model directory (model.gguf, mmproj.gguf, optional config.toml).
+        #[arg(long)]
+        model: PathBuf,
+        /// Split: seen, unseen-object, unseen-map (or train).
+        #[arg(long)]
+        split: String,
+        /// Number of routes (from route 0); capped at the split's size.
+        #[arg(long)]
+        episodes: u32,
+        /// Side of one camera view in px (default: the model's config.toml, else 96).
+        #[arg(long)]
+        view_size: Option<u32>,
+        /// llama.cpp threads.
+        #[arg(long, default_value_t = 1)]
+        threads: u32,
+        /// Write a top-down trajectory PNG per episode into this directory.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Print the report as JSON on stdout.
+        #[arg(long)]
+        json: bool,
     },
+}
+
+fn progress(n: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(n);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{what} {{bar:40}} {{pos}}/{{len}} [{{elapsed_precise}}<{{eta_precise}}]"
+        ))
+        .expect("valid template"),
+    );
+    bar
+}
+
+fn plot_episode(ep: &aerodpo_sim::Episode, res: &aerodpo_sim::EpisodeResult, dir: &Path) -> Result<()> {
+    use aerodpo_sim::EndReason;
+    let r = ep.route();
+    let mut map = aerodpo_sim::plot::TopDown::new(ep.world(), &r.objects, 800)?;
+    map.route(r);
+    let c = match res.end {
+        Some(EndReason::Success) => [20, 200, 20],
+        Some(EndReason::Collision) => [255, 0, 0],
+        _ => [255, 140, 0],
+    };
+    map.trajectory(ep.trajectory(), c);
+    map.save(&dir.join(format!("{}_{:04}.png", r.split, r.id)))?;
+    Ok(())
 }
 
 fn file_size(p: &Path) -> u64 {
@@ -278,9 +418,197 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 return Ok(ExitCode::FAILURE);
             }
         }
-        Cmd::Demos { .. } | Cmd::Sft { .. } | Cmd::Eval { .. } => {
-            eprintln!("aerodpo-train: this subcommand is not built yet; it does nothing and exits with status 2.");
-            return Ok(ExitCode::from(2));
+        Cmd::Demos {
+            split,
+            routes,
+            start,
+            out,
+            shard_routes,
+            view_size,
+            perturb_prob,
+            perturb_xy,
+            perturb_z,
+            perturb_yaw,
+            seed,
+            json,
+        } => {
+            let split: Split = split.parse()?;
+            let opts = DemoOptions {
+                split,
+                start,
+                routes,
+                shard_routes,
+                view_size,
+                perturb_prob,
+                perturb_xy_m: perturb_xy,
+                perturb_z_m: perturb_z,
+                perturb_yaw_rad: perturb_yaw,
+                seed,
+            };
+            let bar = progress(routes as u64, "demos");
+            let s = demos::record(&out, &opts, |d| bar.set_position(d as u64))?;
+            bar.finish_and_clear();
+            if json {
+                println!("{}", serde_json::to_string(&s)?);
+            } else {
+                println!(
+                    "{} shards ({} written now), {} samples ({} perturbed recovery states) in {}",
+                    s.shards,
+                    s.written,
+                    s.samples,
+                    s.perturbed,
+                    out.display()
+                );
+            }
+        }
+        Cmd::Sft {
+            data,
+            config,
+            out,
+            resume,
+            init,
+            steps,
+            batch_size,
+            lr,
+            min_lr,
+            warmup,
+            weight_decay,
+            grad_clip,
+            seed,
+            checkpoint_every,
+            val_every_route,
+            val_max,
+            dtype,
+            json,
+        } => {
+            let cfg = ModelConfig::from_file(&config)?;
+            let samples = demos::read_dir(&data)?;
+            let n_samples = samples.len();
+            let n_perturbed = samples.iter().filter(|s| s.perturbed).count();
+            let opts = SftOptions {
+                steps,
+                batch_size,
+                lr,
+                min_lr,
+                warmup_steps: warmup,
+                weight_decay,
+                grad_clip,
+                seed,
+                checkpoint_every,
+                val_every_route,
+                val_max,
+                ..Default::default()
+            };
+            let bar = progress(steps, "sft");
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "sft {bar:30} {pos}/{len} loss {msg} [{elapsed_precise}<{eta_precise}]",
+                )
+                .expect("valid template"),
+            );
+            let mut ema: Option<f32> = None;
+            let (report, vm) = sft::run(&cfg, samples, &out, &opts, init.as_deref(), resume, &dev, |s| {
+                let e = ema.map_or(s.loss, |e| 0.95 * e + 0.05 * s.loss);
+                ema = Some(e);
+                bar.set_position(s.step);
+                bar.set_message(format!(
+                    "{e:.4} lr {:.2e} |g| {:.2} {:.1} samples/s",
+                    s.lr,
+                    s.grad_norm,
+                    batch_size as f64 / s.seconds.max(1e-9)
+                ));
+            })?;
+            bar.finish_and_clear();
+            sft::plot_losses(&out.join("loss.png"), &report.state.losses, &report.state.val_losses)?;
+            let mdir = out.join("model");
+            let (m, p) = gguf::export(&cfg, &gguf::weights_of(&vm.varmap), &mdir, dtype)?;
+            write_config(&mdir, &cfg)?;
+            let (text, vision) = init::parameter_counts(&vm.varmap);
+            let metrics = serde_json::json!({
+                "config": config, "model": cfg.name, "params": text + vision,
+                "data": data, "samples": n_samples, "perturbed_samples": n_perturbed,
+                "train_samples": report.state.train_samples, "val_samples": report.val_samples,
+                "options": report.state.options, "steps": report.state.step,
+                "resumed_from": report.resumed_from,
+                "final_train_loss": report.final_train_loss, "final_val_loss": report.final_val_loss,
+                "val_losses": report.state.val_losses,
+                "train_seconds_total": report.state.train_seconds,
+                "step_seconds": report.step_seconds, "samples_per_second": report.samples_per_second,
+                "model_gguf": m, "mmproj_gguf": p,
+                "model_bytes": file_size(&m), "mmproj_bytes": file_size(&p),
+                "threads": candle_core::utils::get_num_threads(),
+            });
+            let mpath = out.join("metrics.json");
+            std::fs::write(&mpath, serde_json::to_string_pretty(&metrics)?)
+                .with_context(|| format!("writing {}", mpath.display()))?;
+            if json {
+                println!("{metrics}");
+            } else {
+                println!(
+                    "{} steps, train loss {:.4}, val loss {:?}, {:.3} s/step ({:.1} samples/s); model in {}",
+                    report.state.step,
+                    report.final_train_loss,
+                    report.final_val_loss,
+                    report.step_seconds,
+                    report.samples_per_second,
+                    mdir.display()
+                );
+            }
+        }
+        Cmd::Eval { model, split, episodes, view_size, threads, plot, json } => {
+            let split: Split = split.parse()?;
+            if episodes == 0 {
+                anyhow::bail!("--episodes must be at least 1");
+            }
+            let view = match view_size {
+                Some(v) => v,
+                None => {
+                    let c = model.join(CONFIG_FILE);
+                    if c.is_file() {
+                        ModelConfig::from_file(&c)?.mosaic.view_size as u32
+                    } else {
+                        96
+                    }
+                }
+            };
+            if let Some(d) = &plot {
+                std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+            }
+            let mut pilot = aerodpo_trainer::eval::LlamaPilot::load(&model, view, threads)?;
+            let n = episodes.min(split.len());
+            let cat = aerodpo_sim::Catalog::new();
+            let bar = progress(n as u64, "eval");
+            let mut plot_err: Option<anyhow::Error> = None;
+            let (report, _results) = aerodpo_sim::evaluate(&cat, split, n, &mut pilot, |ep, r| {
+                bar.inc(1);
+                if let Some(d) = &plot {
+                    if let Err(e) = plot_episode(ep, r, d) {
+                        plot_err.get_or_insert(e);
+                    }
+                }
+            })?;
+            bar.finish_and_clear();
+            if let Some(e) = plot_err {
+                return Err(e.context("writing trajectory plots"));
+            }
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!(
+                    "{} on {} ({} episodes): SR {:.3} OSR {:.3} SPL {:.3} NE {:.1} m CR {:.3} NCF {:.3} ({:.1} ms/decision)",
+                    pilot.name(),
+                    split,
+                    report.episodes,
+                    report.sr,
+                    report.osr,
+                    report.spl,
+                    report.ne,
+                    report.cr,
+                    report.ncf,
+                    pilot.decide_ms / pilot.decisions.max(1) as f64
+                );
+                println!("  easy: {:?}\n  hard: {:?}\n  ncf: {:?}", report.easy, report.hard, report.ncf_breakdown);
+            }
         }
     }
     Ok(ExitCode::SUCCESS)

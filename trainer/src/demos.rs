@@ -1,0 +1,452 @@
+//! Expert demonstrations: (mosaic, prompt, action text) samples recorded from the
+//! privileged [`Expert`] flying the world's routes, written as Parquet shards in
+//! the Hugging Face `datasets` image convention (column `image` is a struct
+//! `{bytes: PNG, path: null}`).
+//!
+//! **Recovery states.** Behaviour cloning only ever sees the expert's own states,
+//! so a learned policy that drifts off them has never seen how to come back. At
+//! each expert step, with probability [`DemoOptions::perturb_prob`], the recorder
+//! also snapshots the episode, displaces the vehicle by a seeded random offset and
+//! yaw ([`Episode::perturb`]), renders that state and labels it with the action a
+//! copy of the expert (which replans from anywhere) would take there, then
+//! restores the snapshot and carries on with the expert's own action. The labelled
+//! perturbed states are marked `perturbed = true`. This is expert relabelling of
+//! off-distribution states (a single round of DAgger with a synthetic learner),
+//! chosen because it needs no learned policy and costs one render + one plan.
+//!
+//! **Resumable and deterministic.** Routes are cut into fixed shards of
+//! [`DemoOptions::shard_routes`] routes; shard `k` holds routes
+//! `start + k·R .. start + (k+1)·R` and is a pure function of the seed and those
+//! routes (each route draws from its own ChaCha stream). A shard is written to a
+//! temporary file and renamed, so after a kill every shard on disk is whole; a
+//! rerun skips the shards already present (after checking they read back) and
+//! writes the rest — nothing lost, nothing duplicated, and the bytes are the same
+//! as an uninterrupted run.
+
+use aerodpo_core::{Decision, DirectionHint, Ned, UserTurn};
+use aerodpo_sim::{Catalog, Episode, Expert, Pilot, Split};
+use arrow_array::{
+    Array, ArrayRef, BinaryArray, BooleanArray, RecordBatch, StringArray, StructArray, UInt32Array, UInt8Array,
+};
+use arrow_schema::{DataType, Field, Fields, Schema};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ArrowWriter;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// File name of shard `k`.
+pub fn shard_name(k: u32) -> String {
+    format!("demos-{k:05}.parquet")
+}
+
+/// The manifest written beside the shards once every shard exists.
+pub const MANIFEST_FILE: &str = "manifest.json";
+
+/// One recorded sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    /// The mosaic (front over down) as PNG bytes.
+    pub png: Vec<u8>,
+    /// Direction hint shown in the prompt.
+    pub hint: DirectionHint,
+    /// Object description shown in the prompt.
+    pub description: String,
+    /// The expert's action text (`FF DD YY` or `FF DD YY LAND`).
+    pub action: String,
+    /// Split of the route.
+    pub split: String,
+    /// Route index.
+    pub route: u32,
+    /// Step of the episode at which the state was recorded.
+    pub step: u32,
+    /// Whether the state is a perturbed (recovery) state.
+    pub perturbed: bool,
+}
+
+impl Sample {
+    /// The user-turn text of the prompt (without the chat template).
+    pub fn prompt(&self) -> String {
+        UserTurn::new(self.hint, &self.description).map(|t| t.text()).unwrap_or_default()
+    }
+
+    /// Decodes the mosaic to RGB8 `(rgb, width, height)`.
+    pub fn decode_rgb(&self) -> Result<(Vec<u8>, usize, usize), DataError> {
+        let img = image::load_from_memory_with_format(&self.png, image::ImageFormat::Png)
+            .map_err(|e| DataError::Corrupt { path: PathBuf::new(), message: format!("image: {e}") })?
+            .to_rgb8();
+        let (w, h) = img.dimensions();
+        Ok((img.into_raw(), w as usize, h as usize))
+    }
+}
+
+/// Options of a recording.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct DemoOptions {
+    /// Split the routes come from.
+    pub split: Split,
+    /// First route.
+    pub start: u32,
+    /// Number of routes.
+    pub routes: u32,
+    /// Routes per shard.
+    pub shard_routes: u32,
+    /// Side of one camera view, px (the mosaic is `view × 2·view`).
+    pub view_size: u32,
+    /// Probability of recording a perturbed recovery state at each step.
+    pub perturb_prob: f32,
+    /// Largest horizontal displacement of a perturbation, m.
+    pub perturb_xy_m: f32,
+    /// Largest vertical displacement, m.
+    pub perturb_z_m: f32,
+    /// Largest yaw perturbation, rad.
+    pub perturb_yaw_rad: f32,
+    /// Seed of the perturbations.
+    pub seed: u64,
+}
+
+impl Default for DemoOptions {
+    fn default() -> Self {
+        DemoOptions {
+            split: Split::Train,
+            start: 0,
+            routes: 100,
+            shard_routes: 10,
+            view_size: 96,
+            perturb_prob: 0.3,
+            perturb_xy_m: 4.0,
+            perturb_z_m: 2.0,
+            perturb_yaw_rad: 0.8,
+            seed: 0,
+        }
+    }
+}
+
+/// Why recording or reading demonstrations failed.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    /// The options are unusable.
+    #[error("invalid demonstration options: {0}")]
+    Options(String),
+    /// A route could not be built or flown.
+    #[error("route {route} of {split}: {message}")]
+    Route {
+        /// Split.
+        split: Split,
+        /// Route.
+        route: u32,
+        /// What failed.
+        message: String,
+    },
+    /// A file could not be read or written.
+    #[error("{path}: {message}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+    /// A shard is not a valid demonstration shard (truncated, wrong columns, bad values).
+    #[error("demonstration shard {path} is corrupt: {message}")]
+    Corrupt {
+        /// The shard.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// The directory has no shards or no samples.
+    #[error("no demonstrations in {0}: expected demos-*.parquet shards with at least one sample")]
+    Empty(PathBuf),
+    /// The existing shards were recorded with other options.
+    #[error("{path} was recorded with other options ({message}); use another --out or the same options")]
+    OptionsMismatch {
+        /// The manifest.
+        path: PathBuf,
+        /// What differs.
+        message: String,
+    },
+}
+
+fn io(path: &Path, e: impl std::fmt::Display) -> DataError {
+    DataError::Io { path: path.to_path_buf(), message: e.to_string() }
+}
+
+/// The Arrow schema of a shard.
+pub fn schema() -> Schema {
+    let image =
+        Fields::from(vec![Field::new("bytes", DataType::Binary, true), Field::new("path", DataType::Utf8, true)]);
+    Schema::new(vec![
+        Field::new("image", DataType::Struct(image), false),
+        Field::new("prompt", DataType::Utf8, false),
+        Field::new("hint", DataType::UInt8, false),
+        Field::new("description", DataType::Utf8, false),
+        Field::new("action", DataType::Utf8, false),
+        Field::new("split", DataType::Utf8, false),
+        Field::new("route", DataType::UInt32, false),
+        Field::new("step", DataType::UInt32, false),
+        Field::new("perturbed", DataType::Boolean, false),
+    ])
+}
+
+fn hint_index(h: DirectionHint) -> u8 {
+    DirectionHint::ALL.iter().position(|&x| x == h).unwrap_or(0) as u8
+}
+
+/// Writes samples as one Parquet shard, atomically.
+pub fn write_shard(path: &Path, samples: &[Sample]) -> Result<(), DataError> {
+    let schema = Arc::new(schema());
+    let DataType::Struct(image_fields) = schema.field(0).data_type().clone() else {
+        return Err(DataError::Options("image column is not a struct".into()));
+    };
+    let bytes = BinaryArray::from_iter_values(samples.iter().map(|s| s.png.as_slice()));
+    let paths = StringArray::from(vec![None::<&str>; samples.len()]);
+    let image = StructArray::new(image_fields, vec![Arc::new(bytes) as ArrayRef, Arc::new(paths) as ArrayRef], None);
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(image),
+        Arc::new(StringArray::from_iter_values(samples.iter().map(|s| s.prompt()))),
+        Arc::new(UInt8Array::from_iter_values(samples.iter().map(|s| hint_index(s.hint)))),
+        Arc::new(StringArray::from_iter_values(samples.iter().map(|s| s.description.as_str()))),
+        Arc::new(StringArray::from_iter_values(samples.iter().map(|s| s.action.as_str()))),
+        Arc::new(StringArray::from_iter_values(samples.iter().map(|s| s.split.as_str()))),
+        Arc::new(UInt32Array::from_iter_values(samples.iter().map(|s| s.route))),
+        Arc::new(UInt32Array::from_iter_values(samples.iter().map(|s| s.step))),
+        Arc::new(BooleanArray::from(samples.iter().map(|s| s.perturbed).collect::<Vec<_>>())),
+    ];
+    let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| io(path, e))?;
+    let mut buf = Vec::new();
+    {
+        let mut w = ArrowWriter::try_new(&mut buf, schema, None).map_err(|e| io(path, e))?;
+        w.write(&batch).map_err(|e| io(path, e))?;
+        w.close().map_err(|e| io(path, e))?;
+    }
+    crate::fsutil::write_atomic(path, &buf).map_err(|e| io(path, e))
+}
+
+fn column<'a, T: 'static>(b: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a T, DataError> {
+    b.column_by_name(name).and_then(|c| c.as_any().downcast_ref::<T>()).ok_or_else(|| DataError::Corrupt {
+        path: path.to_path_buf(),
+        message: format!("column {name:?} is missing or has the wrong type"),
+    })
+}
+
+/// Reads one shard, checking every value (action texts parse, hints in range, PNG present).
+pub fn read_shard(path: &Path) -> Result<Vec<Sample>, DataError> {
+    let corrupt = |m: String| DataError::Corrupt { path: path.to_path_buf(), message: m };
+    let f = std::fs::File::open(path).map_err(|e| io(path, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+        .map_err(|e| corrupt(e.to_string()))?
+        .build()
+        .map_err(|e| corrupt(e.to_string()))?;
+    let mut out = Vec::new();
+    for b in reader {
+        let b = b.map_err(|e| corrupt(e.to_string()))?;
+        let image: &StructArray = column(&b, "image", path)?;
+        let bytes = image
+            .column_by_name("bytes")
+            .and_then(|c| c.as_any().downcast_ref::<BinaryArray>())
+            .ok_or_else(|| corrupt("image.bytes is missing or not binary".into()))?;
+        let hint: &UInt8Array = column(&b, "hint", path)?;
+        let desc: &StringArray = column(&b, "description", path)?;
+        let action: &StringArray = column(&b, "action", path)?;
+        let split: &StringArray = column(&b, "split", path)?;
+        let route: &UInt32Array = column(&b, "route", path)?;
+        let step: &UInt32Array = column(&b, "step", path)?;
+        let pert: &BooleanArray = column(&b, "perturbed", path)?;
+        for i in 0..b.num_rows() {
+            if bytes.is_null(i) {
+                return Err(corrupt(format!("row {i} has no image bytes")));
+            }
+            let h = *DirectionHint::ALL
+                .get(hint.value(i) as usize)
+                .ok_or_else(|| corrupt(format!("row {i}: hint {} out of range", hint.value(i))))?;
+            let a = action.value(i);
+            a.parse::<Decision>().map_err(|e| corrupt(format!("row {i}: action {a:?}: {e}")))?;
+            out.push(Sample {
+                png: bytes.value(i).to_vec(),
+                hint: h,
+                description: desc.value(i).to_string(),
+                action: a.to_string(),
+                split: split.value(i).to_string(),
+                route: route.value(i),
+                step: step.value(i),
+                perturbed: pert.value(i),
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// The shard files of a directory, sorted by name.
+pub fn shard_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+    let rd = std::fs::read_dir(dir).map_err(|e| io(dir, e))?;
+    let mut v: Vec<PathBuf> = rd
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("demos-") && n.ends_with(".parquet"))
+        })
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
+/// Reads every shard of `dir` (in name order). Errors on none or on any corrupt shard.
+pub fn read_dir(dir: &Path) -> Result<Vec<Sample>, DataError> {
+    let files = shard_files(dir)?;
+    let mut all = Vec::new();
+    for f in &files {
+        all.extend(read_shard(f)?);
+    }
+    if all.is_empty() {
+        return Err(DataError::Empty(dir.to_path_buf()));
+    }
+    Ok(all)
+}
+
+fn png_of(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>, String> {
+    let mut buf = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut buf)
+        .write_image(rgb, w, h, image::ExtendedColorType::Rgb8)
+        .map_err(|e| e.to_string())?;
+    Ok(buf)
+}
+
+use image::ImageEncoder;
+
+/// Records the samples of one route.
+pub fn record_route(catalog: &Catalog, opts: &DemoOptions, index: u32) -> Result<Vec<Sample>, DataError> {
+    let err = |m: String| DataError::Route { split: opts.split, route: index, message: m };
+    let route = catalog.route(opts.split, index).map_err(|e| err(e.to_string()))?;
+    let mut ep = Episode::new(catalog.world(route.map), route);
+    let mut expert = Expert::new();
+    expert.reset(&ep);
+    // One stream per route: shards are independent of each other and of order.
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ (index as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let v = opts.view_size;
+    let mut rgb = vec![0u8; (v * 2 * v * 3) as usize];
+    let mut out = Vec::new();
+    let mut push = |ep: &Episode, d: &Decision, perturbed: bool, rgb: &mut [u8]| -> Result<(), DataError> {
+        ep.render(v, rgb, None).map_err(|e| err(e.to_string()))?;
+        out.push(Sample {
+            png: png_of(rgb, v, 2 * v).map_err(err)?,
+            hint: ep.hint(),
+            description: ep.description().to_string(),
+            action: d.to_string(),
+            split: opts.split.name().to_string(),
+            route: index,
+            step: ep.steps(),
+            perturbed,
+        });
+        Ok(())
+    };
+    while !ep.is_done() {
+        let d = expert.decide(&ep).map_err(|e| err(format!("expert: {e:#}")))?;
+        push(&ep, &d, false, &mut rgb)?;
+        if !d.land && rng.gen::<f32>() < opts.perturb_prob {
+            let off = Ned {
+                north: rng.gen_range(-1.0..=1.0) * opts.perturb_xy_m,
+                east: rng.gen_range(-1.0..=1.0) * opts.perturb_xy_m,
+                down: rng.gen_range(-1.0..=1.0) * opts.perturb_z_m,
+            };
+            let yaw = rng.gen_range(-1.0..=1.0) * opts.perturb_yaw_rad;
+            let snap = ep.snapshot();
+            if ep.perturb(off, yaw).is_ok() {
+                let mut e2 = expert.clone();
+                let d2 = e2.decide(&ep).map_err(|e| err(format!("expert on a perturbed state: {e:#}")))?;
+                push(&ep, &d2, true, &mut rgb)?;
+            }
+            ep.restore(&snap).map_err(|e| err(e.to_string()))?;
+        }
+        ep.step(&d);
+    }
+    Ok(out)
+}
+
+/// What [`record`] did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RecordSummary {
+    /// Shards in the directory.
+    pub shards: u32,
+    /// Shards written by this call (the rest existed).
+    pub written: u32,
+    /// Samples in all shards.
+    pub samples: usize,
+    /// Of which perturbed recovery states.
+    pub perturbed: usize,
+}
+
+/// Records `opts` into `out`, skipping shards that already exist and read back.
+/// `progress(routes_done)` is called after each route.
+pub fn record(out: &Path, opts: &DemoOptions, mut progress: impl FnMut(u32)) -> Result<RecordSummary, DataError> {
+    if opts.routes == 0 || opts.shard_routes == 0 {
+        return Err(DataError::Options("--routes and --shard-routes must be at least 1".into()));
+    }
+    if opts.start.saturating_add(opts.routes) > opts.split.len() {
+        return Err(DataError::Options(format!(
+            "routes {}..{} exceed split {} ({} routes)",
+            opts.start,
+            opts.start + opts.routes,
+            opts.split,
+            opts.split.len()
+        )));
+    }
+    if !(0.0..=1.0).contains(&opts.perturb_prob) || opts.view_size == 0 {
+        return Err(DataError::Options("--perturb-prob must be in 0..1 and --view-size ≥ 1".into()));
+    }
+    std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
+    // The options file pins a directory to one recording: resuming with other
+    // options would mix two datasets.
+    let opath = out.join("options.json");
+    let otext = serde_json::to_string_pretty(opts).map_err(|e| io(&opath, e))?;
+    match std::fs::read_to_string(&opath) {
+        Ok(prev) => {
+            let prev: DemoOptions = serde_json::from_str(&prev)
+                .map_err(|e| DataError::OptionsMismatch { path: opath.clone(), message: e.to_string() })?;
+            if &prev != opts {
+                return Err(DataError::OptionsMismatch { path: opath, message: format!("{prev:?}") });
+            }
+        }
+        Err(_) => crate::fsutil::write_atomic(&opath, otext.as_bytes()).map_err(|e| io(&opath, e))?,
+    }
+    let catalog = Catalog::new();
+    let n_shards = opts.routes.div_ceil(opts.shard_routes);
+    let (mut written, mut samples, mut perturbed, mut done) = (0, 0, 0, 0);
+    for k in 0..n_shards {
+        let path = out.join(shard_name(k));
+        let lo = opts.start + k * opts.shard_routes;
+        let hi = (lo + opts.shard_routes).min(opts.start + opts.routes);
+        let existing = if path.exists() {
+            match read_shard(&path) {
+                Ok(s) => Some(s),
+                Err(e) => {
+                    tracing::warn!("rewriting unreadable shard {}: {e}", path.display());
+                    None
+                }
+            }
+        } else {
+            None
+        };
+        let shard = match existing {
+            Some(s) => s,
+            None => {
+                let mut s = Vec::new();
+                for i in lo..hi {
+                    s.extend(record_route(&catalog, opts, i)?);
+                    progress(done + i - lo + 1);
+                }
+                write_shard(&path, &s)?;
+                written += 1;
+                s
+            }
+        };
+        done += hi - lo;
+        progress(done);
+        samples += shard.len();
+        perturbed += shard.iter().filter(|s| s.perturbed).count();
+    }
+    let summary = RecordSummary { shards: n_shards, written, samples, perturbed };
+    let mpath = out.join(MANIFEST_FILE);
+    let m = serde_json::json!({"options": opts, "shards": n_shards, "samples": samples, "perturbed": perturbed});
+    crate::fsutil::write_atomic(&mpath, m.to_string().as_bytes()).map_err(|e| io(&mpath, e))?;
+    Ok(summary)
+}

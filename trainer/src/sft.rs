@@ -1,0 +1,673 @@
+//! Supervised fine-tuning (behaviour cloning) on expert demonstrations.
+//!
+//! Loss: mean NLL of the action tokens only (the prompt and image positions are
+//! masked, as the paper's SFT), see [`crate::train::action_loss`]. Optimiser:
+//! AdamW (decoupled weight decay on matrices only; norms and biases are not
+//! decayed) with linear warmup then cosine decay to `min_lr`, and global-norm
+//! gradient clipping. The optimiser is written here rather than taken from
+//! candle-nn because its moments must be saved and restored for `--resume`.
+//!
+//! **Order of samples.** Epoch `e` visits the training samples in a permutation
+//! drawn from `ChaCha8(seed, e)`; step `s` takes positions `s·B .. (s+1)·B` of the
+//! concatenated epochs. The order is thus a pure function of the seed, and a run
+//! resumed from a checkpoint at step `s` sees exactly the samples an uninterrupted
+//! run would have seen from there: none lost, none repeated.
+//!
+//! **Checkpoints.** `OUT/ckpt/` holds the weights (`model.safetensors`,
+//! `config.toml`), the AdamW moments (`optim.safetensors`) and `state.json` (step,
+//! loss history, options). It is written into `OUT/ckpt.tmp/` and swapped in by
+//! renames, so a kill at any moment leaves a whole checkpoint (`ckpt/`, or
+//! `ckpt.old/` during the swap).
+
+use crate::checkpoint;
+use crate::config::ModelConfig;
+use crate::demos::{DataError, Sample};
+use crate::llama::{Observation, Tokenizer};
+use crate::train::{action_loss, ActionBatch};
+use candle_core::{Device, Tensor, Var};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Hyper-parameters of a run (stored in the checkpoint; a resume must match).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SftOptions {
+    /// Optimiser steps.
+    pub steps: u64,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Final learning rate of the cosine.
+    pub min_lr: f64,
+    /// Linear warmup steps.
+    pub warmup_steps: u64,
+    /// AdamW β1.
+    pub beta1: f64,
+    /// AdamW β2.
+    pub beta2: f64,
+    /// AdamW ε.
+    pub eps: f64,
+    /// Decoupled weight decay (matrices only).
+    pub weight_decay: f64,
+    /// Global gradient-norm clip.
+    pub grad_clip: f64,
+    /// Seed of the initialisation and the sample order.
+    pub seed: u64,
+    /// Steps between checkpoints.
+    pub checkpoint_every: u64,
+    /// Every `val_every_route`-th route (route % n == n − 1) is held out for validation (0: none).
+    pub val_every_route: u32,
+    /// At most this many validation samples.
+    pub val_max: usize,
+}
+
+impl Default for SftOptions {
+    fn default() -> Self {
+        SftOptions {
+            steps: 1000,
+            batch_size: 8,
+            lr: 1e-3,
+            min_lr: 5e-5,
+            warmup_steps: 50,
+            beta1: 0.9,
+            beta2: 0.95,
+            eps: 1e-8,
+            weight_decay: 0.01,
+            grad_clip: 1.0,
+            seed: 0,
+            checkpoint_every: 100,
+            val_every_route: 10,
+            val_max: 64,
+        }
+    }
+}
+
+impl SftOptions {
+    /// Learning rate at `step` (0-based): linear warmup, then cosine to `min_lr`.
+    pub fn lr_at(&self, step: u64) -> f64 {
+        if step < self.warmup_steps {
+            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        let span = self.steps.saturating_sub(self.warmup_steps).max(1) as f64;
+        let t = ((step - self.warmup_steps) as f64 / span).min(1.0);
+        self.min_lr + 0.5 * (self.lr - self.min_lr) * (1.0 + (std::f64::consts::PI * t).cos())
+    }
+
+    fn validate(&self) -> Result<(), SftError> {
+        let bad = |m: &str| Err(SftError::Options(m.to_string()));
+        if self.steps == 0 || self.batch_size == 0 {
+            return bad("--steps and --batch-size must be at least 1");
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) || self.min_lr < 0.0 || self.min_lr > self.lr {
+            return bad("--lr must be > 0 and 0 ≤ --min-lr ≤ --lr");
+        }
+        if self.grad_clip.is_nan() || self.grad_clip <= 0.0 || self.checkpoint_every == 0 {
+            return bad("--grad-clip must be > 0 and --checkpoint-every ≥ 1");
+        }
+        Ok(())
+    }
+}
+
+/// Why SFT failed.
+#[derive(Debug, thiserror::Error)]
+pub enum SftError {
+    /// The options are unusable.
+    #[error("invalid SFT options: {0}")]
+    Options(String),
+    /// The demonstrations could not be read.
+    #[error(transparent)]
+    Data(#[from] DataError),
+    /// A demonstration does not fit the model (e.g. mosaic size).
+    #[error("demonstration {index} (route {route}, step {step}) does not fit the model: {message}")]
+    Sample {
+        /// Sample index.
+        index: usize,
+        /// Route.
+        route: u32,
+        /// Step.
+        step: u32,
+        /// What is wrong.
+        message: String,
+    },
+    /// The checkpoint to resume from is unusable or does not match.
+    #[error("cannot resume from {path}: {message}")]
+    Resume {
+        /// The checkpoint directory.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// Loading a checkpoint failed.
+    #[error(transparent)]
+    Load(#[from] checkpoint::LoadError),
+    /// Saving a checkpoint failed.
+    #[error(transparent)]
+    Save(#[from] checkpoint::SaveError),
+    /// The vocabulary could not be loaded.
+    #[error(transparent)]
+    Llama(#[from] crate::llama::LlamaError),
+    /// A batch could not be built.
+    #[error(transparent)]
+    Infer(#[from] crate::infer::InferError),
+    /// A tensor operation failed.
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// A file could not be written.
+    #[error("{path}: {message}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+    /// The loss became NaN or infinite.
+    #[error("the loss diverged (non-finite) at step {0}; lower --lr")]
+    Diverged(u64),
+}
+
+fn io(path: &Path, e: impl std::fmt::Display) -> SftError {
+    SftError::Io { path: path.to_path_buf(), message: e.to_string() }
+}
+
+/// The persistent part of a run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunState {
+    /// Options of the run.
+    pub options: SftOptions,
+    /// Optimiser steps done.
+    pub step: u64,
+    /// Training samples (after the validation hold-out).
+    pub train_samples: usize,
+    /// Loss of every step so far.
+    pub losses: Vec<f32>,
+    /// (step, validation loss) at each checkpoint.
+    pub val_losses: Vec<(u64, f32)>,
+    /// Wall seconds spent in steps so far (for reports only; it never steers training).
+    pub train_seconds: f64,
+}
+
+/// AdamW with its moments, keyed by variable name.
+pub struct AdamW {
+    vars: Vec<(String, Var, bool)>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+}
+
+impl AdamW {
+    /// Zero moments for every variable of `varmap` (sorted by name).
+    pub fn new(varmap: &candle_nn::VarMap) -> candle_core::Result<Self> {
+        let data = varmap.data().lock().expect("varmap lock");
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        let vars: Vec<(String, Var, bool)> =
+            names.iter().map(|n| ((*n).clone(), data[*n].clone(), data[*n].rank() >= 2)).collect();
+        let m = vars.iter().map(|(_, v, _)| v.zeros_like()).collect::<candle_core::Result<Vec<_>>>()?;
+        let v = vars.iter().map(|(_, v, _)| v.zeros_like()).collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(AdamW { vars, m, v })
+    }
+
+    /// One step on `grads` (clipped to `clip` in global norm) at learning rate `lr`;
+    /// `t` is the 1-based step count for bias correction. Returns the pre-clip norm.
+    pub fn step(
+        &mut self,
+        grads: &candle_core::backprop::GradStore,
+        o: &SftOptions,
+        lr: f64,
+        t: u64,
+    ) -> candle_core::Result<f32> {
+        let mut sq = 0f32;
+        let gs: Vec<Option<&Tensor>> = self.vars.iter().map(|(_, v, _)| grads.get(v.as_tensor())).collect();
+        for g in gs.iter().flatten() {
+            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()?;
+        }
+        let norm = sq.sqrt();
+        let scale = if norm.is_finite() && norm as f64 > o.grad_clip { o.grad_clip / norm as f64 } else { 1.0 };
+        let bc1 = 1.0 - o.beta1.powi(t as i32);
+        let bc2 = 1.0 - o.beta2.powi(t as i32);
+        for (i, g) in gs.into_iter().enumerate() {
+            let Some(g) = g else { continue };
+            let g = (g * scale)?;
+            let m = ((&self.m[i] * o.beta1)? + (&g * (1.0 - o.beta1))?)?;
+            let v = ((&self.v[i] * o.beta2)? + (g.sqr()? * (1.0 - o.beta2))?)?;
+            let (_, var, decay) = &self.vars[i];
+            let upd = ((&m / bc1)? / ((&v / bc2)?.sqrt()? + o.eps)?)?;
+            let mut w = var.as_tensor().clone();
+            if *decay && o.weight_decay > 0.0 {
+                w = (w * (1.0 - lr * o.weight_decay))?;
+            }
+            var.set(&(w - (upd * lr)?)?)?;
+            self.m[i] = m;
+            self.v[i] = v;
+        }
+        Ok(norm)
+    }
+
+    /// The moments as named tensors (`m.NAME`, `v.NAME`).
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::with_capacity(2 * self.vars.len());
+        for (i, (n, _, _)) in self.vars.iter().enumerate() {
+            out.push((format!("m.{n}"), self.m[i].clone()));
+            out.push((format!("v.{n}"), self.v[i].clone()));
+        }
+        out
+    }
+
+    /// Restores moments saved by [`AdamW::state`]; every one must be present with its shape.
+    pub fn load_state(&mut self, path: &Path, dev: &Device) -> Result<(), String> {
+        let bytes = std::fs::read(path).map_err(|e| e.to_string())?;
+        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| e.to_string())?;
+        for (i, (n, var, _)) in self.vars.iter().enumerate() {
+            for (k, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
+                let name = format!("{k}.{n}");
+                let view = st.tensor(&name).map_err(|_| format!("optimizer state lacks {name}"))?;
+                if view.shape() != var.dims() {
+                    return Err(format!(
+                        "optimizer tensor {name} has shape {:?}, model {:?}",
+                        view.shape(),
+                        var.dims()
+                    ));
+                }
+                let vals: Vec<f32> =
+                    view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+                *slot = Tensor::from_vec(vals, var.dims(), dev).map_err(|e| e.to_string())?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Splits samples into (train, validation) by route (see [`SftOptions::val_every_route`]).
+pub fn split_samples(samples: Vec<Sample>, o: &SftOptions) -> (Vec<Sample>, Vec<Sample>) {
+    if o.val_every_route == 0 {
+        return (samples, Vec::new());
+    }
+    let n = o.val_every_route;
+    let (mut val, train): (Vec<Sample>, Vec<Sample>) = samples.into_iter().partition(|s| s.route % n == n - 1);
+    // Validation on the expert's own states only, a fixed spread-out subset.
+    val.retain(|s| !s.perturbed);
+    if val.len() > o.val_max && o.val_max > 0 {
+        let stride = val.len() as f64 / o.val_max as f64;
+        val = (0..o.val_max).map(|i| val[(i as f64 * stride) as usize].clone()).collect();
+    }
+    if train.is_empty() {
+        // Too few routes to hold any out: train on everything.
+        return (val, Vec::new());
+    }
+    (train, val)
+}
+
+/// Sample indices of step `step`: positions `step·B..(step+1)·B` of the seeded
+/// epoch permutations of `n` samples.
+pub fn batch_indices(n: usize, batch: usize, seed: u64, step: u64) -> Vec<usize> {
+    let mut out = Vec::with_capacity(batch);
+    let mut cached: Option<(u64, Vec<usize>)> = None;
+    for p in step * batch as u64..(step + 1) * batch as u64 {
+        let epoch = p / n as u64;
+        if cached.as_ref().is_none_or(|(e, _)| *e != epoch) {
+            let mut perm: Vec<usize> = (0..n).collect();
+            let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ epoch);
+            perm.shuffle(&mut rng);
+            cached = Some((epoch, perm));
+        }
+        out.push(cached.as_ref().map(|(_, p2)| p2[(p % n as u64) as usize]).unwrap_or(0));
+    }
+    out
+}
+
+fn observation(s: &Sample) -> Result<Observation, DataError> {
+    let (rgb, width, height) = s.decode_rgb()?;
+    Ok(Observation { rgb, width, height, hint: s.hint, description: s.description.clone() })
+}
+
+/// Builds the batch of `idx`.
+pub fn make_batch(
+    model: &crate::TinyVla,
+    tok: &Tokenizer,
+    samples: &[Sample],
+    idx: &[usize],
+    dev: &Device,
+) -> Result<ActionBatch, SftError> {
+    let mut obs = Vec::with_capacity(idx.len());
+    let mut acts = Vec::with_capacity(idx.len());
+    for &i in idx {
+        let s = &samples[i];
+        let o = observation(s).map_err(|e| SftError::Sample {
+            index: i,
+            route: s.route,
+            step: s.step,
+            message: e.to_string(),
+        })?;
+        obs.push(o);
+        acts.push(s.action.clone());
+    }
+    ActionBatch::new(model, tok, &obs, &acts, dev).map_err(|e| match e {
+        crate::infer::InferError::Mosaic(m) => SftError::Sample {
+            index: idx[0],
+            route: samples[idx[0]].route,
+            step: samples[idx[0]].step,
+            message: m.to_string(),
+        },
+        e => e.into(),
+    })
+}
+
+/// Mean action loss over `samples` (no gradients), in batches of `batch`.
+pub fn mean_loss(
+    model: &crate::TinyVla,
+    tok: &Tokenizer,
+    samples: &[Sample],
+    batch: usize,
+    dev: &Device,
+) -> Result<f32, SftError> {
+    let (mut sum, mut n) = (0f64, 0usize);
+    for chunk in (0..samples.len()).collect::<Vec<_>>().chunks(batch.max(1)) {
+        let b = make_batch(model, tok, samples, chunk, dev)?;
+        let l = action_loss(model, &b)?.detach().to_scalar::<f32>()?;
+        sum += l as f64 * chunk.len() as f64;
+        n += chunk.len();
+    }
+    Ok(if n == 0 { f32::NAN } else { (sum / n as f64) as f32 })
+}
+
+/// Directory names inside a run.
+pub const CKPT_DIR: &str = "ckpt";
+const CKPT_TMP: &str = "ckpt.tmp";
+const CKPT_OLD: &str = "ckpt.old";
+/// Optimiser state file inside a checkpoint.
+pub const OPTIM_FILE: &str = "optim.safetensors";
+/// Run state file inside a checkpoint.
+pub const STATE_FILE: &str = "state.json";
+
+/// The checkpoint to resume from in `out`, if any (`ckpt/`, else a `ckpt.old/` left by a kill mid-swap).
+pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
+    [CKPT_DIR, CKPT_OLD].iter().map(|d| out.join(d)).find(|d| d.join(STATE_FILE).is_file())
+}
+
+fn save_checkpoint(
+    out: &Path,
+    cfg: &ModelConfig,
+    varmap: &candle_nn::VarMap,
+    opt: &AdamW,
+    state: &RunState,
+) -> Result<(), SftError> {
+    let tmp = out.join(CKPT_TMP);
+    let _ = std::fs::remove_dir_all(&tmp);
+    checkpoint::save(&tmp, cfg, varmap)?;
+    let st = opt.state();
+    let opath = tmp.join(OPTIM_FILE);
+    let bytes = safetensors::serialize(st.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| io(&opath, e))?;
+    crate::fsutil::write_atomic(&opath, &bytes).map_err(|e| io(&opath, e))?;
+    let spath = tmp.join(STATE_FILE);
+    let js = serde_json::to_vec(state).map_err(|e| io(&spath, e))?;
+    crate::fsutil::write_atomic(&spath, &js).map_err(|e| io(&spath, e))?;
+    let (cur, old) = (out.join(CKPT_DIR), out.join(CKPT_OLD));
+    let _ = std::fs::remove_dir_all(&old);
+    if cur.exists() {
+        std::fs::rename(&cur, &old).map_err(|e| io(&cur, e))?;
+    }
+    std::fs::rename(&tmp, &cur).map_err(|e| io(&cur, e))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
+
+/// Progress of one step, for the caller's progress bar.
+#[derive(Debug, Clone, Copy)]
+pub struct StepInfo {
+    /// Steps done.
+    pub step: u64,
+    /// Total steps.
+    pub steps: u64,
+    /// Loss of this step.
+    pub loss: f32,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f32,
+    /// Seconds of this step.
+    pub seconds: f64,
+}
+
+/// The result of a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct SftReport {
+    /// Final state (options, losses, …).
+    pub state: RunState,
+    /// Step the run started at (0, or the resumed step).
+    pub resumed_from: u64,
+    /// Validation samples.
+    pub val_samples: usize,
+    /// Final validation loss.
+    pub final_val_loss: Option<f32>,
+    /// Mean of the last 50 training losses.
+    pub final_train_loss: f32,
+    /// Mean seconds per step in this invocation.
+    pub step_seconds: f64,
+    /// Samples per second in this invocation.
+    pub samples_per_second: f64,
+}
+
+/// Runs SFT: from `init` (a checkpoint) or a fresh seeded init of `cfg`, or from
+/// the run's own checkpoint when `resume`. Writes checkpoints into `out`.
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    cfg: &ModelConfig,
+    samples: Vec<Sample>,
+    out: &Path,
+    o: &SftOptions,
+    init: Option<&Path>,
+    resume: bool,
+    dev: &Device,
+    mut on_step: impl FnMut(&StepInfo),
+) -> Result<(SftReport, crate::init::VarModel), SftError> {
+    o.validate()?;
+    if samples.is_empty() {
+        return Err(SftError::Data(DataError::Empty(out.to_path_buf())));
+    }
+    std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
+    let (train, val) = split_samples(samples, o);
+    let tok = Tokenizer::for_config(cfg)?;
+    let (vm, mut opt, mut state) = match (resume, latest_checkpoint(out)) {
+        (true, Some(ck)) => {
+            let rerr = |m: String| SftError::Resume { path: ck.clone(), message: m };
+            let ccfg = ModelConfig::from_file(&ck.join(checkpoint::CONFIG_FILE)).map_err(|e| rerr(e.to_string()))?;
+            if &ccfg != cfg {
+                return Err(rerr("the checkpoint's model config differs from --config".into()));
+            }
+            let (_, vm) = checkpoint::load(&ck, dev)?;
+            let st: RunState = serde_json::from_slice(
+                &std::fs::read(ck.join(STATE_FILE)).map_err(|e| rerr(format!("{STATE_FILE}: {e}")))?,
+            )
+            .map_err(|e| rerr(format!("{STATE_FILE}: {e}")))?;
+            if st.options != *o {
+                return Err(rerr(format!("the run was started with other options: {:?}", st.options)));
+            }
+            if st.train_samples != train.len() {
+                return Err(rerr(format!(
+                    "the run was started on {} training samples, the data now has {}",
+                    st.train_samples,
+                    train.len()
+                )));
+            }
+            let mut opt = AdamW::new(&vm.varmap)?;
+            opt.load_state(&ck.join(OPTIM_FILE), dev).map_err(rerr)?;
+            (vm, opt, st)
+        }
+        (true, None) => {
+            return Err(SftError::Resume { path: out.join(CKPT_DIR), message: "no checkpoint to resume from".into() })
+        }
+        (false, existing) => {
+            if let Some(ck) = existing {
+                return Err(SftError::Resume {
+                    path: ck,
+                    message: "the output already holds a run; pass --resume to continue it or choose another --out"
+                        .into(),
+                });
+            }
+            let vm = match init {
+                Some(p) => {
+                    let (icfg, vm) = checkpoint::load(p, dev)?;
+                    if &icfg != cfg {
+                        return Err(SftError::Options(format!("--init {} has another model config", p.display())));
+                    }
+                    vm
+                }
+                None => crate::init::init(cfg, o.seed, dev)?,
+            };
+            let opt = AdamW::new(&vm.varmap)?;
+            let st = RunState {
+                options: o.clone(),
+                step: 0,
+                train_samples: train.len(),
+                losses: Vec::new(),
+                val_losses: Vec::new(),
+                train_seconds: 0.0,
+            };
+            (vm, opt, st)
+        }
+    };
+    // Fail early on a sample that does not fit the model rather than mid-run.
+    make_batch(&vm.model, &tok, &train, &[0], dev)?;
+    let resumed_from = state.step;
+    let t_start = std::time::Instant::now();
+    while state.step < o.steps {
+        let t0 = std::time::Instant::now();
+        let idx = batch_indices(train.len(), o.batch_size, o.seed, state.step);
+        let batch = make_batch(&vm.model, &tok, &train, &idx, dev)?;
+        let loss = action_loss(&vm.model, &batch)?;
+        let lv = loss.to_scalar::<f32>()?;
+        if !lv.is_finite() {
+            return Err(SftError::Diverged(state.step));
+        }
+        let grads = loss.backward()?;
+        let lr = o.lr_at(state.step);
+        let grad_norm = opt.step(&grads, o, lr, state.step + 1)?;
+        state.step += 1;
+        state.losses.push(lv);
+        let dt = t0.elapsed().as_secs_f64();
+        state.train_seconds += dt;
+        on_step(&StepInfo { step: state.step, steps: o.steps, loss: lv, lr, grad_norm, seconds: dt });
+        if state.step % o.checkpoint_every == 0 || state.step == o.steps {
+            if !val.is_empty() {
+                let vl = mean_loss(&vm.model, &tok, &val, o.batch_size, dev)?;
+                state.val_losses.push((state.step, vl));
+            }
+            save_checkpoint(out, cfg, &vm.varmap, &opt, &state)?;
+        }
+    }
+    let done = state.step - resumed_from;
+    let secs = t_start.elapsed().as_secs_f64();
+    let tail = &state.losses[state.losses.len().saturating_sub(50)..];
+    let report = SftReport {
+        resumed_from,
+        val_samples: val.len(),
+        final_val_loss: state.val_losses.last().map(|x| x.1),
+        final_train_loss: tail.iter().sum::<f32>() / tail.len().max(1) as f32,
+        step_seconds: if done > 0 { secs / done as f64 } else { 0.0 },
+        samples_per_second: if secs > 0.0 { (done as usize * o.batch_size) as f64 / secs } else { 0.0 },
+        state,
+    };
+    Ok((report, vm))
+}
+
+/// Draws the loss curves (training loss, its moving average, validation points)
+/// as a PNG, log-scaled in y.
+pub fn plot_losses(path: &Path, losses: &[f32], val: &[(u64, f32)]) -> Result<(), SftError> {
+    let (w, h) = (900u32, 450u32);
+    let (ml, mr, mt, mb) = (50i64, 20i64, 20i64, 40i64);
+    let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
+    let vals: Vec<f32> =
+        losses.iter().chain(val.iter().map(|v| &v.1)).copied().filter(|v| v.is_finite() && *v > 0.0).collect();
+    if vals.is_empty() {
+        return Err(io(path, "no finite loss to plot"));
+    }
+    let lo = vals.iter().copied().fold(f32::INFINITY, f32::min).ln();
+    let hi = vals.iter().copied().fold(f32::NEG_INFINITY, f32::max).ln().max(lo + 1e-3);
+    let n = losses.len().max(1) as f64;
+    let px = |i: f64| ml + ((i / n) * (w as i64 - ml - mr) as f64) as i64;
+    let py = |v: f32| mt + (((hi - v.max(1e-12).ln()) / (hi - lo)) as f64 * (h as i64 - mt - mb) as f64) as i64;
+    let mut put = |x: i64, y: i64, c: [u8; 3]| {
+        if x >= 0 && y >= 0 && (x as u32) < w && (y as u32) < h {
+            img.put_pixel(x as u32, y as u32, image::Rgb(c));
+        }
+    };
+    // Axes and decade grid lines (log scale).
+    for x in ml..(w as i64 - mr) {
+        put(x, h as i64 - mb, [0, 0, 0]);
+    }
+    for y in mt..=(h as i64 - mb) {
+        put(ml, y, [0, 0, 0]);
+    }
+    let mut d = lo.exp().log10().floor() as i32;
+    while (10f32.powi(d)).ln() <= hi {
+        let y = py(10f32.powi(d));
+        if y >= mt {
+            for x in (ml..(w as i64 - mr)).step_by(4) {
+                put(x, y, [200, 200, 200]);
+            }
+        }
+        d += 1;
+    }
+    let mut line = |pts: &[(i64, i64)], c: [u8; 3]| {
+        for p in pts.windows(2) {
+            let (dx, dy) = (p[1].0 - p[0].0, p[1].1 - p[0].1);
+            let k = dx.abs().max(dy.abs()).max(1);
+            for t in 0..=k {
+                put(p[0].0 + dx * t / k, p[0].1 + dy * t / k, c);
+            }
+        }
+    };
+    let raw: Vec<(i64, i64)> = losses.iter().enumerate().map(|(i, &l)| (px(i as f64), py(l))).collect();
+    line(&raw, [170, 200, 255]);
+    let mut ema = Vec::with_capacity(losses.len());
+    let mut e = losses.first().copied().unwrap_or(0.0);
+    for (i, &l) in losses.iter().enumerate() {
+        e = 0.95 * e + 0.05 * l;
+        ema.push((px(i as f64), py(e)));
+    }
+    line(&ema, [0, 60, 200]);
+    let vpts: Vec<(i64, i64)> = val.iter().map(|&(s, l)| (px(s as f64), py(l))).collect();
+    line(&vpts, [220, 80, 0]);
+    for &(x, y) in &vpts {
+        for dx in -3..=3 {
+            for dy in -3..=3 {
+                put(x + dx, y + dy, [220, 80, 0]);
+            }
+        }
+    }
+    let mut buf = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut buf, image::ImageFormat::Png).map_err(|e| io(path, e))?;
+    crate::fsutil::write_atomic(path, buf.get_ref()).map_err(|e| io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedule_warms_up_then_decays() {
+        let o = SftOptions { steps: 100, warmup_steps: 10, lr: 1e-3, min_lr: 1e-5, ..Default::default() };
+        assert!((o.lr_at(0) - 1e-4).abs() < 1e-12);
+        assert!((o.lr_at(9) - 1e-3).abs() < 1e-12);
+        assert!((o.lr_at(10) - 1e-3).abs() < 1e-12);
+        assert!(o.lr_at(55) < o.lr_at(30));
+        assert!((o.lr_at(100) - 1e-5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn batches_cover_each_epoch_once_and_are_seeded() {
+        let n = 13;
+        let mut seen = vec![0; n];
+        // 13 samples × 2 epochs = 26 positions = 13 steps of 2.
+        for s in 0..13 {
+            for i in batch_indices(n, 2, 5, s) {
+                seen[i] += 1;
+            }
+        }
+        assert!(seen.iter().all(|&c| c == 2), "{seen:?}");
+        assert_eq!(batch_indices(n, 4, 5, 3), batch_indices(n, 4, 5, 3));
+        assert_ne!(batch_indices(n, 4, 5, 0), batch_indices(n, 4, 6, 0));
+    }
+}
