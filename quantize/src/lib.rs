@@ -12,6 +12,7 @@
 #![warn(missing_docs)]
 
 pub mod modeldir;
+pub mod report;
 
 use aerodpo_runtime::gguf::{GgufError, GgufHeader};
 use serde::Serialize;

@@ -141,6 +141,43 @@ fn cli_rejects_unknown_type_and_explains() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("q3_x") && err.contains("q8_0"), "{err}");
-    let out = Command::new(env!("CARGO_BIN_EXE_aerodpo-quantize")).arg("report").output().unwrap();
-    assert_eq!(out.status.code(), Some(2));
+    let out = Command::new(env!("CARGO_BIN_EXE_aerodpo-quantize"))
+        .args(["report", "--model", "/nonexistent/model-dir", "--observations", "2"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/nonexistent/model-dir"), "{err}");
+}
+
+#[test]
+fn report_judges_forms_by_their_actions() {
+    use aerodpo_quantize::report::{quality_report, ReportConfig};
+    use aerodpo_sim::Split;
+    let cfg = ReportConfig {
+        model: fixture(),
+        types: vec![QuantType::Q8_0, QuantType::Q4KM],
+        observations: 12,
+        observation_split: Split::Seen,
+        view_size: 96,
+        episodes: 1,
+        split: Split::Seen,
+        threads: Some(1),
+    };
+    let r = quality_report(&cfg).unwrap();
+    assert_eq!(r.observations, 12);
+    let names: Vec<&str> = r.forms.iter().map(|f| f.form.as_str()).collect();
+    assert_eq!(names, ["reference", "q8_0", "q4_k_m"]);
+    // The reference agrees with itself exactly.
+    assert_eq!(r.forms[0].agreement, 1.0);
+    assert_eq!(r.forms[0].mean_abs_dbin, [0.0; 3]);
+    for f in &r.forms {
+        assert!((0.0..=1.0).contains(&f.agreement));
+        assert!(f.latency_ms_median > 0.0);
+        let cl = f.closed_loop.as_ref().unwrap();
+        assert_eq!(cl.episodes, 1);
+    }
+    assert!(r.forms[1].model_bytes < r.forms[0].model_bytes / 3);
+    assert!(r.forms[2].model_bytes < r.forms[1].model_bytes);
+    assert!(r.table().contains("| q8_0 |"));
 }

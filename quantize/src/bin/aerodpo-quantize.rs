@@ -1,6 +1,7 @@
 //! `aerodpo-quantize`: GGUF quantization through llama.cpp, judged by what the policy does.
 
 use aerodpo_quantize::modeldir::quantize_model_dir;
+use aerodpo_quantize::report::{quality_report, ReportConfig};
 use aerodpo_quantize::{parse_types, quantize_file, QuantType};
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -63,12 +64,38 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// NOT BUILT YET: per-type action agreement, |Δbin|, latency and closed-loop
-    /// SR/CR on observations recorded from the world. Exits with status 2.
+    /// Judge quantized forms by what the policy does: on N observations recorded
+    /// from the world (the expert's flights, fixed for a given split), each form's
+    /// action agreement with the unquantized model, mean |Δbin| per axis, file size
+    /// and decision latency; with --episodes, closed-loop SR/CR per form.
     Report {
-        /// Arguments of the future report.
-        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
-        rest: Vec<String>,
+        /// The unquantized model directory (model.gguf + mmproj.gguf).
+        #[arg(long)]
+        model: PathBuf,
+        /// Comma-separated types to judge, e.g. f16,q8_0,q4_k_m.
+        #[arg(long, default_value = "f16,q8_0,q4_k_m")]
+        types: String,
+        /// Observations to compare on.
+        #[arg(long, default_value_t = 200)]
+        observations: usize,
+        /// Split the observations are recorded on.
+        #[arg(long, default_value = "seen")]
+        observation_split: aerodpo_sim::Split,
+        /// View size of the model's mosaic (96 for the tiny model, 384 for the real one).
+        #[arg(long, default_value_t = 96)]
+        view_size: u32,
+        /// Closed-loop episodes per form (0 = none).
+        #[arg(long, default_value_t = 0)]
+        episodes: u32,
+        /// Split of the closed-loop episodes.
+        #[arg(long, default_value = "seen")]
+        split: aerodpo_sim::Split,
+        /// Decoder threads (default: physical cores).
+        #[arg(long)]
+        threads: Option<u32>,
+        /// Print the report as JSON on stdout (else a Markdown table).
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -90,11 +117,40 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Some(Cmd::Report { .. }) => {
-            eprintln!(
-                "aerodpo-quantize report: NOT BUILT YET (needs the world and a trained policy); nothing was done."
-            );
-            Ok(ExitCode::from(2))
+        Some(Cmd::Report {
+            model,
+            types,
+            observations,
+            observation_split,
+            view_size,
+            episodes,
+            split,
+            threads,
+            json,
+        }) => {
+            if observations == 0 {
+                bail!("--observations must be at least 1");
+            }
+            if view_size == 0 || view_size > 1024 {
+                bail!("--view-size {view_size} is outside 1..=1024");
+            }
+            let cfg = ReportConfig {
+                model,
+                types: parse_types(&types)?,
+                observations,
+                observation_split,
+                view_size,
+                episodes,
+                split,
+                threads,
+            };
+            let r = quality_report(&cfg)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                print!("{}", r.table());
+            }
+            Ok(ExitCode::SUCCESS)
         }
         None => {
             let f = cli.file;
