@@ -451,6 +451,8 @@ pub struct SftReport {
 
 /// Runs SFT: from `init` (a checkpoint) or a fresh seeded init of `cfg`, or from
 /// the run's own checkpoint when `resume`. Writes checkpoints into `out`.
+/// `on_step` returns `false` to stop after the current step (a checkpoint is
+/// written first, as at an interruption the run is resumed from).
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     cfg: &ModelConfig,
@@ -460,7 +462,7 @@ pub fn run(
     init: Option<&Path>,
     resume: bool,
     dev: &Device,
-    mut on_step: impl FnMut(&StepInfo),
+    mut on_step: impl FnMut(&StepInfo) -> bool,
 ) -> Result<(SftReport, crate::init::VarModel), SftError> {
     o.validate()?;
     if samples.is_empty() {
@@ -548,13 +550,16 @@ pub fn run(
         state.losses.push(lv);
         let dt = t0.elapsed().as_secs_f64();
         state.train_seconds += dt;
-        on_step(&StepInfo { step: state.step, steps: o.steps, loss: lv, lr, grad_norm, seconds: dt });
-        if state.step % o.checkpoint_every == 0 || state.step == o.steps {
+        let go_on = on_step(&StepInfo { step: state.step, steps: o.steps, loss: lv, lr, grad_norm, seconds: dt });
+        if !go_on || state.step % o.checkpoint_every == 0 || state.step == o.steps {
             if !val.is_empty() {
                 let vl = mean_loss(&vm.model, &tok, &val, o.batch_size, dev)?;
                 state.val_losses.push((state.step, vl));
             }
             save_checkpoint(out, cfg, &vm.varmap, &opt, &state)?;
+        }
+        if !go_on {
+            break;
         }
     }
     let done = state.step - resumed_from;

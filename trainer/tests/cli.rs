@@ -57,16 +57,16 @@ fn bad_inputs_are_errors_not_panics() {
 }
 
 #[test]
-fn planned_subcommands_say_not_built_and_exit_2() {
+fn every_subcommand_is_listed_and_needs_its_arguments() {
     for sub in ["demos", "sft", "eval"] {
         let out = train().arg(sub).output().unwrap();
-        assert_eq!(out.status.code(), Some(2), "{sub}");
-        assert!(String::from_utf8_lossy(&out.stderr).contains("not built yet"), "{sub}");
+        assert_eq!(out.status.code(), Some(2), "{sub}"); // clap: required arguments missing
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--"), "{sub}");
     }
     let out = train().arg("--help").output().unwrap();
     assert!(out.status.success());
     let help = String::from_utf8_lossy(&out.stdout);
-    for sub in ["init", "export", "parity", "bench"] {
+    for sub in ["init", "export", "parity", "bench", "demos", "sft", "eval"] {
         assert!(help.contains(sub), "{help}");
     }
 }

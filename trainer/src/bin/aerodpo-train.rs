@@ -517,6 +517,14 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     s.grad_norm,
                     batch_size as f64 / s.seconds.max(1e-9)
                 ));
+                // Without a terminal the bar is hidden: log a line now and then for nohup logs.
+                if bar.is_hidden() && (s.step % 50 == 0 || s.step == s.steps) {
+                    eprintln!(
+                        "sft step {}/{} loss {e:.4} lr {:.2e} |g| {:.2} {:.2} s/step",
+                        s.step, s.steps, s.lr, s.grad_norm, s.seconds
+                    );
+                }
+                true
             })?;
             bar.finish_and_clear();
             sft::plot_losses(&out.join("loss.png"), &report.state.losses, &report.state.val_losses)?;

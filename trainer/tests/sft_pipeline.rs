@@ -1,0 +1,213 @@
+//! Demonstrations → SFT → export → eval on tiny data: resumable and deterministic
+//! recording, resumed training identical to an uninterrupted run, loss that falls,
+//! clear errors on bad input, and eval's JSON in the shape of `aerodpo-sim fly`.
+
+mod common;
+
+use aerodpo_sim::{Catalog, GreedyDirection, Split};
+use aerodpo_trainer::demos::{self, DataError, DemoOptions};
+use aerodpo_trainer::sft::{self, SftError, SftOptions};
+use aerodpo_trainer::ModelConfig;
+use candle_core::Device;
+use std::path::Path;
+use std::process::Command;
+
+fn opts(routes: u32, seed: u64) -> DemoOptions {
+    DemoOptions { routes, shard_routes: 1, perturb_prob: 0.4, seed, ..Default::default() }
+}
+
+fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    demos::shard_files(dir)
+        .unwrap()
+        .into_iter()
+        .map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).unwrap()))
+        .collect()
+}
+
+fn fixture_cfg() -> ModelConfig {
+    ModelConfig::from_file(&common::repo().join("configs/fixture.toml")).unwrap()
+}
+
+#[test]
+fn demos_are_deterministic_and_resume_without_loss_or_duplicates() {
+    let t = tempfile::tempdir().unwrap();
+    let (a, b) = (t.path().join("a"), t.path().join("b"));
+    let s = demos::record(&a, &opts(3, 7), |_| {}).unwrap();
+    assert_eq!((s.shards, s.written), (3, 3));
+    assert!(s.perturbed > 0 && s.perturbed < s.samples, "{s:?}");
+    let full = files(&a);
+    // A "killed" recording: shard 1 never written, shard 2 truncated mid-write.
+    demos::record(&b, &opts(3, 7), |_| {}).unwrap();
+    std::fs::remove_file(b.join(demos::shard_name(1))).unwrap();
+    let p2 = b.join(demos::shard_name(2));
+    let bytes = std::fs::read(&p2).unwrap();
+    std::fs::write(&p2, &bytes[..bytes.len() / 2]).unwrap();
+    assert!(matches!(demos::read_dir(&b), Err(DataError::Corrupt { .. })));
+    let s2 = demos::record(&b, &opts(3, 7), |_| {}).unwrap();
+    assert_eq!(s2.written, 2, "only the missing and the corrupt shard are recorded again");
+    assert_eq!(files(&b), full, "resumed bytes equal an uninterrupted run");
+    // Every (route, step, perturbed) appears once per recorded state; routes 0..3 all present.
+    let samples = demos::read_dir(&b).unwrap();
+    assert_eq!(samples.len(), s.samples);
+    let routes: std::collections::BTreeSet<u32> = samples.iter().map(|s| s.route).collect();
+    assert_eq!(routes.into_iter().collect::<Vec<_>>(), vec![0, 1, 2]);
+    let expert: Vec<(u32, u32)> = samples.iter().filter(|s| !s.perturbed).map(|s| (s.route, s.step)).collect();
+    let mut dedup = expert.clone();
+    dedup.dedup();
+    assert_eq!(expert, dedup, "one expert sample per step");
+    // HF datasets image convention and valid PNG mosaics of the contract size.
+    let (rgb, w, h) = samples[0].decode_rgb().unwrap();
+    assert_eq!((w, h, rgb.len()), (96, 192, 96 * 192 * 3));
+    assert!(samples.iter().all(|s| s.action.parse::<aerodpo_core::Decision>().is_ok()));
+    // Another seed perturbs differently; other options in the same directory are refused.
+    let c = t.path().join("c");
+    demos::record(&c, &opts(1, 8), |_| {}).unwrap();
+    assert_ne!(files(&c)[0].1, full[0].1);
+    assert!(matches!(demos::record(&a, &opts(3, 8), |_| {}), Err(DataError::OptionsMismatch { .. })));
+}
+
+#[test]
+fn bad_data_gives_clear_errors() {
+    let t = tempfile::tempdir().unwrap();
+    let e = demos::read_dir(t.path()).unwrap_err();
+    assert!(matches!(e, DataError::Empty(_)) && e.to_string().contains("no demonstrations"), "{e}");
+    let p = t.path().join(demos::shard_name(0));
+    std::fs::write(&p, b"PAR1 definitely not parquet").unwrap();
+    let e = demos::read_dir(t.path()).unwrap_err();
+    assert!(e.to_string().contains("demos-00000.parquet"), "{e}");
+    assert!(matches!(demos::read_dir(&t.path().join("missing")), Err(DataError::Io { .. })));
+    // Out-of-range routes and empty requests.
+    let e = demos::record(&t.path().join("x"), &DemoOptions { start: 1999, routes: 5, ..opts(1, 0) }, |_| {});
+    assert!(matches!(e, Err(DataError::Options(_))));
+    // An empty dataset refused by SFT.
+    let e = sft::run(
+        &fixture_cfg(),
+        vec![],
+        &t.path().join("r"),
+        &SftOptions::default(),
+        None,
+        false,
+        &Device::Cpu,
+        |_| true,
+    );
+    assert!(matches!(e, Err(SftError::Data(DataError::Empty(_)))));
+}
+
+fn small_opts(steps: u64) -> SftOptions {
+    SftOptions {
+        steps,
+        batch_size: 4,
+        lr: 3e-3,
+        warmup_steps: 2,
+        checkpoint_every: 2,
+        val_every_route: 0,
+        ..Default::default()
+    }
+}
+
+fn weights(dir: &Path) -> Vec<u8> {
+    std::fs::read(dir.join(sft::CKPT_DIR).join("model.safetensors")).unwrap()
+}
+
+#[test]
+fn resumed_training_equals_an_uninterrupted_run_and_mismatches_are_refused() {
+    let t = tempfile::tempdir().unwrap();
+    let data = t.path().join("data");
+    demos::record(&data, &opts(1, 3), |_| {}).unwrap();
+    let samples = demos::read_dir(&data).unwrap();
+    let cfg = fixture_cfg();
+    let dev = Device::Cpu;
+    let o = small_opts(6);
+    let straight = t.path().join("straight");
+    let (r, _) = sft::run(&cfg, samples.clone(), &straight, &o, None, false, &dev, |_| true).unwrap();
+    assert_eq!(r.state.step, 6);
+    // Interrupted after step 3 (a checkpoint is written there), then resumed.
+    let split = t.path().join("split");
+    let (r1, _) = sft::run(&cfg, samples.clone(), &split, &o, None, false, &dev, |s| s.step < 3).unwrap();
+    assert_eq!(r1.state.step, 3);
+    let e = sft::run(&cfg, samples.clone(), &split, &o, None, false, &dev, |_| true).unwrap_err();
+    assert!(e.to_string().contains("--resume"), "{e}");
+    let (r2, _) = sft::run(&cfg, samples.clone(), &split, &o, None, true, &dev, |_| true).unwrap();
+    assert_eq!((r2.resumed_from, r2.state.step), (3, 6));
+    assert_eq!(r2.state.losses, r.state.losses, "same samples in the same order");
+    assert!(weights(&split) == weights(&straight), "resumed weights equal the uninterrupted run's");
+    // Resuming with other options, other data or another model config is refused.
+    let e = sft::run(&cfg, samples.clone(), &split, &small_opts(8), None, true, &dev, |_| true).unwrap_err();
+    assert!(matches!(e, SftError::Resume { .. }), "{e}");
+    let e = sft::run(&cfg, samples[1..].to_vec(), &split, &o, None, true, &dev, |_| true).unwrap_err();
+    assert!(e.to_string().contains("training samples"), "{e}");
+    let mut other = cfg.clone();
+    other.text.intermediate_size += 32;
+    let e = sft::run(&other, samples, &split, &o, None, true, &dev, |_| true).unwrap_err();
+    assert!(e.to_string().contains("model config"), "{e}");
+    let e = sft::run(&cfg, vec![], &t.path().join("none"), &o, None, true, &dev, |_| true).unwrap_err();
+    assert!(matches!(e, SftError::Data(_)), "{e}");
+}
+
+#[test]
+fn sft_cli_learns_exports_and_eval_prints_the_fly_report_shape() {
+    let t = tempfile::tempdir().unwrap();
+    let data = t.path().join("data");
+    let bin = env!("CARGO_BIN_EXE_aerodpo-train");
+    let out = Command::new(bin)
+        .args(["demos", "--routes", "2", "--shard-routes", "1", "--json", "--out"])
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let run = t.path().join("run");
+    let out = Command::new(bin)
+        .args(["sft", "--config"])
+        .arg(common::repo().join("configs/fixture.toml"))
+        .args(["--steps", "40", "--batch-size", "4", "--lr", "3e-3", "--warmup", "4", "--checkpoint-every", "20"])
+        .args(["--val-every-route", "0", "--dtype", "f32", "--json", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("metrics.json")).unwrap()).unwrap();
+    let losses: Vec<f32> = {
+        let st: sft::RunState =
+            serde_json::from_slice(&std::fs::read(run.join("ckpt").join(sft::STATE_FILE)).unwrap()).unwrap();
+        st.losses
+    };
+    let head = losses[..5].iter().sum::<f32>() / 5.0;
+    let tail = losses[35..].iter().sum::<f32>() / 5.0;
+    assert!(tail < 0.5 * head, "loss falls: first {head}, last {tail}");
+    assert_eq!(m["steps"], 40);
+    assert!(std::fs::metadata(run.join("loss.png")).unwrap().len() > 1000);
+    // The exported model flies in the world through the runtime.
+    let plots = t.path().join("plots");
+    let out = Command::new(bin)
+        .args(["eval", "--split", "seen", "--episodes", "2", "--json", "--model"])
+        .arg(run.join("model"))
+        .arg("--plot")
+        .arg(&plots)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let report: aerodpo_sim::EvalReport = serde_json::from_value(got.clone()).unwrap();
+    assert_eq!((report.split, report.episodes), (Split::Seen, 2));
+    assert!((report.sr + report.cr + report.ncf - 1.0).abs() < 1e-9);
+    let (reference, _) =
+        aerodpo_sim::evaluate(&Catalog::new(), Split::Seen, 1, &mut GreedyDirection, |_, _| {}).unwrap();
+    let keys = |v: &serde_json::Value| v.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
+    assert_eq!(keys(&got), keys(&serde_json::to_value(&reference).unwrap()));
+    assert_eq!(std::fs::read_dir(&plots).unwrap().count(), 2);
+    // Bad input: a model directory without the files.
+    let out = Command::new(bin)
+        .args(["eval", "--split", "seen", "--episodes", "1", "--model"])
+        .arg(t.path())
+        .output()
+        .unwrap();
+    assert!(!out.status.success() && !String::from_utf8_lossy(&out.stderr).contains("panicked"));
+    let out = Command::new(bin)
+        .args(["eval", "--split", "nope", "--episodes", "1", "--model"])
+        .arg(t.path())
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown split"));
+}
