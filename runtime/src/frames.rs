@@ -9,7 +9,7 @@
 //! sample, no copy); older frames still queued are dropped and counted, and a
 //! frame whose header and size disagree is rejected with the reason.
 
-use aerodpo_core::{FrameError, FrameHeader, FrameLayout, FrameView};
+use aerodpo_core::{FrameError, FrameHeader, FrameLayout, FrameView, FrameViewMut};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -313,6 +313,37 @@ impl IceoryxFramePublisher {
         self.notifier.notify().map_err(|e| ipc_err(&self.service, format!("notify: {e:?}")))?;
         self.seq += 1;
         Ok(seq)
+    }
+}
+
+impl IceoryxFramePublisher {
+    /// Publishes one frame written straight into the loaned shared-memory sample:
+    /// `write` gets the payload split into its RGB and depth sections (zero-copy: a
+    /// renderer draws into the sample itself). Returns the sequence number used, or
+    /// the writer's own error (the loan is then returned unsent).
+    pub fn publish_in_place<E>(
+        &mut self,
+        stamp_ns: u64,
+        write: impl FnOnce(FrameViewMut<'_>) -> Result<(), E>,
+    ) -> Result<Result<u64, E>, FrameSourceError> {
+        let seq = self.seq;
+        let len = self.layout.payload_len();
+        let mut sample = self.publisher.loan_slice(len).map_err(|e| ipc_err(&self.service, format!("loan: {e:?}")))?;
+        *sample.user_header_mut() = self.layout.header(seq, stamp_ns);
+        let view = FrameViewMut::new(self.layout, sample.payload_mut())
+            .map_err(|e| ipc_err(&self.service, format!("loaned sample: {e}")))?;
+        if let Err(e) = write(view) {
+            return Ok(Err(e));
+        }
+        sample.send().map_err(|e| ipc_err(&self.service, format!("send: {e:?}")))?;
+        self.notifier.notify().map_err(|e| ipc_err(&self.service, format!("notify: {e:?}")))?;
+        self.seq += 1;
+        Ok(Ok(seq))
+    }
+
+    /// The layout frames are published in.
+    pub fn layout(&self) -> FrameLayout {
+        self.layout
     }
 }
 

@@ -13,12 +13,14 @@
 //!   and a PNG source.
 //! * [`decision_loop`] — frame + vehicle state → hint → decision → motion primitive,
 //!   with a deadline; [`MotionSink`] is where decisions go (the firmware bridge).
+//! * [`bridge_sink`] — [`MotionSink`] + [`VehicleStateSource`] over the firmware bridge.
 //! * [`config`] — `fly.toml`.
 //! * [`bench`] — the runtime-vs-bare benchmark behind `aerodpo-fly bench`.
 #![warn(missing_docs)]
 
 pub mod action_tokens;
 pub mod bench;
+pub mod bridge_sink;
 pub mod config;
 pub mod decision_loop;
 pub mod frames;

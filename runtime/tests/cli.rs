@@ -63,7 +63,7 @@ fn once_prints_a_decision_with_stage_timings() {
 }
 
 #[test]
-fn run_validates_everything_then_says_the_bridge_is_not_wired() {
+fn run_validates_everything_then_needs_a_flight_controller() {
     let d = tempfile::tempdir().unwrap();
     let example =
         std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/fly.example.toml")).unwrap();
@@ -73,12 +73,14 @@ fn run_validates_everything_then_says_the_bridge_is_not_wired() {
         .replace(
             "service = \"aerodpo/camera/mosaic\"",
             &format!("service = \"aerodpo/test/cli/{}/{n}\"", std::process::id()),
-        );
+        )
+        .replace("udpin:0.0.0.0:14540", &format!("udpin:127.0.0.1:{}", free_udp_port()));
     let path = d.path().join("fly.toml");
     std::fs::write(&path, &cfg).unwrap();
     let out = fly().args(["run", "--json", "--config"]).arg(&path).output().unwrap();
-    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("MAVLink bridge not wired in this build"));
+    // Everything is valid; nobody answers on the link: status 1, naming the link.
+    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("connecting to the flight controller"));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["mavlink"]["autopilot"], "px4");
     assert_eq!(v["summary"]["architecture"], "qwen3");
@@ -114,4 +116,8 @@ fn bench_reports_both_paths_and_the_bare_loop() {
             assert!(v[path][s]["median"].as_f64().unwrap() <= v[path][s]["p90"].as_f64().unwrap(), "{path}.{s}");
         }
     }
+}
+
+fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }

@@ -1,14 +1,335 @@
-//! `aerodpo-hil`: hardware-in-the-loop: the world behind MAVLink + iceoryx2, flown by aerodpo-fly
+//! `aerodpo-hil`: hardware-in-the-loop — the world behind MAVLink + iceoryx2, flown by `aerodpo-fly`.
 //!
-//! Not built yet: this binary says so and exits non-zero rather than pretend.
+//! * `sitl --split S --route R --peer 127.0.0.1:PORT` — one route behind a PX4-like endpoint.
+//! * `run --model DIR --split S --episodes N --speed max --json` — both processes per
+//!   episode, TravelUAV metrics in the JSON shape of `aerodpo-sim fly`.
 
-fn main() -> std::process::ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let msg = "aerodpo-hil: hardware-in-the-loop: the world behind MAVLink + iceoryx2, flown by aerodpo-fly\n\nNOT BUILT YET — this tool is planned but has no working commands in this version.\nIt does nothing and exits with status 2.";
-    if args.iter().any(|a| a == "--help" || a == "-h") {
-        println!("{msg}");
-    } else {
-        eprintln!("{msg}");
+use aerodpo_hil::sitl::{Drive, Flavour, SitlConfig, Speed};
+use aerodpo_hil::{run_episodes, Faults, RunConfig};
+use aerodpo_sim::Split;
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(
+    name = "aerodpo-hil",
+    version,
+    about = "Hardware-in-the-loop: the AeroDPO world behind MAVLink and iceoryx2, flown by the real runtime process."
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Serve one route of the world as a MAVLink vehicle with a camera over iceoryx2.
+    Sitl(SitlArgs),
+    /// Fly a model through HIL over routes of a split: world and runtime as two processes.
+    Run(RunArgs),
+}
+
+#[derive(Args)]
+struct FaultArgs {
+    /// Probability (0..1) that a camera frame is not published.
+    #[arg(long, default_value_t = 0.0)]
+    drop_frames: f64,
+    /// Wall-clock delay before each camera frame is published, ms.
+    #[arg(long, default_value_t = 0)]
+    frame_delay_ms: u64,
+    /// Probability (0..1) that a MAVLink message is lost, each way.
+    #[arg(long, default_value_t = 0.0)]
+    mavlink_loss: f64,
+    /// Seed of the fault generators.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+#[derive(Args)]
+struct SitlArgs {
+    /// Split: train, seen, unseen-object, unseen-map.
+    #[arg(long)]
+    split: String,
+    /// Route index in the split.
+    #[arg(long)]
+    route: u32,
+    /// Where the runtime's bridge listens (its `udpin:` address), HOST:PORT.
+    #[arg(long)]
+    peer: String,
+    /// Time: `max` (lockstep: the world waits for each decision) or a factor of real time (1, 4, …).
+    #[arg(long, default_value = "max")]
+    speed: Speed,
+    /// Autopilot semantics to imitate.
+    #[arg(long, value_enum, default_value_t = Flavour::Px4)]
+    autopilot: Flavour,
+    /// What flies an announced action: the world's primitive tracker (exactly `Episode::step`)
+    /// or the MAVLink setpoints received.
+    #[arg(long, value_enum)]
+    drive: Option<Drive>,
+    /// Camera view size in px (the mosaic is VIEW × 2·VIEW).
+    #[arg(long, default_value_t = 96)]
+    view: u32,
+    /// Publish the depth section too.
+    #[arg(long)]
+    depth: bool,
+    /// iceoryx2 camera service name.
+    #[arg(long, default_value = aerodpo_core::CAMERA_SERVICE)]
+    service: String,
+    /// Camera rate in simulated time when not in lockstep, Hz.
+    #[arg(long, default_value_t = 10.0)]
+    camera_hz: f64,
+    /// In lockstep: wall seconds of runtime silence after which time runs at 1× (failsafes act).
+    #[arg(long, default_value_t = 5.0)]
+    lockstep_timeout_s: f64,
+    /// After an offboard-loss hold, land after this many simulated seconds.
+    #[arg(long, default_value_t = 3.0)]
+    loss_land_s: f64,
+    /// Give up after this many wall seconds.
+    #[arg(long, default_value_t = 900)]
+    wall_limit_s: u64,
+    /// Write the episode record (result, trajectory, events, measurements) as JSON here.
+    #[arg(long)]
+    result: Option<PathBuf>,
+    /// Print one JSON line per finished step on stdout.
+    #[arg(long)]
+    progress: bool,
+    /// Print the record as JSON on stdout at the end.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    faults: FaultArgs,
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Model directory (model.gguf, mmproj.gguf, optional adapter*.gguf, model.toml).
+    #[arg(long)]
+    model: PathBuf,
+    /// Split: train, seen, unseen-object, unseen-map.
+    #[arg(long)]
+    split: String,
+    /// Episodes (routes FIRST..FIRST+N).
+    #[arg(long, default_value_t = 5)]
+    episodes: u32,
+    /// First route.
+    #[arg(long, default_value_t = 0)]
+    first_route: u32,
+    /// Time: `max` (lockstep) or a factor of real time (1, 4, …).
+    #[arg(long, default_value = "max")]
+    speed: Speed,
+    /// Camera view size in px; default: the model card's mosaic width, else 96.
+    #[arg(long)]
+    view: Option<u32>,
+    /// Autopilot semantics of the world's endpoint.
+    #[arg(long, value_enum, default_value_t = Flavour::Px4)]
+    autopilot: Flavour,
+    /// What flies the actions (default: tracker in lockstep, setpoints otherwise).
+    #[arg(long, value_enum)]
+    drive: Option<Drive>,
+    /// Decoder threads of the runtime (default: its own default).
+    #[arg(long)]
+    threads: Option<u32>,
+    /// Per-episode logs (fly.toml, world and runtime logs and records).
+    #[arg(long, default_value = "hil-out/logs")]
+    logs: PathBuf,
+    /// Write trajectory pictures (one PNG per episode) into this folder.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// The aerodpo-fly binary (default: next to this one).
+    #[arg(long)]
+    fly_bin: Option<PathBuf>,
+    /// Stop the runtime process for this many ms (SIGSTOP/SIGCONT) once, after step `--stall-at-step`.
+    #[arg(long)]
+    stall_policy_ms: Option<u64>,
+    /// The step after which `--stall-policy-ms` applies.
+    #[arg(long, default_value_t = 2)]
+    stall_at_step: u32,
+    /// Kill the runtime process after this many steps.
+    #[arg(long)]
+    kill_runtime_at_step: Option<u32>,
+    /// Wall-clock limit per episode, s.
+    #[arg(long, default_value_t = 900)]
+    episode_timeout_s: u64,
+    /// Print the full report as JSON on stdout (metrics under "report", as `aerodpo-sim fly --json`).
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    faults: FaultArgs,
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+    let cli = Cli::parse();
+    let r = match cli.cmd {
+        Cmd::Sitl(a) => sitl(a),
+        Cmd::Run(a) => run(a),
+    };
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("aerodpo-hil: {e:#}");
+            ExitCode::from(1)
+        }
     }
-    std::process::ExitCode::from(2)
+}
+
+fn parse_split(s: &str) -> Result<Split> {
+    s.parse::<Split>().map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+fn check_prob(name: &str, p: f64) -> Result<()> {
+    if !(0.0..=1.0).contains(&p) {
+        bail!("{name} {p} is not a probability in 0..=1");
+    }
+    Ok(())
+}
+
+fn check_faults(f: &FaultArgs) -> Result<()> {
+    check_prob("--drop-frames", f.drop_frames)?;
+    check_prob("--mavlink-loss", f.mavlink_loss)
+}
+
+fn default_drive(speed: Speed) -> Drive {
+    match speed {
+        Speed::Lockstep => Drive::Tracker,
+        Speed::Factor(_) => Drive::Setpoints,
+    }
+}
+
+fn sitl(a: SitlArgs) -> Result<()> {
+    check_faults(&a.faults)?;
+    if a.view == 0 || a.view > aerodpo_core::frame::MAX_VIEW_SIZE {
+        bail!("--view {} is outside 1..={}", a.view, aerodpo_core::frame::MAX_VIEW_SIZE);
+    }
+    if !(a.lockstep_timeout_s > 0.0 && a.lockstep_timeout_s.is_finite()) {
+        bail!("--lockstep-timeout-s must be positive");
+    }
+    let cfg = SitlConfig {
+        split: parse_split(&a.split)?,
+        route: a.route,
+        peer: a.peer,
+        flavour: a.autopilot,
+        speed: a.speed,
+        drive: a.drive.unwrap_or(default_drive(a.speed)),
+        view_size: a.view,
+        depth: a.depth,
+        camera_service: a.service,
+        camera_hz: a.camera_hz,
+        lockstep_timeout: Duration::from_secs_f64(a.lockstep_timeout_s),
+        loss_land_s: a.loss_land_s.max(0.0),
+        wall_limit: Duration::from_secs(a.wall_limit_s),
+        faults: Faults::new(
+            a.faults.drop_frames,
+            (a.faults.frame_delay_ms > 0).then(|| Duration::from_millis(a.faults.frame_delay_ms)),
+            a.faults.mavlink_loss,
+            a.faults.seed,
+        ),
+        result: a.result,
+        progress: a.progress,
+    };
+    let stop = AtomicBool::new(false);
+    let rec = aerodpo_hil::run_sitl(&cfg, &stop)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&rec)?);
+    }
+    Ok(())
+}
+
+fn run(a: RunArgs) -> Result<()> {
+    check_faults(&a.faults)?;
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let split = parse_split(&a.split)?;
+    let exe = std::env::current_exe().context("locating this binary")?;
+    let dir = exe.parent().map(PathBuf::from).unwrap_or_default();
+    let files = aerodpo_runtime::ModelFiles::discover(&a.model, &Default::default())
+        .with_context(|| format!("model directory {}", a.model.display()))?;
+    let view = a.view.or_else(|| files.card.as_ref().and_then(|c| c.mosaic).map(|[w, _]| w)).unwrap_or(96);
+    let cfg = RunConfig {
+        model: a.model.clone(),
+        split,
+        first_route: a.first_route,
+        episodes: a.episodes,
+        speed: a.speed,
+        view_size: view,
+        flavour: a.autopilot,
+        drive: a.drive.unwrap_or(default_drive(a.speed)),
+        threads: a.threads,
+        log_dir: a.logs,
+        plot: a.plot,
+        hil_bin: exe.clone(),
+        fly_bin: a.fly_bin.unwrap_or_else(|| dir.join("aerodpo-fly")),
+        drop_frames: a.faults.drop_frames,
+        frame_delay_ms: a.faults.frame_delay_ms,
+        stall_policy_ms: a.stall_policy_ms,
+        stall_at_step: a.stall_at_step,
+        kill_runtime_at_step: a.kill_runtime_at_step,
+        mavlink_loss: a.faults.mavlink_loss,
+        episode_timeout: Duration::from_secs(a.episode_timeout_s.max(10)),
+        seed: a.faults.seed,
+    };
+    let n = a.episodes.min(split.len().saturating_sub(a.first_route));
+    let bar = indicatif::ProgressBar::new(n as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {elapsed} {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_prefix(format!("HIL {split}"));
+    let rep = run_episodes(&cfg, |i, e| {
+        bar.set_position(i as u64 + 1);
+        if let Some(r) = e.result {
+            bar.set_message(format!("route {}: {:?} in {} steps", e.route, r.end, r.steps));
+        }
+    })?;
+    bar.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string(&rep)?);
+        return Ok(());
+    }
+    let r = &rep.report;
+    println!(
+        "{} on {} through HIL ({} episodes, speed {:?}): SR {:.3} OSR {:.3} SPL {:.3} NE {:.1} m CR {:.3} NCF {:.3}",
+        rep.model.display(),
+        split,
+        r.episodes,
+        rep.speed,
+        r.sr,
+        r.osr,
+        r.spl,
+        r.ne,
+        r.cr,
+        r.ncf
+    );
+    for e in &rep.episodes {
+        let res = e.result.map(|r| format!("{:?} after {} steps, NE {:.1} m", r.end, r.steps, r.ne_m));
+        println!(
+            "  route {:>4}: {}  runtime exit {:?}{}",
+            e.route,
+            res.unwrap_or_else(|| "no result".into()),
+            e.runtime_exit,
+            if e.notes.is_empty() { String::new() } else { format!("  [{}]", e.notes.join("; ")) }
+        );
+    }
+    let m = &rep.measurements;
+    println!(
+        "  wall per step {:.1} ms (world {:.2} ms), frame→decision p50 {:.2} ms p99 {:.2} ms, setpoint jitter (sim) p99 {:.2} ms",
+        m.wall_ms_per_step.p50,
+        m.world_wall_ms_per_step.p50,
+        m.frame_to_decision_ms.p50,
+        m.frame_to_decision_ms.p99,
+        m.setpoint_jitter_sim_ms.p99
+    );
+    Ok(())
 }

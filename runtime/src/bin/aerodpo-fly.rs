@@ -1,22 +1,32 @@
 //! `aerodpo-fly`: the onboard AeroDPO policy.
 //!
 //! * `run --config fly.toml` — fly a mission: camera frames from iceoryx2, the
-//!   GGUF policy through llama.cpp, motion targets to the firmware bridge.
+//!   GGUF policy through llama.cpp, motion targets through the firmware bridge
+//!   (MAVLink: connect, stream, OFFBOARD/GUIDED, arm, take-off, then one primitive
+//!   per decision; exit status 3 when the vehicle ends the mission itself).
 //! * `once --model DIR --image mosaic.png --object "..." --bearing-deg 30` — one
 //!   decision with per-stage timings (the debugging tool, like `llama-mtmd-cli`).
 //! * `bench --model DIR` — decision latency per stage, plain and fast paths, and
 //!   the ratio to a bare llama-cpp-2 `mtmd` loop on the same prompt.
 
+use aerodpo_bridge::{
+    AutopilotChoice, Bridge, BridgeConfig, Clock, ClockChoice, FcClock, Geofence, LinkAddress, WallClock,
+};
 use aerodpo_core::{DirectionHint, UserTurn};
 use aerodpo_runtime::bench::run_bench;
+use aerodpo_runtime::bridge_sink::{BridgeSink, SinkOptions};
+use aerodpo_runtime::config::Autopilot;
 use aerodpo_runtime::config::FlyConfig;
+use aerodpo_runtime::decision_loop::LoopError;
 use aerodpo_runtime::frames::{FrameSource, IceoryxFrameSource, PngFrameSource};
-use aerodpo_runtime::{DecodeMode, LlamaConfig, LlamaPolicy, Observation, Policy};
+use aerodpo_runtime::{run_episode, DecodeMode, LlamaConfig, LlamaPolicy, Observation, Policy};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use std::time::Duration;
 
 #[derive(Parser)]
@@ -33,14 +43,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// Fly the mission of a fly.toml (see configs/fly.example.toml).
-    Run {
-        /// The configuration file.
-        #[arg(long)]
-        config: PathBuf,
-        /// Print the validated configuration as JSON on stdout.
-        #[arg(long)]
-        json: bool,
-    },
+    Run(RunArgs),
     /// Decide once on a mosaic PNG and print the decision with per-stage timings.
     Once {
         #[command(flatten)]
@@ -78,6 +81,32 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// The configuration file.
+    #[arg(long)]
+    config: PathBuf,
+    /// Print the validated configuration as JSON on stdout before flying.
+    #[arg(long)]
+    json: bool,
+    /// Run the bridge on the flight controller's clock (its `time_boot_ms`) instead of the
+    /// wall clock: every rate, timeout and failsafe of the link then follows simulated time
+    /// (hardware-in-the-loop worlds running faster or slower than real time).
+    #[arg(long)]
+    fc_clock: bool,
+    /// Announce each motion primitive to the vehicle (MAV_CMD_USER_1) and wait for the
+    /// vehicle to report it finished, so a simulated world steps exactly with the policy.
+    #[arg(long)]
+    announce: bool,
+    /// Write the flight log (every step, why it ended, frame counters, frame-to-decision
+    /// latency, setpoint stream counters) as JSON to this file (written atomically).
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Take-off altitude in m above the local origin; default: the altitude the vehicle is at.
+    #[arg(long)]
+    takeoff_alt: Option<f32>,
 }
 
 #[derive(Args)]
@@ -124,9 +153,6 @@ impl ModelArgs {
     }
 }
 
-/// Exit status for "this build cannot do that yet" (distinct from errors, status 1).
-const EXIT_NOT_WIRED: u8 = 2;
-
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -150,18 +176,19 @@ fn main() -> ExitCode {
 
 fn real_main(cli: Cli) -> Result<ExitCode> {
     match cli.cmd {
-        Cmd::Run { config, json } => run(config, json),
+        Cmd::Run(args) => run(args),
         Cmd::Once { model, image, object, bearing_deg, json } => once(model, image, object, bearing_deg, json),
         Cmd::Bench { model, n, warmup, view, seed, json } => bench(model, n, warmup, view, seed, json),
     }
 }
 
-fn run(path: PathBuf, json: bool) -> Result<ExitCode> {
-    let cfg = FlyConfig::load(&path)?;
-    let policy = LlamaPolicy::load(&cfg.model.dir, &cfg.llama_config())
+fn run(args: RunArgs) -> Result<ExitCode> {
+    let path = &args.config;
+    let cfg = FlyConfig::load(path)?;
+    let mut policy = LlamaPolicy::load(&cfg.model.dir, &cfg.llama_config())
         .with_context(|| format!("loading the model of {}", path.display()))?;
     let frames = IceoryxFrameSource::open(&cfg.camera.service, Some(cfg.frame_layout()))?;
-    if json {
+    if args.json {
         let v = serde_json::json!({
             "config": path.display().to_string(),
             "model": policy.files().dir.display().to_string(),
@@ -184,13 +211,151 @@ fn run(path: PathBuf, json: bool) -> Result<ExitCode> {
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
     }
-    // The policy, the camera and the limits are ready; the link to the flight
-    // controller is the firmware bridge's job and is not part of this build.
-    eprintln!(
-        "aerodpo-fly: MAVLink bridge not wired in this build: cannot open {} ({:?}). Config, model and camera are valid.",
-        cfg.mavlink.address, cfg.mavlink.autopilot
-    );
-    Ok(ExitCode::from(EXIT_NOT_WIRED))
+    let (bcfg, _key_file) = bridge_config(&cfg, &args)?;
+    let clock: Arc<dyn Clock> = if args.fc_clock { Arc::new(FcClock::new()) } else { Arc::new(WallClock::new()) };
+    let bridge = Bridge::connect_with_clock(bcfg, clock)
+        .with_context(|| format!("connecting to the flight controller at {}", cfg.mavlink.address))?;
+    let here = bridge.wait_state(Duration::from_secs(5), |s| s.pose().is_some()).and_then(|s| s.altitude_m());
+    let stream = bridge.launch(args.takeoff_alt.or(here)).context("launch (stream, external mode, arm, take-off)")?;
+    let sink = BridgeSink::new(bridge, stream, SinkOptions { announce: args.announce });
+    let mut frames = TimedFrames { inner: frames, latency_ms: Vec::new() };
+    let cancel = AtomicBool::new(false);
+    let result = run_episode(&mut policy, &mut frames, &sink, &sink, &cfg.mission(), &cfg.loop_limits(), &cancel);
+    let stream_stats = sink.stream().stats();
+    let send_times: Vec<f64> = sink.stream().send_times().iter().map(|t| t.as_secs_f64()).collect();
+    let (code, log, error) = match result {
+        Ok(r) => (ExitCode::SUCCESS, Some(r), None),
+        // The vehicle ended the mission (failsafe, collision, disarm): a flight outcome, not a crash.
+        Err(LoopError::Sink(e)) => {
+            eprintln!("aerodpo-fly: the vehicle ended the mission: {e}");
+            (ExitCode::from(EXIT_VEHICLE_ENDED), None, Some(e.to_string()))
+        }
+        Err(e) => return Err(e.into()),
+    };
+    if let Some(out) = &args.report {
+        let v = serde_json::json!({
+            "log": log,
+            "vehicle_error": error,
+            "frames": frames.inner.stats(),
+            "frame_to_decision_ms": frames.latency_ms,
+            "stream": stream_stats,
+            "setpoint_send_times_s": send_times,
+            "clock": if args.fc_clock { "flight_controller" } else { "wall" },
+        });
+        write_atomic(out, serde_json::to_string(&v)?.as_bytes())?;
+    }
+    sink.close();
+    Ok(code)
+}
+
+/// Exit status when the vehicle ended the mission (disarmed, left external control).
+const EXIT_VEHICLE_ENDED: u8 = 3;
+
+/// The bridge configuration of a fly.toml (and the temporary signing key file it may need).
+fn bridge_config(cfg: &FlyConfig, args: &RunArgs) -> Result<(BridgeConfig, Option<tempfile_key::KeyFile>)> {
+    let address: LinkAddress =
+        cfg.mavlink.address.parse().with_context(|| format!("mavlink.address {:?}", cfg.mavlink.address))?;
+    let mut b = BridgeConfig::new(address);
+    b.system_id = cfg.mavlink.system_id;
+    b.component_id = cfg.mavlink.component_id;
+    b.autopilot = match cfg.mavlink.autopilot {
+        Autopilot::Px4 => AutopilotChoice::Px4,
+        Autopilot::Ardupilot => AutopilotChoice::ArduPilot,
+    };
+    b.clock = if args.fc_clock { ClockChoice::FlightController } else { ClockChoice::Wall };
+    b.stream.rate_hz = f64::from(cfg.mavlink.setpoint_hz);
+    b.limits.max_altitude_m = cfg.limits.max_altitude_m;
+    b.limits.min_altitude_m = 0.1;
+    b.limits.geofence =
+        Geofence::Cylinder { center_north_m: 0.0, center_east_m: 0.0, radius_m: cfg.limits.geofence_radius_m };
+    if args.announce {
+        // The announcement is answered when the primitive is finished (up to the world's
+        // longest action); wait for that on the vehicle's clock.
+        b.confirm_timeout_s = b.confirm_timeout_s.max(cfg.limits.settle_timeout_ms as f64 / 1e3 + 5.0);
+    }
+    let key = match &cfg.mavlink.signing_key_hex {
+        Some(hex) => {
+            let k = tempfile_key::KeyFile::write(hex)?;
+            b.signing_key_file = Some(k.path.clone());
+            Some(k)
+        }
+        None => None,
+    };
+    b.validate().context("bridge configuration from the fly.toml")?;
+    Ok((b, key))
+}
+
+mod tempfile_key {
+    //! The bridge reads its signing key from a file: a private one, removed on drop.
+    use anyhow::{Context, Result};
+    use std::io::Write;
+    use std::path::PathBuf;
+
+    pub struct KeyFile {
+        pub path: PathBuf,
+    }
+
+    impl KeyFile {
+        pub fn write(hex: &str) -> Result<KeyFile> {
+            use std::os::unix::fs::OpenOptionsExt;
+            let path = std::env::temp_dir().join(format!("aerodpo-fly-key-{}", std::process::id()));
+            let mut f = std::fs::OpenOptions::new()
+                .write(true)
+                .create(true)
+                .truncate(true)
+                .mode(0o600)
+                .open(&path)
+                .with_context(|| format!("writing the signing key to {}", path.display()))?;
+            f.write_all(hex.as_bytes())?;
+            Ok(KeyFile { path })
+        }
+    }
+
+    impl Drop for KeyFile {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(&self.path);
+        }
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename.
+fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    Ok(())
+}
+
+/// A frame source that records, per decision, the time from the frame's stamp (wall
+/// clock, ns since the Unix epoch, set by the publisher) to the start of the decision.
+struct TimedFrames {
+    inner: IceoryxFrameSource,
+    latency_ms: Vec<f64>,
+}
+
+fn unix_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+}
+
+impl FrameSource for TimedFrames {
+    fn latest<R>(
+        &mut self,
+        timeout: Duration,
+        f: impl FnOnce(&aerodpo_core::FrameView<'_>) -> R,
+    ) -> Result<Option<R>, aerodpo_runtime::frames::FrameSourceError> {
+        let lat = &mut self.latency_ms;
+        self.inner.latest(timeout, |view| {
+            let stamp = view.header().stamp_ns;
+            if stamp > 0 {
+                lat.push(unix_ns().saturating_sub(stamp) as f64 / 1e6);
+            }
+            f(view)
+        })
+    }
+
+    fn stats(&self) -> aerodpo_runtime::FrameStats {
+        self.inner.stats()
+    }
 }
 
 fn once(model: ModelArgs, image: PathBuf, object: String, bearing_deg: f64, json: bool) -> Result<ExitCode> {

@@ -1,0 +1,555 @@
+//! `aerodpo-hil run`: per episode, start the world's endpoint (`aerodpo-hil sitl`) and the
+//! real runtime (`aerodpo-fly run`) as two processes on a fresh loopback port and a fresh
+//! camera service, inject the process-level faults (kill, stall), collect the world's record
+//! and the runtime's flight log, and aggregate TravelUAV metrics in the shape of
+//! `aerodpo-sim fly --json`.
+
+use crate::sitl::{Drive, Flavour, Quantiles, Speed};
+use aerodpo_sim::plot::TopDown;
+use aerodpo_sim::{Catalog, EndReason, EpisodeResult, EvalReport, Split};
+use serde::Serialize;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+/// How to run the episodes.
+#[derive(Debug, Clone)]
+pub struct RunConfig {
+    /// Model directory for the runtime.
+    pub model: PathBuf,
+    /// Split.
+    pub split: Split,
+    /// First route.
+    pub first_route: u32,
+    /// Episodes (routes `first_route..first_route + episodes`).
+    pub episodes: u32,
+    /// Time mode.
+    pub speed: Speed,
+    /// Camera view size, px.
+    pub view_size: u32,
+    /// Autopilot flavour.
+    pub flavour: Flavour,
+    /// What flies the actions.
+    pub drive: Drive,
+    /// Decoder threads of the runtime.
+    pub threads: Option<u32>,
+    /// Per-episode logs go here (one folder per episode).
+    pub log_dir: PathBuf,
+    /// Trajectory pictures go here.
+    pub plot: Option<PathBuf>,
+    /// `aerodpo-hil` binary (for `sitl`).
+    pub hil_bin: PathBuf,
+    /// `aerodpo-fly` binary.
+    pub fly_bin: PathBuf,
+    /// Probability of dropping a camera frame.
+    pub drop_frames: f64,
+    /// Delay before each frame, ms.
+    pub frame_delay_ms: u64,
+    /// Stop the runtime process for this long (SIGSTOP … SIGCONT) at `stall_at_step`.
+    pub stall_policy_ms: Option<u64>,
+    /// Step at which the stall happens.
+    pub stall_at_step: u32,
+    /// Kill the runtime process after this many steps.
+    pub kill_runtime_at_step: Option<u32>,
+    /// Probability of losing a MAVLink message (each way).
+    pub mavlink_loss: f64,
+    /// Wall-clock bound for one episode.
+    pub episode_timeout: Duration,
+    /// Seed of the fault generators.
+    pub seed: u64,
+}
+
+/// One episode's summary.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeRun {
+    /// Route index.
+    pub route: u32,
+    /// The world's result (absent if the endpoint failed).
+    pub result: Option<EpisodeResult>,
+    /// The runtime's exit status (None: killed by a signal).
+    pub runtime_exit: Option<i32>,
+    /// Why the runtime's loop ended, from its log.
+    pub runtime_end: Option<String>,
+    /// The runtime's vehicle error, if the vehicle ended the mission.
+    pub runtime_vehicle_error: Option<String>,
+    /// How the vehicle ended: armed, mode, pose.
+    pub final_state: Option<serde_json::Value>,
+    /// Faults and failsafes that happened (world events).
+    pub events: Vec<String>,
+    /// Harness notes (kills, stalls, timeouts).
+    pub notes: Vec<String>,
+    /// The episode's log folder.
+    pub log_dir: PathBuf,
+    /// Wall seconds.
+    pub wall_s: f64,
+}
+
+/// Latency and timing measurements across the run.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Measurements {
+    /// Wall time of the world per simulated step (announcement → done), ms.
+    pub world_wall_ms_per_step: Quantiles,
+    /// Wall time per step, frame to next frame (world + runtime), ms.
+    pub wall_ms_per_step: Quantiles,
+    /// Simulated seconds per step.
+    pub sim_s_per_step: Quantiles,
+    /// Frame published → decision started (runtime), ms.
+    pub frame_to_decision_ms: Quantiles,
+    /// Setpoint inter-arrival minus the 50 ms period, simulated time, ms.
+    pub setpoint_jitter_sim_ms: Quantiles,
+    /// Setpoint inter-arrival, wall clock, ms.
+    pub setpoint_interval_wall_ms: Quantiles,
+    /// Setpoint send-time jitter on the bridge's own clock (send interval − period), ms.
+    pub setpoint_send_jitter_ms: Quantiles,
+}
+
+/// The whole run.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport {
+    /// Metrics, exactly as `aerodpo-sim fly --json` prints them.
+    pub report: EvalReport,
+    /// Per episode.
+    pub episodes: Vec<EpisodeRun>,
+    /// Timing.
+    pub measurements: Measurements,
+    /// Model directory flown.
+    pub model: PathBuf,
+    /// Time mode.
+    pub speed: Speed,
+}
+
+/// Why the run could not proceed.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// A binary is missing.
+    #[error("{what} binary {path} not found (build it with `cargo build -p {package}`)")]
+    MissingBinary {
+        /// Which.
+        what: &'static str,
+        /// Where it was looked for.
+        path: PathBuf,
+        /// Its package.
+        package: &'static str,
+    },
+    /// A route could not be built.
+    #[error("route {route} of {split}: {what}")]
+    Route {
+        /// Split.
+        split: Split,
+        /// Route.
+        route: u32,
+        /// Why.
+        what: String,
+    },
+    /// A file could not be written or a process started.
+    #[error("{what}: {source}")]
+    Io {
+        /// What was being done.
+        what: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// No episode produced a result.
+    #[error("no episode produced a result (see the logs in {0})")]
+    NoResults(PathBuf),
+}
+
+fn io_err(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> RunError {
+    let what = what.into();
+    move |source| RunError::Io { what, source }
+}
+
+/// A child process killed (and reaped) when dropped.
+struct Reaped {
+    child: Option<Child>,
+}
+
+impl Reaped {
+    fn pid(&self) -> Option<i32> {
+        self.child.as_ref().map(|c| c.id() as i32)
+    }
+    fn try_wait(&mut self) -> Option<std::process::ExitStatus> {
+        self.child.as_mut().and_then(|c| c.try_wait().ok().flatten())
+    }
+    fn wait_timeout(&mut self, d: Duration) -> Option<std::process::ExitStatus> {
+        let t0 = Instant::now();
+        loop {
+            if let Some(s) = self.try_wait() {
+                return Some(s);
+            }
+            if t0.elapsed() >= d {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    fn kill(&mut self) -> Option<std::process::ExitStatus> {
+        let c = self.child.as_mut()?;
+        // SIGCONT first: a stopped process cannot die of SIGKILL until it runs... it can,
+        // but be explicit so no stopped child is ever left behind.
+        signal(c.id() as i32, libc::SIGCONT);
+        let _ = c.kill();
+        c.wait().ok()
+    }
+}
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            if c.try_wait().ok().flatten().is_none() {
+                signal(c.id() as i32, libc::SIGCONT);
+                let _ = c.kill();
+            }
+            let _ = c.wait();
+        }
+    }
+}
+
+fn signal(pid: i32, sig: i32) {
+    // SAFETY: plain kill(2) on a child we spawned and have not reaped yet.
+    unsafe {
+        libc::kill(pid, sig);
+    }
+}
+
+fn free_udp_port() -> Result<u16, RunError> {
+    let s = std::net::UdpSocket::bind("127.0.0.1:0").map_err(io_err("picking a loopback port"))?;
+    Ok(s.local_addr().map_err(io_err("picking a loopback port"))?.port())
+}
+
+fn toml_str(s: &str) -> String {
+    serde_json::to_string(s).unwrap_or_else(|_| "\"\"".into())
+}
+
+/// The fly.toml for one episode.
+#[allow(clippy::too_many_arguments)]
+fn fly_toml(
+    model: &Path,
+    threads: Option<u32>,
+    service: &str,
+    view: u32,
+    port: u16,
+    flavour: Flavour,
+    target: [f32; 3],
+    description: &str,
+    lockstep: bool,
+) -> String {
+    let threads = threads.map(|t| format!("threads = {t}\nthreads_batch = {t}\n")).unwrap_or_default();
+    let ap = match flavour {
+        Flavour::Px4 => "px4",
+        Flavour::Ardupilot => "ardupilot",
+    };
+    // In lockstep the world waits for each decision, so a slow decision on a loaded machine
+    // must not count as late; in real time the deadline is the real one.
+    let (decision_ms, frame_ms) = if lockstep { (60_000, 5_000) } else { (2_000, 1_000) };
+    format!(
+        "[model]\ndir = {}\n{threads}decode = \"fast\"\n\n[camera]\nservice = {}\nview_size = {view}\ndepth = false\n\n\
+         [mavlink]\naddress = \"udpin:127.0.0.1:{port}\"\nautopilot = \"{ap}\"\nsetpoint_hz = 20.0\n\n\
+         [mission]\ntarget_ned = [{}, {}, {}]\ndescription = {}\n\n\
+         [limits]\ndecision_timeout_ms = {decision_ms}\nframe_timeout_ms = {frame_ms}\nmax_missed_frames = 10\n\
+         settle_timeout_ms = 30000\nmax_steps = 200\nmax_altitude_m = 1000.0\ngeofence_radius_m = 5000.0\n",
+        toml_str(&model.display().to_string()),
+        toml_str(service),
+        target[0],
+        target[1],
+        target[2],
+        toml_str(description),
+    )
+}
+
+/// Runs the episodes; `progress(i)` after each.
+pub fn run_episodes(cfg: &RunConfig, mut progress: impl FnMut(u32, &EpisodeRun)) -> Result<RunReport, RunError> {
+    for (what, path, package) in
+        [("aerodpo-hil", &cfg.hil_bin, "aerodpo-hil"), ("aerodpo-fly", &cfg.fly_bin, "aerodpo-runtime")]
+    {
+        if !path.is_file() {
+            return Err(RunError::MissingBinary { what, path: path.clone(), package });
+        }
+    }
+    std::fs::create_dir_all(&cfg.log_dir).map_err(io_err(format!("creating {}", cfg.log_dir.display())))?;
+    if let Some(p) = &cfg.plot {
+        std::fs::create_dir_all(p).map_err(io_err(format!("creating {}", p.display())))?;
+    }
+    let model = std::fs::canonicalize(&cfg.model).unwrap_or_else(|_| cfg.model.clone());
+    let catalog = Catalog::new();
+    let mut runs = Vec::new();
+    let mut results = Vec::new();
+    let mut m = Samples::default();
+    let last = (cfg.first_route + cfg.episodes).min(cfg.split.len());
+    for (i, route_id) in (cfg.first_route..last).enumerate() {
+        let route = catalog.route(cfg.split, route_id).map_err(|e| RunError::Route {
+            split: cfg.split,
+            route: route_id,
+            what: e.to_string(),
+        })?;
+        let run = run_one(cfg, &model, route_id, &route, &mut m)?;
+        if let (Some(r), Some(dir)) = (run.result, &cfg.plot) {
+            if let Some(traj) = &m.last_trajectory {
+                if let Err(e) = plot(&catalog, &route, traj, &r, dir) {
+                    tracing::warn!("plot of route {route_id}: {e}");
+                }
+            }
+        }
+        if let Some(r) = run.result {
+            results.push(r);
+        }
+        progress(i as u32, &run);
+        runs.push(run);
+    }
+    if results.is_empty() {
+        return Err(RunError::NoResults(cfg.log_dir.clone()));
+    }
+    Ok(RunReport {
+        report: EvalReport::from_results(cfg.split, &results),
+        episodes: runs,
+        measurements: m.finish(),
+        model,
+        speed: cfg.speed,
+    })
+}
+
+#[derive(Default)]
+struct Samples {
+    world: Vec<f64>,
+    wall: Vec<f64>,
+    sim: Vec<f64>,
+    f2d: Vec<f64>,
+    jit: Vec<f64>,
+    intv: Vec<f64>,
+    send_jit: Vec<f64>,
+    last_trajectory: Option<Vec<aerodpo_core::Pose>>,
+}
+
+impl Samples {
+    fn finish(&self) -> Measurements {
+        Measurements {
+            world_wall_ms_per_step: Quantiles::of(&self.world),
+            wall_ms_per_step: Quantiles::of(&self.wall),
+            sim_s_per_step: Quantiles::of(&self.sim),
+            frame_to_decision_ms: Quantiles::of(&self.f2d),
+            setpoint_jitter_sim_ms: Quantiles::of(&self.jit),
+            setpoint_interval_wall_ms: Quantiles::of(&self.intv),
+            setpoint_send_jitter_ms: Quantiles::of(&self.send_jit),
+        }
+    }
+}
+
+fn nums(v: &serde_json::Value) -> Vec<f64> {
+    v.as_array().map(|a| a.iter().filter_map(|x| x.as_f64()).collect()).unwrap_or_default()
+}
+
+fn run_one(
+    cfg: &RunConfig,
+    model: &Path,
+    route_id: u32,
+    route: &aerodpo_sim::Route,
+    m: &mut Samples,
+) -> Result<EpisodeRun, RunError> {
+    let t0 = Instant::now();
+    let dir = cfg.log_dir.join(format!("{}_{:04}", cfg.split, route_id));
+    std::fs::create_dir_all(&dir).map_err(io_err(format!("creating {}", dir.display())))?;
+    for f in ["world.json", "runtime.json"] {
+        let _ = std::fs::remove_file(dir.join(f));
+    }
+    let port = free_udp_port()?;
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+    let service = format!("aerodpo/hil/{}/{nanos}/camera", std::process::id());
+    let lockstep = cfg.speed == Speed::Lockstep;
+    let t = route.target;
+    let toml = fly_toml(
+        model,
+        cfg.threads,
+        &service,
+        cfg.view_size,
+        port,
+        cfg.flavour,
+        [t.north, t.east, t.down],
+        &route.description,
+        lockstep,
+    );
+    let fly_cfg = dir.join("fly.toml");
+    std::fs::write(&fly_cfg, toml).map_err(io_err(format!("writing {}", fly_cfg.display())))?;
+    let log = |name: &str| -> Result<std::fs::File, RunError> {
+        let p = dir.join(name);
+        std::fs::File::create(&p).map_err(io_err(format!("creating {}", p.display())))
+    };
+    let speed = match cfg.speed {
+        Speed::Lockstep => "max".to_string(),
+        Speed::Factor(f) => format!("{f}"),
+    };
+    let mut sitl_cmd = Command::new(&cfg.hil_bin);
+    sitl_cmd
+        .arg("sitl")
+        .args(["--split", &cfg.split.to_string(), "--route", &route_id.to_string()])
+        .args(["--peer", &format!("127.0.0.1:{port}"), "--speed", &speed])
+        .args(["--view", &cfg.view_size.to_string(), "--service", &service])
+        .args([
+            "--autopilot",
+            match cfg.flavour {
+                Flavour::Px4 => "px4",
+                Flavour::Ardupilot => "ardupilot",
+            },
+        ])
+        .args([
+            "--drive",
+            match cfg.drive {
+                Drive::Tracker => "tracker",
+                Drive::Setpoints => "setpoints",
+            },
+        ])
+        .args(["--drop-frames", &cfg.drop_frames.to_string()])
+        .args(["--frame-delay-ms", &cfg.frame_delay_ms.to_string()])
+        .args(["--mavlink-loss", &cfg.mavlink_loss.to_string()])
+        .args(["--seed", &(cfg.seed ^ u64::from(route_id)).to_string()])
+        .args(["--wall-limit-s", &cfg.episode_timeout.as_secs().to_string()])
+        .arg("--result")
+        .arg(dir.join("world.json"))
+        .arg("--progress")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(log("sitl.log")?);
+    let mut sitl = Reaped { child: Some(sitl_cmd.spawn().map_err(io_err("starting aerodpo-hil sitl"))?) };
+    let (tx, rx) = mpsc::channel::<u32>();
+    if let Some(out) = sitl.child.as_mut().and_then(|c| c.stdout.take()) {
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines().map_while(Result::ok) {
+                if let Some(step) = serde_json::from_str::<serde_json::Value>(&line)
+                    .ok()
+                    .and_then(|v| v.get("step").and_then(|s| s.as_u64()))
+                {
+                    let _ = tx.send(step as u32);
+                }
+            }
+        });
+    }
+    let mut fly_cmd = Command::new(&cfg.fly_bin);
+    fly_cmd
+        .args(["run", "--fc-clock", "--announce", "--config"])
+        .arg(&fly_cfg)
+        .arg("--report")
+        .arg(dir.join("runtime.json"))
+        .stdin(Stdio::null())
+        .stdout(log("runtime.out")?)
+        .stderr(log("runtime.log")?);
+    let mut fly = Reaped { child: Some(fly_cmd.spawn().map_err(io_err("starting aerodpo-fly run"))?) };
+    let mut notes = Vec::new();
+    let mut stalled = false;
+    let mut killed = false;
+    let deadline = t0 + cfg.episode_timeout;
+    let mut fly_status = None;
+    loop {
+        while let Ok(step) = rx.try_recv() {
+            if let (Some(k), false) = (cfg.kill_runtime_at_step, killed) {
+                if step >= k {
+                    fly.kill();
+                    killed = true;
+                    notes.push(format!("runtime killed after step {step}"));
+                }
+            }
+            if let (Some(ms), false) = (cfg.stall_policy_ms, stalled) {
+                if step >= cfg.stall_at_step {
+                    if let Some(pid) = fly.pid() {
+                        signal(pid, libc::SIGSTOP);
+                        std::thread::sleep(Duration::from_millis(ms));
+                        signal(pid, libc::SIGCONT);
+                        notes.push(format!("runtime stalled {ms} ms after step {step}"));
+                    }
+                    stalled = true;
+                }
+            }
+        }
+        if fly_status.is_none() {
+            fly_status = fly.try_wait();
+        }
+        if sitl.try_wait().is_some() {
+            break;
+        }
+        if Instant::now() >= deadline {
+            notes.push(format!("episode wall-clock limit {:?} reached: processes killed", cfg.episode_timeout));
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // The world has ended: give the runtime a moment to write its log, then make sure.
+    if fly_status.is_none() {
+        fly_status = fly.wait_timeout(Duration::from_secs(10));
+        if fly_status.is_none() {
+            notes.push("runtime still running after the world ended: killed".into());
+            fly_status = fly.kill();
+        }
+    }
+    sitl.kill();
+    let world: Option<serde_json::Value> =
+        std::fs::read(dir.join("world.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
+    let rt: Option<serde_json::Value> =
+        std::fs::read(dir.join("runtime.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
+    let result = world.as_ref().and_then(|w| serde_json::from_value::<EpisodeResult>(w["result"].clone()).ok());
+    m.last_trajectory =
+        world.as_ref().and_then(|w| serde_json::from_value::<Vec<aerodpo_core::Pose>>(w["trajectory"].clone()).ok());
+    if let Some(w) = &world {
+        // Per-step quantiles are not mergeable: keep their medians per episode, and the raw
+        // per-episode p50s feed the run-wide quantiles.
+        let st = &w["stats"];
+        for (k, v) in [("step_world_wall_ms", &mut m.world), ("step_wall_ms", &mut m.wall), ("step_sim_s", &mut m.sim)]
+        {
+            if let Some(x) = st[k]["p50"].as_f64() {
+                if st[k]["n"].as_u64().unwrap_or(0) > 0 {
+                    v.push(x);
+                }
+            }
+        }
+        for (k, v) in [("setpoint_jitter_sim_ms", &mut m.jit), ("setpoint_interval_wall_ms", &mut m.intv)] {
+            if st[k]["n"].as_u64().unwrap_or(0) > 0 {
+                v.extend(["p50", "p99"].iter().filter_map(|q| st[k][*q].as_f64()));
+            }
+        }
+    }
+    if let Some(r) = &rt {
+        m.f2d.extend(nums(&r["frame_to_decision_ms"]));
+        let times = nums(&r["setpoint_send_times_s"]);
+        m.send_jit.extend(times.windows(2).map(|w| (w[1] - w[0]) * 1e3 - 50.0));
+    }
+    let events = world
+        .as_ref()
+        .and_then(|w| w["events"].as_array().cloned())
+        .unwrap_or_default()
+        .iter()
+        .filter_map(|e| e["what"].as_str().map(|s| format!("t={:.2}s {s}", e["t_s"].as_f64().unwrap_or(0.0))))
+        .collect();
+    if world.is_none() {
+        notes.push("the world wrote no record (see sitl.log)".into());
+    }
+    Ok(EpisodeRun {
+        route: route_id,
+        result,
+        runtime_exit: fly_status.and_then(|s| s.code()),
+        runtime_end: rt.as_ref().and_then(|r| r["log"]["end"].as_str().map(String::from)),
+        runtime_vehicle_error: rt.as_ref().and_then(|r| r["vehicle_error"].as_str().map(String::from)),
+        final_state: world.as_ref().map(|w| w["final_state"].clone()),
+        events,
+        notes,
+        log_dir: dir,
+        wall_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
+fn plot(
+    catalog: &Catalog,
+    route: &aerodpo_sim::Route,
+    traj: &[aerodpo_core::Pose],
+    r: &EpisodeResult,
+    dir: &Path,
+) -> Result<(), aerodpo_sim::plot::PlotError> {
+    let world = catalog.world(route.map);
+    let mut map = TopDown::new(&world, &route.objects, 800)?;
+    map.route(route);
+    let c = match r.end {
+        Some(EndReason::Success) => [20, 200, 20],
+        Some(EndReason::Collision) => [255, 0, 0],
+        _ => [255, 140, 0],
+    };
+    map.trajectory(traj, c);
+    map.save(&dir.join(format!("{}_{:04}.png", route.split, route.id)))
+}
