@@ -1,0 +1,160 @@
+//! HIL in lockstep: the real `aerodpo-fly` process flying the world behind MAVLink and
+//! iceoryx2 gives exactly the metrics of the same model evaluated in process on the same
+//! routes; and a killed runtime leaves the vehicle holding or landed, with a report.
+//!
+//! The model is the project's own random-init tiny VLA (seed 7 of `configs/fixture.toml`:
+//! unlike the committed seed-0 fixture, which lands at once, it flies several metres per
+//! step, so episodes have many steps and the comparison means something).
+
+use aerodpo_core::UserTurn;
+use aerodpo_hil::{run_episodes, Drive, Flavour, RunConfig, RunReport, Speed};
+use aerodpo_runtime::config::FlyConfig;
+use aerodpo_runtime::{LlamaPolicy, Observation, Policy};
+use aerodpo_sim::{evaluate, Catalog, Episode, EpisodeResult, Pilot, Split};
+use aerodpo_tests::workspace_root;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+use std::time::Duration;
+
+const VIEW: u32 = 96;
+
+fn target_dir() -> PathBuf {
+    std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| workspace_root().join("target"))
+}
+
+/// Builds the two binaries (a no-op when they are fresh) and returns their paths.
+fn binaries() -> &'static (PathBuf, PathBuf) {
+    static B: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    B.get_or_init(|| {
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let st = std::process::Command::new(cargo)
+            .current_dir(workspace_root())
+            .args(["build", "-q", "-p", "aerodpo-hil", "-p", "aerodpo-runtime", "--bins"])
+            .status()
+            .expect("cargo build");
+        assert!(st.success(), "building aerodpo-hil and aerodpo-fly failed");
+        let d = target_dir().join("debug");
+        (d.join("aerodpo-hil"), d.join("aerodpo-fly"))
+    })
+}
+
+/// The seed-7 random-init model, exported by the trainer's own code.
+fn flying_model() -> &'static PathBuf {
+    static M: OnceLock<PathBuf> = OnceLock::new();
+    M.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("aerodpo-hil-test-model-{}", std::process::id()));
+        let cfg = aerodpo_trainer::ModelConfig::from_file(&workspace_root().join("configs/fixture.toml")).unwrap();
+        let vm = aerodpo_trainer::init::init(&cfg, 7, &candle_core::Device::Cpu).unwrap();
+        let w = aerodpo_trainer::gguf::weights_of(&vm.varmap);
+        aerodpo_trainer::gguf::export(&cfg, &w, &dir, aerodpo_trainer::gguf::ExportDType::F32).unwrap();
+        dir
+    })
+}
+
+fn hil(split: Split, episodes: u32, logs: &Path, kill_at: Option<u32>) -> RunReport {
+    let (hil_bin, fly_bin) = binaries().clone();
+    let cfg = RunConfig {
+        model: flying_model().clone(),
+        split,
+        first_route: 0,
+        episodes,
+        speed: Speed::Lockstep,
+        view_size: VIEW,
+        flavour: Flavour::Px4,
+        drive: Drive::Tracker,
+        threads: Some(1),
+        log_dir: logs.to_path_buf(),
+        plot: Some(logs.join("plots")),
+        hil_bin,
+        fly_bin,
+        drop_frames: 0.0,
+        frame_delay_ms: 0,
+        stall_policy_ms: None,
+        stall_at_step: 0,
+        kill_runtime_at_step: kill_at,
+        mavlink_loss: 0.0,
+        episode_timeout: Duration::from_secs(180),
+        seed: 1,
+    };
+    run_episodes(&cfg, |_, _| {}).expect("HIL run")
+}
+
+/// The in-process pilot: the same `LlamaPolicy` (configured from the very fly.toml the
+/// runtime flew with) on the episode's own render and hint.
+struct LlamaPilot {
+    policy: LlamaPolicy,
+    rgb: Vec<u8>,
+}
+
+impl Pilot for LlamaPilot {
+    fn name(&self) -> &str {
+        "llama"
+    }
+    fn reset(&mut self, _e: &Episode) {
+        self.policy.begin_episode();
+    }
+    fn decide(&mut self, e: &Episode) -> anyhow::Result<aerodpo_core::Decision> {
+        e.render(VIEW, &mut self.rgb, None)?;
+        let turn = UserTurn::new(e.hint(), e.description())?;
+        let obs = Observation::new(&self.rgb, VIEW, 2 * VIEW, &turn)?;
+        Ok(self.policy.decide(&obs)?.decision)
+    }
+}
+
+fn logs_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("aerodpo-hil-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn lockstep_hil_equals_in_process_evaluation() {
+    let logs = logs_dir("parity");
+    let catalog = Catalog::new();
+    for (split, n) in [(Split::Seen, 2u32), (Split::UnseenMap, 1)] {
+        let rep = hil(split, n, &logs.join(split.to_string()), None);
+        let hil_results: Vec<EpisodeResult> = rep.episodes.iter().map(|e| e.result.expect("world result")).collect();
+        assert_eq!(hil_results.len(), n as usize);
+        // Every announced primitive was a policy action from the vehicle's exact pose.
+        for e in &rep.episodes {
+            let w: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(e.log_dir.join("world.json")).unwrap()).unwrap();
+            assert_eq!(w["stats"]["start_mismatches"], 0, "{}", e.log_dir.display());
+            assert_eq!(w["stats"]["unmatched_primitives"], 0, "{}", e.log_dir.display());
+            assert!(e.log_dir.join("runtime.json").is_file());
+        }
+        let fly = FlyConfig::load(&rep.episodes[0].log_dir.join("fly.toml")).unwrap();
+        let policy = LlamaPolicy::load(&fly.model.dir, &fly.llama_config()).unwrap();
+        let mut pilot = LlamaPilot { policy, rgb: vec![0; (VIEW * 2 * VIEW * 3) as usize] };
+        let (report, results) = evaluate(&catalog, split, n, &mut pilot, |_, _| {}).unwrap();
+        assert_eq!(hil_results, results, "per-episode results differ on {split}");
+        assert_eq!(serde_json::to_value(&rep.report).unwrap(), serde_json::to_value(&report).unwrap());
+        // The runs are long enough to mean something.
+        assert!(results.iter().map(|r| r.steps).sum::<u32>() >= 5, "{results:?}");
+        assert!(logs.join(split.to_string()).join("plots").read_dir().unwrap().count() == n as usize);
+    }
+    let _ = std::fs::remove_dir_all(&logs);
+}
+
+#[test]
+fn killed_runtime_leaves_the_vehicle_holding_or_landed_and_a_report() {
+    let logs = logs_dir("kill");
+    let rep = hil(Split::Seen, 1, &logs, Some(2));
+    let e = &rep.episodes[0];
+    assert!(e.notes.iter().any(|n| n.contains("runtime killed")), "{:?}", e.notes);
+    let r = e.result.expect("the world still reports");
+    assert_eq!(r.end, None, "the episode did not end by the policy: {r:?}");
+    assert!(r.steps >= 2);
+    let fs = e.final_state.as_ref().unwrap();
+    let mode = fs["mode"].as_str().unwrap();
+    assert!(
+        fs["armed"] == false || mode == "AUTO.LOITER" || mode == "AUTO.LAND",
+        "vehicle ended {fs} with events {:?}",
+        e.events
+    );
+    assert!(e.events.iter().any(|s| s.contains("offboard lost")), "{:?}", e.events);
+    // Inside the world (the geofence of the run): the vehicle did not fly off after the kill.
+    let p = &fs["pose"]["position"];
+    assert!(p["north"].as_f64().unwrap().abs() < 5000.0 && p["east"].as_f64().unwrap().abs() < 5000.0);
+    let _ = std::fs::remove_dir_all(&logs);
+}
