@@ -238,7 +238,7 @@ pub struct SitlStats {
     pub unmatched_primitives: u64,
     /// Wall time per step from announcement to completion (the world's share), ms.
     pub step_world_wall_ms: Quantiles,
-    /// Wall time per step from frame published to the next frame (world + runtime), ms.
+    /// Wall time from one step's end to the next (decision + action: runtime + world), ms.
     pub step_wall_ms: Quantiles,
     /// Simulated time per step, s.
     pub step_sim_s: Quantiles,
@@ -366,7 +366,6 @@ struct Sitl<'a> {
     conn: mavlink::Connection<mav::MavMessage>,
     header: MavHeader,
     camera: IceoryxFramePublisher,
-    layout: FrameLayout,
     now_ms: u64,
     boot_offset_ms: u32,
     armed: bool,
@@ -386,7 +385,7 @@ struct Sitl<'a> {
     last_frozen_tx: Instant,
     last_frame_wall: Instant,
     last_frame_sim: u64,
-    frame_pub_wall: Option<Instant>,
+    step_end_wall: Option<Instant>,
     events: Vec<Event>,
     stats: SitlStats,
     step_world_ms: Vec<f64>,
@@ -450,7 +449,6 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
         conn,
         header: MavHeader { system_id: SYSTEM_ID.into(), component_id: COMPONENT_ID, sequence: 0 },
         camera,
-        layout,
         now_ms: 0,
         // A nonzero boot time, as a real autopilot has when the companion connects.
         boot_offset_ms: 10_000,
@@ -471,7 +469,7 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
         last_frozen_tx: now - Duration::from_secs(1),
         last_frame_wall: now,
         last_frame_sim: 0,
-        frame_pub_wall: None,
+        step_end_wall: None,
         events: Vec::new(),
         stats: SitlStats::default(),
         step_world_ms: Vec::new(),
@@ -630,8 +628,7 @@ impl Sitl<'_> {
     }
 
     fn status_text(&mut self, severity: mav::MavSeverity, text: &str) {
-        let msg =
-            mav::MavMessage::STATUSTEXT(mav::STATUSTEXT_DATA { severity, text: text.into() });
+        let msg = mav::MavMessage::STATUSTEXT(mav::STATUSTEXT_DATA { severity, text: text.into() });
         self.send(&msg);
         self.event(format!("STATUSTEXT {text}"));
     }
@@ -693,11 +690,8 @@ impl Sitl<'_> {
             mav::MavMessage::COMMAND_LONG(c) => self.on_command(&c),
             #[allow(deprecated)]
             mav::MavMessage::SET_GPS_GLOBAL_ORIGIN(o) => {
-                let origin = mav::GPS_GLOBAL_ORIGIN_DATA {
-                    latitude: o.latitude,
-                    longitude: o.longitude,
-                    altitude: o.altitude,
-                };
+                let origin =
+                    mav::GPS_GLOBAL_ORIGIN_DATA { latitude: o.latitude, longitude: o.longitude, altitude: o.altitude };
                 self.send(&mav::MavMessage::GPS_GLOBAL_ORIGIN(origin));
             }
             _ => {}
@@ -823,11 +817,8 @@ impl Sitl<'_> {
                 self.ack(c.command, R::MAV_RESULT_ACCEPTED);
                 if c.param1 as u32 == 49 && self.cfg.flavour == Flavour::Ardupilot {
                     // A fixed EKF origin (the world has no geodesy).
-                    let o = mav::GPS_GLOBAL_ORIGIN_DATA {
-                        latitude: 473_977_000,
-                        longitude: 85_456_000,
-                        altitude: 488_000,
-                    };
+                    let o =
+                        mav::GPS_GLOBAL_ORIGIN_DATA { latitude: 473_977_000, longitude: 85_456_000, altitude: 488_000 };
                     self.send(&mav::MavMessage::GPS_GLOBAL_ORIGIN(o));
                 }
             }
@@ -838,6 +829,7 @@ impl Sitl<'_> {
 
     fn start_mission(&mut self) {
         self.event("mission start: first camera frame".into());
+        self.step_end_wall = Some(Instant::now());
         self.phase = Phase::Await;
         self.publish_frame();
     }
@@ -1014,6 +1006,10 @@ impl Sitl<'_> {
         let Some(a) = self.action.take() else { return };
         let _ = self.ep.end_action();
         self.step_world_ms.push(a.wall_start.elapsed().as_secs_f64() * 1e3);
+        // Step to step on the wall clock: the decision (runtime) plus the action (world).
+        if let Some(t) = self.step_end_wall.replace(Instant::now()) {
+            self.step_wall_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
         self.step_sim_s.push(self.now_ms.saturating_sub(a.sim_start_ms) as f64 / 1e3);
         tracing::debug!(step = self.ep.steps(), why, "action finished");
         // Final state first, then the frame, then the answer: the runtime reads all three in order.
@@ -1081,17 +1077,66 @@ impl Sitl<'_> {
         let size = self.cfg.view_size;
         let r = self.camera.publish_in_place(unix_ns(), |v| ep.render(size, v.rgb, v.depth));
         match r {
-            Ok(Ok(_)) => {
-                self.stats.frames_sent += 1;
-                if let Some(t) = self.frame_pub_wall.replace(Instant::now()) {
-                    if self.phase == Phase::Await {
-                        self.step_wall_ms.push(t.elapsed().as_secs_f64() * 1e3);
-                    }
-                }
-            }
+            Ok(Ok(_)) => self.stats.frames_sent += 1,
             Ok(Err(e)) => self.event(format!("render failed: {e}")),
             Err(e) => self.event(format!("camera: {e}")),
         }
-        let _ = self.layout;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use aerodpo_bridge::{Autopilot, FlightMode};
+
+    #[test]
+    fn every_non_stop_decision_is_recovered_from_its_primitive() {
+        let poses = [
+            Pose { position: Ned::new(3.5, -20.25, -12.0), yaw_rad: 0.3 },
+            Pose { position: Ned::new(-150.0, 77.7, -40.5), yaw_rad: -3.1 },
+        ];
+        for pose in poses {
+            for (f, d, y) in [(0u8, 49u8, 50u8), (88, 44, 44), (98, 0, 98), (11, 88, 88), (40, 60, 10)] {
+                let dec = Decision::new(ActionBins::new(f, d, y).unwrap());
+                let m = MotionPrimitive::new(pose, &dec.action());
+                let back = decision_for(pose, m.target_position, m.target_yaw_rad).expect("recovered");
+                let m2 = MotionPrimitive::new(pose, &back.action());
+                assert_eq!(m2, m, "{dec} -> {back}");
+            }
+        }
+        // A target no action reaches exactly.
+        let p = poses[0];
+        assert!(decision_for(p, p.position + Ned::new(0.123, 0.0, 0.0), p.yaw_rad + 0.0001).is_none());
+    }
+
+    #[test]
+    fn modes_speak_the_bridge_dialect() {
+        for (f, ap) in [(Flavour::Px4, Autopilot::Px4), (Flavour::Ardupilot, Autopilot::ArduPilot)] {
+            for (m, want) in
+                [(Mode::External, FlightMode::External), (Mode::Hold, FlightMode::Hold), (Mode::Land, FlightMode::Land)]
+            {
+                assert_eq!(FlightMode::decode(ap, m.custom_mode(f)), want);
+                let p = want.set_mode_params(ap).unwrap();
+                assert_eq!(Mode::requested(f, p[1], p[2]), Some(m));
+                assert_eq!(m.label(f), want.label(ap));
+            }
+        }
+    }
+
+    #[test]
+    fn speed_parses_and_refuses_nonsense() {
+        assert_eq!("max".parse::<Speed>(), Ok(Speed::Lockstep));
+        assert_eq!("4".parse::<Speed>(), Ok(Speed::Factor(4.0)));
+        assert_eq!("1x".parse::<Speed>(), Ok(Speed::Factor(1.0)));
+        assert!("0".parse::<Speed>().is_err());
+        assert!("fast".parse::<Speed>().is_err());
+        assert!("nan".parse::<Speed>().is_err());
+    }
+
+    #[test]
+    fn quantiles_of_a_sample() {
+        let q = Quantiles::of(&[3.0, 1.0, 2.0, f64::NAN]);
+        assert_eq!((q.n, q.p50, q.max), (3, 2.0, 3.0));
+        assert_eq!(Quantiles::of(&[]).n, 0);
     }
 }
