@@ -157,6 +157,9 @@ struct RunArgs {
     /// Print the full report as JSON on stdout (metrics under "report", as `aerodpo-sim fly --json`).
     #[arg(long)]
     json: bool,
+    /// Also write the full JSON report to this file (atomically), whatever `--json` says.
+    #[arg(long)]
+    report: Option<PathBuf>,
     #[command(flatten)]
     faults: FaultArgs,
 }
@@ -294,6 +297,9 @@ fn run(a: RunArgs) -> Result<()> {
         }
     })?;
     bar.finish_and_clear();
+    if let Some(p) = &a.report {
+        aerodpo_hil::write_atomic(p, &serde_json::to_vec(&rep)?).with_context(|| format!("writing {}", p.display()))?;
+    }
     if a.json {
         println!("{}", serde_json::to_string(&rep)?);
         return Ok(());
