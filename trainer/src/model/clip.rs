@@ -124,9 +124,9 @@ impl VisionTower {
             .contiguous()?
             .reshape((b * g * g, 3 * p * p))?;
         let w = self.patch_w.reshape((self.hidden, 3 * p * p))?;
-        let x = cols.matmul(&w.t()?)?.broadcast_add(&self.patch_b)?.reshape((b, g * g, self.hidden))?;
+        let x = super::ops::add_rows(&cols.matmul(&w.t()?)?, &self.patch_b)?.reshape((b, g * g, self.hidden))?;
         // 2. Position embedding, pre-LN, blocks, post-LN.
-        let mut x = self.pre_ln.forward(&x.broadcast_add(&self.pos)?)?;
+        let mut x = self.pre_ln.forward(&super::ops::add_rows(&x, &self.pos)?)?;
         for blk in &self.blocks {
             x = blk.forward(&x)?;
         }

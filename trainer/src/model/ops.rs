@@ -4,7 +4,7 @@
 //! have no backward pass and would silently cut gradients, so every op here is
 //! written from elementwise/matmul pieces that do.
 
-use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Device, Layout, Module, Result, Shape, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
 /// `x · rsqrt(mean(x²) + eps) · w` over the last dimension.
@@ -23,9 +23,15 @@ impl RmsNorm {
 
 impl Module for RmsNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if fused() && x.dtype() == DType::F32 {
+            return mul_rows(
+                &x.contiguous()?.apply_op1(Normalize { eps: self.eps as f32, center: false })?,
+                &self.weight,
+            );
+        }
         let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
         let inv = (ms + self.eps)?.sqrt()?.recip()?;
-        x.broadcast_mul(&inv)?.broadcast_mul(&self.weight)
+        mul_rows(&x.broadcast_mul(&inv)?, &self.weight)
     }
 }
 
@@ -50,11 +56,15 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if fused() && x.dtype() == DType::F32 {
+            let xhat = x.contiguous()?.apply_op1(Normalize { eps: self.eps as f32, center: true })?;
+            return add_rows(&mul_rows(&xhat, &self.weight)?, &self.bias);
+        }
         let mean = x.mean_keepdim(D::Minus1)?;
         let xc = x.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
         let inv = (var + self.eps)?.sqrt()?.recip()?;
-        xc.broadcast_mul(&inv)?.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+        add_rows(&mul_rows(&xc.broadcast_mul(&inv)?, &self.weight)?, &self.bias)
     }
 }
 
@@ -82,7 +92,7 @@ impl Module for Linear {
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
         let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
+            Some(b) => add_rows(&y, b)?,
             None => y,
         };
         let mut out = dims;
@@ -92,9 +102,261 @@ impl Module for Linear {
     }
 }
 
-/// Softmax over the last dimension from differentiable pieces.
+/// `x ⊙ w` (`mul`) or `x + w` (add) where `w` is broadcast over the leading
+/// dimensions of `x` (its shape is a suffix of `x`'s): norm weights, biases,
+/// position embeddings.
+///
+/// Why not `broadcast_mul`/`broadcast_add`: candle's backward of a broadcast sums
+/// the gradient over the leading dimensions with its generic strided reduction,
+/// which profiling showed as ~10 % of a training step. Here the gradient of `w`
+/// is `1ᵀ · G` (or `1ᵀ · (G ⊙ X)`), one GEMM over the `(rows, k)` view.
+#[derive(Debug, Clone, Copy)]
+struct RowBroadcast {
+    mul: bool,
+}
+
+impl CustomOp2 for RowBroadcast {
+    fn name(&self) -> &'static str {
+        if self.mul {
+            "row-broadcast-mul"
+        } else {
+            "row-broadcast-add"
+        }
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), CpuStorage::F32(w)) = (s1, s2) else {
+            candle_core::bail!("{}: f32 tensors expected", self.name());
+        };
+        let (Some((x0, x1)), Some((w0, w1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("{}: contiguous tensors expected", self.name());
+        };
+        let (x, w) = (&x[x0..x1], &w[w0..w1]);
+        let k = w.len();
+        if k == 0 || !x.len().is_multiple_of(k) {
+            candle_core::bail!("{}: {} elements do not tile by {k}", self.name(), x.len());
+        }
+        let mut out = vec![0f32; x.len()];
+        for (o, xr) in out.chunks_exact_mut(k).zip(x.chunks_exact(k)) {
+            if self.mul {
+                for ((o, &a), &b) in o.iter_mut().zip(xr).zip(w) {
+                    *o = a * b;
+                }
+            } else {
+                for ((o, &a), &b) in o.iter_mut().zip(xr).zip(w) {
+                    *o = a + b;
+                }
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let k = w.elem_count();
+        let rows = g.elem_count() / k;
+        let ones = Tensor::ones((1, rows), g.dtype(), g.device())?;
+        let g2 = g.reshape((rows, k))?;
+        if self.mul {
+            let (x, w) = (x.detach(), w.detach());
+            let gx = g.broadcast_mul(&w)?;
+            let gw = ones.matmul(&(g2 * x.reshape((rows, k))?)?)?.reshape(w.shape())?;
+            Ok((Some(gx), Some(gw)))
+        } else {
+            let gw = ones.matmul(&g2)?.reshape(w.shape())?;
+            Ok((Some(g.clone()), Some(gw)))
+        }
+    }
+}
+
+fn row_broadcast(x: &Tensor, w: &Tensor, mul: bool) -> Result<Tensor> {
+    let (xd, wd) = (x.dims(), w.dims());
+    if !fused()
+        || wd.len() > xd.len()
+        || xd[xd.len() - wd.len()..] != *wd
+        || x.dtype() != DType::F32
+        || w.dtype() != DType::F32
+    {
+        // Anything else keeps candle's general broadcast.
+        return if mul { x.broadcast_mul(w) } else { x.broadcast_add(w) };
+    }
+    x.contiguous()?.apply_op2(&w.contiguous()?, RowBroadcast { mul })
+}
+
+/// `x ⊙ w` with `w` broadcast over the leading dimensions (differentiable).
+pub fn mul_rows(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    row_broadcast(x, w, true)
+}
+
+/// `x + w` with `w` broadcast over the leading dimensions (differentiable).
+pub fn add_rows(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    row_broadcast(x, w, false)
+}
+
+static FUSED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Chooses between the fused ops of this module (default) and the plain
+/// candle/candle-nn compositions they replace, for before/after benchmarks
+/// (`aerodpo-train step-bench --unfused`). Both give the same values and gradients.
+pub fn set_fused(on: bool) {
+    FUSED.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+fn fused() -> bool {
+    FUSED.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else { candle_core::bail!("{op}: f32 tensor expected") };
+    let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("{op}: contiguous tensor expected") };
+    Ok(&v[a..b])
+}
+
+/// Normalisation over the last dimension without the affine part, fused forward
+/// and backward: `x̂ = x · r` with `r = 1/√(mean x² + ε)` (RMSNorm) or
+/// `x̂ = (x − μ) · r` with `r = 1/√(var + ε)` (LayerNorm, `center`). Backward:
+/// `dx = r · (g − x̂ · mean(g ⊙ x̂))`, minus `r · mean(g)` when centred.
+#[derive(Debug, Clone, Copy)]
+struct Normalize {
+    eps: f32,
+    center: bool,
+}
+
+impl Normalize {
+    /// `(mean, r)` of one row.
+    fn stats(&self, x: &[f32]) -> (f32, f32) {
+        let n = x.len() as f32;
+        let mu = if self.center { x.iter().sum::<f32>() / n } else { 0.0 };
+        let var = x.iter().map(|v| (v - mu) * (v - mu)).sum::<f32>() / n;
+        (mu, 1.0 / (var + self.eps).sqrt())
+    }
+}
+
+impl CustomOp1 for Normalize {
+    fn name(&self) -> &'static str {
+        if self.center {
+            "layer-normalize"
+        } else {
+            "rms-normalize"
+        }
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, self.name())?;
+        let k = l.dims().last().copied().unwrap_or(1).max(1);
+        let mut out = vec![0f32; x.len()];
+        for (o, xr) in out.chunks_exact_mut(k).zip(x.chunks_exact(k)) {
+            let (mu, r) = self.stats(xr);
+            for (o, &v) in o.iter_mut().zip(xr) {
+                *o = (v - mu) * r;
+            }
+        }
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op2_no_bwd(&arg.detach().contiguous()?, &NormalizeBwd(*self))?))
+    }
+}
+
+/// The backward of [`Normalize`]: `(g, x) ↦ dx`.
+#[derive(Debug, Clone, Copy)]
+struct NormalizeBwd(Normalize);
+
+impl CustomOp2 for NormalizeBwd {
+    fn name(&self) -> &'static str {
+        "normalize-bwd"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = contiguous_f32(s1, l1, self.name())?;
+        let x = contiguous_f32(s2, l2, self.name())?;
+        if g.len() != x.len() {
+            candle_core::bail!("{}: shapes differ", self.name());
+        }
+        let k = l1.dims().last().copied().unwrap_or(1).max(1);
+        let n = k as f32;
+        let mut out = vec![0f32; g.len()];
+        for ((o, gr), xr) in out.chunks_exact_mut(k).zip(g.chunks_exact(k)).zip(x.chunks_exact(k)) {
+            let (mu, r) = self.0.stats(xr);
+            let gm = if self.0.center { gr.iter().sum::<f32>() / n } else { 0.0 };
+            let gx = gr.iter().zip(xr).map(|(a, v)| a * (v - mu) * r).sum::<f32>() / n;
+            for ((o, &a), &v) in o.iter_mut().zip(gr).zip(xr) {
+                *o = r * (a - gm - (v - mu) * r * gx);
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// Softmax over the last dimension as one fused op with a fused backward
+/// (`dx = s ⊙ (g − Σ g ⊙ s)`): candle-nn's differentiable softmax is six
+/// elementwise/reduction ops forward and about twice that backward over the
+/// `(B, H, L, L)` scores, the largest activations of the model.
+#[derive(Debug, Clone, Copy)]
+struct SoftmaxLast;
+
+impl CustomOp1 for SoftmaxLast {
+    fn name(&self) -> &'static str {
+        "softmax-last"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, self.name())?;
+        let k = l.dims().last().copied().unwrap_or(1).max(1);
+        let mut out = vec![0f32; x.len()];
+        for (o, xr) in out.chunks_exact_mut(k).zip(x.chunks_exact(k)) {
+            let m = xr.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for (o, &v) in o.iter_mut().zip(xr) {
+                *o = (v - m).exp();
+                sum += *o;
+            }
+            let inv = 1.0 / sum;
+            for o in o.iter_mut() {
+                *o *= inv;
+            }
+        }
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op2_no_bwd(&res.detach().contiguous()?, &SoftmaxBwd)?))
+    }
+}
+
+/// The backward of [`SoftmaxLast`]: `(g, s) ↦ s ⊙ (g − Σ_last g ⊙ s)`.
+#[derive(Debug, Clone, Copy)]
+struct SoftmaxBwd;
+
+impl CustomOp2 for SoftmaxBwd {
+    fn name(&self) -> &'static str {
+        "softmax-last-bwd"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = contiguous_f32(s1, l1, self.name())?;
+        let sm = contiguous_f32(s2, l2, self.name())?;
+        if g.len() != sm.len() {
+            candle_core::bail!("{}: shapes differ", self.name());
+        }
+        let k = l1.dims().last().copied().unwrap_or(1).max(1);
+        let mut out = vec![0f32; g.len()];
+        for ((o, gr), sr) in out.chunks_exact_mut(k).zip(g.chunks_exact(k)).zip(sm.chunks_exact(k)) {
+            let dot: f32 = gr.iter().zip(sr).map(|(a, b)| a * b).sum();
+            for ((o, &a), &b) in o.iter_mut().zip(gr).zip(sr) {
+                *o = b * (a - dot);
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// Softmax over the last dimension (differentiable, fused on f32).
 pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
-    candle_nn::ops::softmax(x, D::Minus1)
+    if x.dtype() != DType::F32 || !fused() {
+        return candle_nn::ops::softmax(x, D::Minus1);
+    }
+    x.contiguous()?.apply_op1(SoftmaxLast)
 }
 
 /// GELU, tanh form (what llama.cpp's `ggml_gelu` computes).
@@ -104,6 +366,10 @@ pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
 
 /// SiLU `x·σ(x)` from differentiable pieces.
 pub fn silu(x: &Tensor) -> Result<Tensor> {
+    if fused() {
+        // candle's own silu has a backward (sigmoid-based) since 0.9.
+        return x.silu();
+    }
     let s = (x.neg()?.exp()? + 1.0)?.recip()?;
     x.mul(&s)
 }
@@ -130,6 +396,7 @@ pub fn causal_mask(len: usize, dev: &Device) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::Var;
     use candle_nn::VarMap;
 
     #[test]
@@ -149,6 +416,54 @@ mod tests {
             assert!((a - b / sd).abs() < 1e-6);
         }
         let s = silu(&x).unwrap().to_vec2::<f32>().unwrap();
+        // Fused norms equal the compositions, values and gradients.
+        let nx = Var::from_tensor(&Tensor::new(&[[1f32, -2., 3., 0.5], [0.5, 4., -1., 2.]], &dev).unwrap()).unwrap();
+        let nw = Tensor::new(&[[1f32, 2., 3., 0.], [-4., 5., 6., 1.]], &dev).unwrap();
+        let rn = RmsNorm::new(4, 1e-6, vb.pp("r2")).unwrap();
+        let ln = LayerNorm::new(4, 1e-6, vb.pp("l2")).unwrap();
+        for which in 0..2 {
+            let run = |on: bool| {
+                set_fused(on);
+                let y = if which == 0 { rn.forward(nx.as_tensor()) } else { ln.forward(nx.as_tensor()) }.unwrap();
+                let g = (&y * &nw).unwrap().sum_all().unwrap().backward().unwrap();
+                set_fused(true);
+                let gx = g.get(nx.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                (y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), gx)
+            };
+            let (a, b) = (run(true), run(false));
+            assert!(a.0.iter().zip(&b.0).all(|(p, q)| (p - q).abs() < 1e-5), "norm {which}");
+            assert!(a.1.iter().zip(&b.1).all(|(p, q)| (p - q).abs() < 1e-4), "norm {which}: {:?} {:?}", a.1, b.1);
+        }
+        // The fused softmax equals candle-nn's, values and gradients.
+        let sx = Var::from_tensor(&Tensor::new(&[[1f32, -2., 3.], [0.5, 4., -1.]], &dev).unwrap()).unwrap();
+        let wts = Tensor::new(&[[1f32, 2., 3.], [-4., 5., 6.]], &dev).unwrap();
+        let a = softmax_last(sx.as_tensor()).unwrap();
+        let b = candle_nn::ops::softmax(sx.as_tensor(), D::Minus1).unwrap();
+        let (va, vb) = (a.to_vec2::<f32>().unwrap(), b.to_vec2::<f32>().unwrap());
+        assert!(va.iter().flatten().zip(vb.iter().flatten()).all(|(p, q)| (p - q).abs() < 1e-6));
+        let ga = (a * &wts).unwrap().sum_all().unwrap().backward().unwrap();
+        let gb = (b * &wts).unwrap().sum_all().unwrap().backward().unwrap();
+        let ga = ga.get(sx.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let gb = gb.get(sx.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(ga.iter().zip(&gb).all(|(p, q)| (p - q).abs() < 1e-5), "{ga:?} {gb:?}");
+        // The row-broadcast ops give candle's own broadcast results and gradients.
+        let xs = Var::from_tensor(&Tensor::new(&[[1f32, -2., 3.], [0.5, 4., -1.]], &dev).unwrap()).unwrap();
+        let ws = Var::from_tensor(&Tensor::new(&[2f32, 3., -1.], &dev).unwrap()).unwrap();
+        let c = Tensor::new(&[[1f32, 2., 3.], [4., 5., 6.]], &dev).unwrap();
+        for mul in [true, false] {
+            let f = |a: &Tensor, b: &Tensor| if mul { mul_rows(a, b) } else { add_rows(a, b) };
+            let g = |a: &Tensor, b: &Tensor| if mul { a.broadcast_mul(b) } else { a.broadcast_add(b) };
+            let ours = f(xs.as_tensor(), ws.as_tensor()).unwrap();
+            let theirs = g(xs.as_tensor(), ws.as_tensor()).unwrap();
+            assert_eq!(ours.to_vec2::<f32>().unwrap(), theirs.to_vec2::<f32>().unwrap());
+            let ga = (ours * &c).unwrap().sum_all().unwrap().backward().unwrap();
+            let gb = (theirs * &c).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [&xs, &ws] {
+                let a = ga.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let b = gb.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                assert_eq!(a, b, "mul {mul}");
+            }
+        }
         assert!((s[0][0] - 1.0 / (1.0 + (-1f32).exp())).abs() < 1e-6);
     }
 }
