@@ -59,6 +59,8 @@ pub struct RunConfig {
     pub episode_timeout: Duration,
     /// Seed of the fault generators.
     pub seed: u64,
+    /// In lockstep, wall seconds of runtime silence after which the world's time runs at 1×.
+    pub lockstep_timeout_s: f64,
 }
 
 /// One episode's summary.
@@ -404,6 +406,7 @@ fn run_one(
         .args(["--mavlink-loss", &cfg.mavlink_loss.to_string()])
         .args(["--seed", &(cfg.seed ^ u64::from(route_id)).to_string()])
         .args(["--wall-limit-s", &cfg.episode_timeout.as_secs().to_string()])
+        .args(["--lockstep-timeout-s", &cfg.lockstep_timeout_s.to_string()])
         .arg("--result")
         .arg(dir.join("world.json"))
         .arg("--progress")
@@ -489,22 +492,12 @@ fn run_one(
     m.last_trajectory =
         world.as_ref().and_then(|w| serde_json::from_value::<Vec<aerodpo_core::Pose>>(w["trajectory"].clone()).ok());
     if let Some(w) = &world {
-        // Per-step quantiles are not mergeable: keep their medians per episode, and the raw
-        // per-episode p50s feed the run-wide quantiles.
-        let st = &w["stats"];
-        for (k, v) in [("step_world_wall_ms", &mut m.world), ("step_wall_ms", &mut m.wall), ("step_sim_s", &mut m.sim)]
-        {
-            if let Some(x) = st[k]["p50"].as_f64() {
-                if st[k]["n"].as_u64().unwrap_or(0) > 0 {
-                    v.push(x);
-                }
-            }
-        }
-        for (k, v) in [("setpoint_jitter_sim_ms", &mut m.jit), ("setpoint_interval_wall_ms", &mut m.intv)] {
-            if st[k]["n"].as_u64().unwrap_or(0) > 0 {
-                v.extend(["p50", "p99"].iter().filter_map(|q| st[k][*q].as_f64()));
-            }
-        }
+        let sm = &w["samples"];
+        m.world.extend(nums(&sm["step_world_wall_ms"]));
+        m.wall.extend(nums(&sm["step_wall_ms"]));
+        m.sim.extend(nums(&sm["step_sim_s"]));
+        m.jit.extend(nums(&sm["setpoint_jitter_sim_ms"]));
+        m.intv.extend(nums(&sm["setpoint_interval_wall_ms"]));
     }
     if let Some(r) = &rt {
         m.f2d.extend(nums(&r["frame_to_decision_ms"]));

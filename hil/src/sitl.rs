@@ -265,6 +265,23 @@ pub struct SitlRecord {
     pub stats: SitlStats,
     /// Whether the vehicle ended disarmed, holding or landing, and where.
     pub final_state: FinalState,
+    /// The raw samples behind the quantiles in `stats` (so runs can be pooled).
+    pub samples: Samples,
+}
+
+/// Raw per-step and per-setpoint samples.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Samples {
+    /// See [`SitlStats::step_world_wall_ms`].
+    pub step_world_wall_ms: Vec<f64>,
+    /// See [`SitlStats::step_wall_ms`].
+    pub step_wall_ms: Vec<f64>,
+    /// See [`SitlStats::step_sim_s`].
+    pub step_sim_s: Vec<f64>,
+    /// See [`SitlStats::setpoint_jitter_sim_ms`].
+    pub setpoint_jitter_sim_ms: Vec<f64>,
+    /// See [`SitlStats::setpoint_interval_wall_ms`].
+    pub setpoint_interval_wall_ms: Vec<f64>,
 }
 
 /// The vehicle at the end.
@@ -556,6 +573,13 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
         events: s.events.clone(),
         stats: s.stats.clone(),
         final_state: FinalState { armed: s.armed, mode: s.mode.label(cfg.flavour).into(), pose: s.ep.pose() },
+        samples: Samples {
+            step_world_wall_ms: s.step_world_ms.clone(),
+            step_wall_ms: s.step_wall_ms.clone(),
+            step_sim_s: s.step_sim_s.clone(),
+            setpoint_jitter_sim_ms: s.jitter_ms.clone(),
+            setpoint_interval_wall_ms: s.interval_wall_ms.clone(),
+        },
     };
     if let Some(p) = &cfg.result {
         crate::write_atomic(p, &serde_json::to_vec(&rec).unwrap_or_default())

@@ -75,6 +75,9 @@ fn hil(split: Split, episodes: u32, logs: &Path, kill_at: Option<u32>) -> RunRep
         mavlink_loss: 0.0,
         episode_timeout: Duration::from_secs(180),
         seed: 1,
+        // A loaded CI machine must not make a slow decision look like a dead runtime; the
+        // kill test wants the failsafes soon.
+        lockstep_timeout_s: if kill_at.is_some() { 3.0 } else { 30.0 },
     };
     run_episodes(&cfg, |_, _| {}).expect("HIL run")
 }

@@ -154,6 +154,10 @@ struct RunArgs {
     /// Wall-clock limit per episode, s.
     #[arg(long, default_value_t = 900)]
     episode_timeout_s: u64,
+    /// In lockstep: wall seconds of runtime silence after which the world's time runs at 1×
+    /// (so a dead or stuck runtime meets the vehicle's failsafes).
+    #[arg(long, default_value_t = 5.0)]
+    lockstep_timeout_s: f64,
     /// Print the full report as JSON on stdout (metrics under "report", as `aerodpo-sim fly --json`).
     #[arg(long)]
     json: bool,
@@ -254,6 +258,9 @@ fn run(a: RunArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    if !(a.lockstep_timeout_s > 0.0 && a.lockstep_timeout_s.is_finite()) {
+        bail!("--lockstep-timeout-s must be positive");
+    }
     let split = parse_split(&a.split)?;
     let exe = std::env::current_exe().context("locating this binary")?;
     let dir = exe.parent().map(PathBuf::from).unwrap_or_default();
@@ -282,6 +289,7 @@ fn run(a: RunArgs) -> Result<()> {
         mavlink_loss: a.faults.mavlink_loss,
         episode_timeout: Duration::from_secs(a.episode_timeout_s.max(10)),
         seed: a.faults.seed,
+        lockstep_timeout_s: a.lockstep_timeout_s,
     };
     let n = a.episodes.min(split.len().saturating_sub(a.first_route));
     let bar = indicatif::ProgressBar::new(n as u64);
