@@ -52,6 +52,11 @@ fn flying_model() -> &'static PathBuf {
 }
 
 fn hil(split: Split, episodes: u32, logs: &Path, kill_at: Option<u32>) -> RunReport {
+    hil_with(split, episodes, logs, kill_at, (0.0, 0, 0.0))
+}
+
+/// `faults`: (drop-frames probability, frame delay ms, MAVLink loss probability).
+fn hil_with(split: Split, episodes: u32, logs: &Path, kill_at: Option<u32>, faults: (f64, u64, f64)) -> RunReport {
     let (hil_bin, fly_bin) = binaries().clone();
     let cfg = RunConfig {
         model: flying_model().clone(),
@@ -67,17 +72,17 @@ fn hil(split: Split, episodes: u32, logs: &Path, kill_at: Option<u32>) -> RunRep
         plot: Some(logs.join("plots")),
         hil_bin,
         fly_bin,
-        drop_frames: 0.0,
-        frame_delay_ms: 0,
+        drop_frames: faults.0,
+        frame_delay_ms: faults.1,
         stall_policy_ms: None,
         stall_at_step: 0,
         kill_runtime_at_step: kill_at,
-        mavlink_loss: 0.0,
+        mavlink_loss: faults.2,
         episode_timeout: Duration::from_secs(180),
         seed: 1,
         // A loaded CI machine must not make a slow decision look like a dead runtime; the
         // kill test wants the failsafes soon.
-        lockstep_timeout_s: if kill_at.is_some() { 3.0 } else { 30.0 },
+        lockstep_timeout_s: if kill_at.is_some() || faults.2 > 0.0 { 2.0 } else { 30.0 },
     };
     run_episodes(&cfg, |_, _| {}).expect("HIL run")
 }
@@ -159,5 +164,22 @@ fn killed_runtime_leaves_the_vehicle_holding_or_landed_and_a_report() {
     // Inside the world (the geofence of the run): the vehicle did not fly off after the kill.
     let p = &fs["pose"]["position"];
     assert!(p["north"].as_f64().unwrap().abs() < 5000.0 && p["east"].as_f64().unwrap().abs() < 5000.0);
+    let _ = std::fs::remove_dir_all(&logs);
+}
+
+#[test]
+fn lost_frames_late_frames_and_a_lossy_link_are_survived() {
+    let logs = logs_dir("faults");
+    let rep = hil_with(Split::Seen, 1, &logs, None, (0.3, 20, 0.02));
+    let e = &rep.episodes[0];
+    let r = e.result.expect("the world reports");
+    assert!(r.steps >= 1, "{r:?}");
+    let w: serde_json::Value = serde_json::from_slice(&std::fs::read(e.log_dir.join("world.json")).unwrap()).unwrap();
+    assert!(w["stats"]["frames_dropped"].as_u64().unwrap() > 0, "{}", w["stats"]);
+    assert!(w["stats"]["mavlink_dropped"].as_u64().unwrap() > 0, "{}", w["stats"]);
+    let fs = e.final_state.as_ref().unwrap();
+    let mode = fs["mode"].as_str().unwrap();
+    assert!(fs["armed"] == false || mode == "AUTO.LOITER" || mode == "AUTO.LAND", "vehicle ended {fs}: {:?}", e.events);
+    assert!(matches!(e.runtime_exit, Some(0) | Some(3)), "runtime exit {:?}", e.runtime_exit);
     let _ = std::fs::remove_dir_all(&logs);
 }
