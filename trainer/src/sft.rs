@@ -62,6 +62,15 @@ pub struct SftOptions {
     pub val_every_route: u32,
     /// At most this many validation samples.
     pub val_max: usize,
+    /// Each training sample whose action ends the flight (` LAND`) is used this
+    /// many times per epoch (1: once). A route has one stop among ~60 moves, and
+    /// a policy that never stops cannot succeed.
+    #[serde(default = "one")]
+    pub land_repeat: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl Default for SftOptions {
@@ -81,6 +90,7 @@ impl Default for SftOptions {
             checkpoint_every: 100,
             val_every_route: 10,
             val_max: 64,
+            land_repeat: 1,
         }
     }
 }
@@ -281,20 +291,25 @@ impl AdamW {
 
 /// Splits samples into (train, validation) by route (see [`SftOptions::val_every_route`]).
 pub fn split_samples(samples: Vec<Sample>, o: &SftOptions) -> (Vec<Sample>, Vec<Sample>) {
-    if o.val_every_route == 0 {
-        return (samples, Vec::new());
-    }
     let n = o.val_every_route;
-    let (mut val, train): (Vec<Sample>, Vec<Sample>) = samples.into_iter().partition(|s| s.route % n == n - 1);
+    let (mut val, train): (Vec<Sample>, Vec<Sample>) = samples.into_iter().partition(|s| n > 0 && s.route % n == n - 1);
     // Validation on the expert's own states only, a fixed spread-out subset.
     val.retain(|s| !s.perturbed);
     if val.len() > o.val_max && o.val_max > 0 {
         let stride = val.len() as f64 / o.val_max as f64;
         val = (0..o.val_max).map(|i| val[(i as f64 * stride) as usize].clone()).collect();
     }
-    if train.is_empty() {
+    let (mut train, val) = if train.is_empty() {
         // Too few routes to hold any out: train on everything.
-        return (val, Vec::new());
+        (val, Vec::new())
+    } else {
+        (train, val)
+    };
+    if o.land_repeat > 1 {
+        let lands: Vec<Sample> = train.iter().filter(|s| s.action.ends_with("LAND")).cloned().collect();
+        for _ in 1..o.land_repeat {
+            train.extend(lands.iter().cloned());
+        }
     }
     (train, val)
 }
@@ -659,6 +674,29 @@ mod tests {
         assert!((o.lr_at(10) - 1e-3).abs() < 1e-12);
         assert!(o.lr_at(55) < o.lr_at(30));
         assert!((o.lr_at(100) - 1e-5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn stops_are_repeated_and_validation_is_held_out_by_route() {
+        let mk = |route: u32, action: &str| Sample {
+            png: vec![],
+            hint: aerodpo_core::DirectionHint::Here,
+            description: "x".into(),
+            action: action.into(),
+            split: "train".into(),
+            route,
+            step: 0,
+            perturbed: false,
+        };
+        let data = vec![mk(0, "10 49 49"), mk(0, "00 49 49 LAND"), mk(1, "10 49 49"), mk(1, "00 49 49 LAND")];
+        let o = SftOptions { val_every_route: 2, land_repeat: 3, ..Default::default() };
+        let (train, val) = split_samples(data.clone(), &o);
+        assert_eq!(val.len(), 2);
+        assert!(val.iter().all(|s| s.route == 1));
+        assert_eq!(train.len(), 4);
+        assert_eq!(train.iter().filter(|s| s.action.ends_with("LAND")).count(), 3);
+        let (train, val) = split_samples(data, &SftOptions { val_every_route: 0, land_repeat: 2, ..o });
+        assert_eq!((train.len(), val.len()), (6, 0));
     }
 
     #[test]

@@ -238,6 +238,9 @@ enum Cmd {
         /// At most this many validation samples.
         #[arg(long, default_value_t = 64)]
         val_max: usize,
+        /// Use every training sample whose action is a stop (LAND) this many times per epoch.
+        #[arg(long, default_value_t = 1)]
+        land_repeat: usize,
         /// Storage of the exported GGUF matrices: f32 or f16.
         #[arg(long, default_value = "f16")]
         dtype: ExportDType,
@@ -540,6 +543,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             checkpoint_every,
             val_every_route,
             val_max,
+            land_repeat,
             dtype,
             json,
         } => {
@@ -559,6 +563,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 checkpoint_every,
                 val_every_route,
                 val_max,
+                land_repeat: land_repeat.max(1),
                 ..Default::default()
             };
             let bar = progress(steps, "sft");
