@@ -19,7 +19,7 @@
 //!   episode is the stop decision. A collision is reported by STATUSTEXT and disarms.
 //! * **Time.** [`Speed::Factor`] paces simulated time at N × the wall clock;
 //!   [`Speed::Lockstep`] advances it only while the runtime keeps up — never more than
-//!   [`LOCKSTEP_WINDOW_MS`] past the last setpoint received, and not at all while a frame
+//!   [`LOCKSTEP_WINDOW_MS`] past the bridge clock stamped on the last setpoint, and not at all while a frame
 //!   waits for its decision. If the runtime falls silent for `lockstep_timeout`, time runs
 //!   at 1× so the failsafes act.
 //! * **Camera.** Mosaics (+ depth) rendered straight into loaned iceoryx2 samples: one per
@@ -394,6 +394,9 @@ struct Sitl<'a> {
     sp_prev_sim: Option<u64>,
     sp_prev_wall: Option<Instant>,
     ever_sp: bool,
+    answered_last: bool,
+    sp_offset_ms: Option<i64>,
+    sp_stamp_sim_ms: u64,
     last_rx_wall: Instant,
     any_rx: bool,
     loss_hold_since: Option<u64>,
@@ -478,6 +481,9 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
         sp_prev_sim: None,
         sp_prev_wall: None,
         ever_sp: false,
+        answered_last: false,
+        sp_offset_ms: None,
+        sp_stamp_sim_ms: 0,
         last_rx_wall: now,
         any_rx: false,
         loss_hold_since: None,
@@ -504,6 +510,11 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
         if stop.load(Ordering::Relaxed) || start.elapsed() > cfg.wall_limit {
             if start.elapsed() > cfg.wall_limit {
                 s.event("wall-clock limit reached: endpoint stops".into());
+            }
+            // Whatever stopped us, the vehicle does not stay under external control.
+            if s.armed && s.mode == Mode::External {
+                s.status_text(mav::MavSeverity::MAV_SEVERITY_WARNING, "Endpoint stopping: landing");
+                s.set_mode(Mode::Land, "endpoint stopping");
             }
             break;
         }
@@ -535,7 +546,11 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
                         // The flight is over: let the autopilot's own timers (landing) run.
                         Phase::Ended => last_tick_wall.elapsed() >= Duration::from_millis(2),
                         _ => match s.last_sp {
-                            Some((at, _, _)) if s.ever_sp => s.now_ms < at + LOCKSTEP_WINDOW_MS,
+                            // Relative to the bridge's own clock as stamped on its latest
+                            // setpoint, not to when it arrived: a runtime whose receive side
+                            // lags (a loaded machine) then holds the world back instead of
+                            // letting telemetry pile up (and overflow) in its socket.
+                            Some(_) if s.ever_sp => s.now_ms < s.sp_stamp_sim_ms + LOCKSTEP_WINDOW_MS,
                             // No stream yet (connecting, ArduPilot's take-off): run at 10×.
                             _ => last_tick_wall.elapsed() >= Duration::from_millis(2),
                         },
@@ -558,6 +573,11 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
         {
             // The frame may have been lost (or dropped on purpose): the camera keeps running.
             s.publish_frame();
+            // So may the answer to the last primitive (a lossy link): repeat it; the bridge
+            // takes the first and ignores the rest.
+            if s.answered_last {
+                s.ack(ANNOUNCE_COMMAND, mav::MavResult::MAV_RESULT_ACCEPTED);
+            }
         }
     }
     s.stats.sim_time_s = s.now_ms as f64 / 1e3;
@@ -785,6 +805,14 @@ impl Sitl<'_> {
         self.sp_prev_sim = Some(self.now_ms);
         self.sp_prev_wall = Some(Instant::now());
         self.last_sp = Some((self.now_ms, sp, rate));
+        // The bridge stamps setpoints with its clock, which counts our `time_boot_ms` from the
+        // first one it saw: stamp + c = our time when it sent, for an unknown constant c no
+        // larger than any (arrival − stamp). The smallest difference seen estimates c.
+        let stamp = i64::from(d.time_boot_ms);
+        let off = self.now_ms as i64 - stamp;
+        let c = self.sp_offset_ms.map_or(off, |o| o.min(off));
+        self.sp_offset_ms = Some(c);
+        self.sp_stamp_sim_ms = (stamp + c).max(0) as u64;
         self.ever_sp = true;
         self.sp_times.push_back(self.now_ms);
         while self.sp_times.len() > 200 {
@@ -903,6 +931,7 @@ impl Sitl<'_> {
             Ok(None) | Err(_) => return self.ack(ANNOUNCE_COMMAND, R::MAV_RESULT_FAILED),
         };
         self.ack(ANNOUNCE_COMMAND, R::MAV_RESULT_IN_PROGRESS);
+        self.answered_last = false;
         self.action = Some(Action {
             tracker: PrimitiveTracker::new(prim),
             primitive: prim,
@@ -1053,6 +1082,7 @@ impl Sitl<'_> {
             self.end_episode();
         }
         self.ack(ANNOUNCE_COMMAND, mav::MavResult::MAV_RESULT_ACCEPTED);
+        self.answered_last = true;
     }
 
     fn end_episode(&mut self) {

@@ -57,8 +57,13 @@ fn hil(split: Split, episodes: u32, logs: &Path, kill_at: Option<u32>) -> RunRep
 
 /// `faults`: (drop-frames probability, frame delay ms, MAVLink loss probability).
 fn hil_with(split: Split, episodes: u32, logs: &Path, kill_at: Option<u32>, faults: (f64, u64, f64)) -> RunReport {
+    let cfg = config(split, episodes, logs, kill_at, faults);
+    run_episodes(&cfg, |_, _| {}).expect("HIL run")
+}
+
+fn config(split: Split, episodes: u32, logs: &Path, kill_at: Option<u32>, faults: (f64, u64, f64)) -> RunConfig {
     let (hil_bin, fly_bin) = binaries().clone();
-    let cfg = RunConfig {
+    RunConfig {
         model: flying_model().clone(),
         split,
         first_route: 0,
@@ -83,8 +88,7 @@ fn hil_with(split: Split, episodes: u32, logs: &Path, kill_at: Option<u32>, faul
         // A loaded CI machine must not make a slow decision look like a dead runtime; the
         // kill test wants the failsafes soon.
         lockstep_timeout_s: if kill_at.is_some() || faults.2 > 0.0 { 2.0 } else { 30.0 },
-    };
-    run_episodes(&cfg, |_, _| {}).expect("HIL run")
+    }
 }
 
 /// The in-process pilot: the same `LlamaPolicy` (configured from the very fly.toml the
@@ -181,5 +185,24 @@ fn lost_frames_late_frames_and_a_lossy_link_are_survived() {
     let mode = fs["mode"].as_str().unwrap();
     assert!(fs["armed"] == false || mode == "AUTO.LOITER" || mode == "AUTO.LAND", "vehicle ended {fs}: {:?}", e.events);
     assert!(matches!(e.runtime_exit, Some(0) | Some(3)), "runtime exit {:?}", e.runtime_exit);
+    let _ = std::fs::remove_dir_all(&logs);
+}
+
+#[test]
+fn accelerated_ardupilot_flight_flies_the_setpoints_and_lands() {
+    let logs = logs_dir("ardupilot-x8");
+    let mut cfg = config(Split::Seen, 1, &logs, None, (0.0, 0, 0.0));
+    cfg.speed = Speed::Factor(8.0);
+    cfg.flavour = Flavour::Ardupilot;
+    cfg.drive = Drive::Setpoints;
+    let rep = run_episodes(&cfg, |_, _| {}).expect("HIL run");
+    let e = &rep.episodes[0];
+    let r = e.result.expect("the world reports");
+    assert!(r.end.is_some() && r.steps >= 5, "{r:?} {:?}", e.events);
+    let w: serde_json::Value = serde_json::from_slice(&std::fs::read(e.log_dir.join("world.json")).unwrap()).unwrap();
+    assert!(w["stats"]["setpoints"].as_u64().unwrap() > 100, "{}", w["stats"]);
+    assert!(e.events.iter().any(|s| s.contains("mode GUIDED")), "{:?}", e.events);
+    let fs = e.final_state.as_ref().unwrap();
+    assert!(fs["armed"] == false || fs["mode"] == "LAND" || fs["mode"] == "LOITER", "{fs}");
     let _ = std::fs::remove_dir_all(&logs);
 }
