@@ -15,7 +15,10 @@
 //! * [`llama`] — llama.cpp's tokenizer (vocab-only) and an `mtmd` runner.
 //! * [`decode`], [`infer`] — grammar-constrained greedy decoding and teacher-forced
 //!   logits in candle, the mirror of the runtime's decoding.
-//! * [`obs`] — seeded synthetic observations (until the world renders them).
+//! * [`obs`] — seeded synthetic observations (parity checks, benches).
+//! * [`demos`] — expert demonstrations from the world as Parquet shards (resumable).
+//! * [`sft`] — behaviour cloning on them: AdamW, warmup + cosine, clipping, checkpoints, resume.
+//! * [`eval`] — closed-loop evaluation of an exported model through the runtime's `LlamaPolicy`.
 #![warn(missing_docs)]
 
 pub mod checkpoint;
