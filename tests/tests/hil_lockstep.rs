@@ -42,7 +42,8 @@ fn binaries() -> &'static (PathBuf, PathBuf) {
 fn flying_model() -> &'static PathBuf {
     static M: OnceLock<PathBuf> = OnceLock::new();
     M.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("aerodpo-hil-test-model-{}", std::process::id()));
+        // Deterministic (the trainer's init is checked byte for byte), so one copy serves every run.
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("hil-model-seed7");
         let cfg = aerodpo_trainer::ModelConfig::from_file(&workspace_root().join("configs/fixture.toml")).unwrap();
         let vm = aerodpo_trainer::init::init(&cfg, 7, &candle_core::Device::Cpu).unwrap();
         let w = aerodpo_trainer::gguf::weights_of(&vm.varmap);
