@@ -31,19 +31,26 @@ def main():
     ap.add_argument("--steps", type=int, default=10, help="timed steps after two warm-up steps")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (and RAYON_NUM_THREADS for candle)")
     ap.add_argument("--candle", help="path of the aerodpo-train binary to time first")
+    ap.add_argument("--unfused", action="store_true", help="also time candle's plain op path (step-bench --unfused)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args()
 
     layout = {"prefix_len": 3, "suffix_len": 35, "action_rows": 9 * a.batch_size}
-    candle = None
-    if a.candle:
+    candle = candle_unfused = None
+
+    def run_candle(extra):
         env = dict(os.environ, RAYON_NUM_THREADS=str(a.threads))
         out = subprocess.run(
             [a.candle, "step-bench", "--config", a.config, "--batch-size", str(a.batch_size),
-             "--steps", str(a.steps), "--json"],
+             "--steps", str(a.steps), "--json"] + extra,
             env=env, check=True, capture_output=True, text=True)
-        candle = json.loads(out.stdout.strip().splitlines()[-1])
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    if a.candle:
+        candle = run_candle([])
         layout = {k: candle[k] for k in layout}
+        if a.unfused:
+            candle_unfused = run_candle(["--unfused"])
 
     import torch
     import torch.nn as nn
@@ -171,19 +178,23 @@ def main():
     res = {"impl": "torch", "torch": torch.__version__, "config": a.config, "params": params,
            "batch_size": B, "steps": a.steps, "threads": a.threads, "step_s_median": med,
            "step_s_min": times[0], "samples_per_s": B / med}
-    report = {"torch": res, "candle": candle}
+    report = {"torch": res, "candle": candle, "candle_unfused": candle_unfused}
     if candle:
         report["candle_over_torch"] = candle["step_s_median"] / med
+    if candle_unfused:
+        report["candle_unfused_over_torch"] = candle_unfused["step_s_median"] / med
     if a.json:
         print(json.dumps(report))
     else:
-        for k in ("candle", "torch"):
+        for k in ("candle_unfused", "candle", "torch"):
             r = report[k]
             if r:
                 print(f"{k:6} {r['params']} params, batch {B}: {r['step_s_median']:.3f} s/step, "
                       f"{r['samples_per_s']:.1f} samples/s")
         if candle:
             print(f"candle / torch = {report['candle_over_torch']:.2f}")
+        if candle_unfused:
+            print(f"candle (unfused) / torch = {report['candle_unfused_over_torch']:.2f}")
 
 
 if __name__ == "__main__":

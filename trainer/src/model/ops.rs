@@ -361,7 +361,63 @@ pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
 
 /// GELU, tanh form (what llama.cpp's `ggml_gelu` computes).
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    if fused() && x.dtype() == DType::F32 {
+        return x.contiguous()?.apply_op1(GeluTanh);
+    }
     x.gelu()
+}
+
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+const GELU_C: f32 = 0.044_715;
+
+/// Tanh-GELU with a closed-form backward: candle's backward of `gelu` composes
+/// `powf`, `tanh` and several maps (~12 % of a training step in the profile).
+#[derive(Debug, Clone, Copy)]
+struct GeluTanh;
+
+impl CustomOp1 for GeluTanh {
+    fn name(&self) -> &'static str {
+        "gelu-tanh"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, self.name())?;
+        let out: Vec<f32> =
+            x.iter().map(|&v| 0.5 * v * (1.0 + (SQRT_2_OVER_PI * v * (1.0 + GELU_C * v * v)).tanh())).collect();
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op2_no_bwd(&arg.detach().contiguous()?, &GeluTanhBwd)?))
+    }
+}
+
+/// The backward of [`GeluTanh`]: `(g, x) ↦ g · gelu'(x)`.
+#[derive(Debug, Clone, Copy)]
+struct GeluTanhBwd;
+
+impl CustomOp2 for GeluTanhBwd {
+    fn name(&self) -> &'static str {
+        "gelu-tanh-bwd"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = contiguous_f32(s1, l1, self.name())?;
+        let x = contiguous_f32(s2, l2, self.name())?;
+        if g.len() != x.len() {
+            candle_core::bail!("{}: shapes differ", self.name());
+        }
+        let out: Vec<f32> = g
+            .iter()
+            .zip(x)
+            .map(|(&g, &v)| {
+                let t = (SQRT_2_OVER_PI * v * (1.0 + GELU_C * v * v)).tanh();
+                let d = 0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v);
+                g * d
+            })
+            .collect();
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
 }
 
 /// SiLU `x·σ(x)` from differentiable pieces.
@@ -434,6 +490,19 @@ mod tests {
             assert!(a.0.iter().zip(&b.0).all(|(p, q)| (p - q).abs() < 1e-5), "norm {which}");
             assert!(a.1.iter().zip(&b.1).all(|(p, q)| (p - q).abs() < 1e-4), "norm {which}: {:?} {:?}", a.1, b.1);
         }
+        // The fused GELU equals candle's, values and gradients.
+        let gx = Var::from_tensor(&Tensor::new(&[[-3f32, -0.5, 0.0, 0.7], [1.5, 4., -1., 2.]], &dev).unwrap()).unwrap();
+        let run = |on: bool| {
+            set_fused(on);
+            let y = gelu_tanh(gx.as_tensor()).unwrap();
+            let g = (&y * &nw).unwrap().sum_all().unwrap().backward().unwrap();
+            set_fused(true);
+            let d = g.get(gx.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            (y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), d)
+        };
+        let (a, b) = (run(true), run(false));
+        assert!(a.0.iter().zip(&b.0).all(|(p, q)| (p - q).abs() < 1e-5), "{:?} {:?}", a.0, b.0);
+        assert!(a.1.iter().zip(&b.1).all(|(p, q)| (p - q).abs() < 1e-4), "{:?} {:?}", a.1, b.1);
         // The fused softmax equals candle-nn's, values and gradients.
         let sx = Var::from_tensor(&Tensor::new(&[[1f32, -2., 3.], [0.5, 4., -1.]], &dev).unwrap()).unwrap();
         let wts = Tensor::new(&[[1f32, 2., 3.], [-4., 5., 6.]], &dev).unwrap();
