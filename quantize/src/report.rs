@@ -11,57 +11,11 @@ use aerodpo_core::{Axis, Decision, UserTurn};
 use aerodpo_runtime::model_dir::{MMPROJ_FILE, MODEL_FILE};
 use aerodpo_runtime::{LlamaConfig, LlamaPolicy, Observation, Policy};
 use aerodpo_sim::metrics::{evaluate, EvalReport};
-use aerodpo_sim::{Catalog, Episode, Expert, Pilot, Split};
+use aerodpo_sim::{expert_observations, Catalog, Episode, Pilot, RecordedObservation, Split};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
-
-/// One observation recorded from the world.
-#[derive(Debug, Clone)]
-pub struct RecordedObs {
-    /// RGB8 mosaic, front over down.
-    pub rgb: Vec<u8>,
-    /// View size (mosaic is `view × 2·view`).
-    pub view: u32,
-    /// The hint at that state.
-    pub hint: aerodpo_core::DirectionHint,
-    /// The target description.
-    pub description: String,
-}
-
-/// Records `n` observations: the expert flies routes `0, 1, …` of `split`, and
-/// every `stride`-th step (at most `per_route` per route) is kept.
-pub fn record_observations(catalog: &Catalog, split: Split, n: usize, view: u32) -> Result<Vec<RecordedObs>> {
-    const STRIDE: u32 = 3;
-    const PER_ROUTE: usize = 8;
-    let mut out = Vec::with_capacity(n);
-    let mut rgb = vec![0u8; (view * view * 2 * 3) as usize];
-    let mut route = 0;
-    while out.len() < n {
-        let r = catalog.route(split, route % split.len()).with_context(|| format!("route {route} of {split}"))?;
-        let mut ep = Episode::new(catalog.world(r.map), r);
-        let mut expert = Expert::new();
-        expert.reset(&ep);
-        let mut kept = 0;
-        while !ep.is_done() && out.len() < n && kept < PER_ROUTE {
-            if ep.steps().is_multiple_of(STRIDE) {
-                ep.render(view, &mut rgb, None).context("rendering an observation")?;
-                out.push(RecordedObs {
-                    rgb: rgb.clone(),
-                    view,
-                    hint: ep.hint(),
-                    description: ep.description().to_string(),
-                });
-                kept += 1;
-            }
-            let d = expert.decide(&ep)?;
-            ep.step(&d);
-        }
-        route += 1;
-    }
-    Ok(out)
-}
 
 /// A [`Pilot`] flying a [`LlamaPolicy`]: renders the episode's mosaic and asks the policy.
 pub struct PolicyPilot {
@@ -176,7 +130,7 @@ fn bar(len: u64, what: &str) -> ProgressBar {
 fn judge(
     dir: &Path,
     form: &str,
-    obs: &[RecordedObs],
+    obs: &[RecordedObservation],
     reference: Option<&[Decision]>,
     cfg: &ReportConfig,
     catalog: &Catalog,
@@ -235,7 +189,8 @@ fn judge(
 /// Quantizes the model to each type (in a temporary directory) and judges every form.
 pub fn quality_report(cfg: &ReportConfig) -> Result<QualityReport> {
     let catalog = Catalog::new();
-    let obs = record_observations(&catalog, cfg.observation_split, cfg.observations, cfg.view_size)?;
+    let obs = expert_observations(&catalog, cfg.observation_split, cfg.observations, cfg.view_size)
+        .context("recording observations from the world")?;
     let work = tempfile::tempdir().context("creating a temporary directory for the quantized forms")?;
     // Work on a copy so the source card is not touched by a report.
     let src = work.path().join("reference");

@@ -39,6 +39,7 @@ pub mod metrics;
 pub mod pilot;
 pub mod planner;
 pub mod plot;
+pub mod record;
 pub mod render;
 pub mod routes;
 pub mod vehicle;
@@ -51,6 +52,7 @@ pub use episode::{
 pub use mapgen::{MapFamily, MapId};
 pub use metrics::{evaluate, evaluate_parallel, fly_episode, EvalError, EvalReport, NcfBreakdown, Rates};
 pub use pilot::{Expert, GreedyDirection, Pilot, HOVER, LAND};
+pub use record::{expert_observations, RecordError, RecordedObservation};
 pub use render::{back_project, render_mosaic, RenderError, View, FAR_M};
 pub use routes::{Catalog, Difficulty, Route, RouteError, Split, UnknownSplit, HARD_THRESHOLD_M};
 pub use vehicle::{PrimitiveTracker, Setpoint, TrackPhase, VehicleParams, VehicleState};

@@ -89,6 +89,20 @@ pub fn observations(seed: u64, n: usize, view: usize) -> Vec<Observation> {
     (0..n).map(|_| random_observation(&mut rng, view)).collect()
 }
 
+/// `n` observations recorded from the world: the expert's flights over `split`
+/// (see `aerodpo_sim::expert_observations`), as the model sees them.
+pub fn world_observations(
+    split: aerodpo_sim::Split,
+    n: usize,
+    view: usize,
+) -> Result<Vec<Observation>, aerodpo_sim::RecordError> {
+    let catalog = aerodpo_sim::Catalog::new();
+    Ok(aerodpo_sim::expert_observations(&catalog, split, n, view as u32)?
+        .into_iter()
+        .map(|o| Observation { rgb: o.rgb, width: view, height: 2 * view, hint: o.hint, description: o.description })
+        .collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -2,8 +2,10 @@
 //! agree within 1e-2 relative and grammar-constrained greedy action texts are
 //! identical on at least 99 % of 200 seeded observations.
 //!
-//! The observations are synthetic mosaics (see `aerodpo_trainer::obs`); they
-//! should become world renders once the world crate can be depended on.
+//! Two observation sets: 200 renders recorded from the world (the expert's
+//! flights over the Seen split) and 200 seeded synthetic mosaics (see
+//! `aerodpo_trainer::obs`), whose varied structure makes the random-init
+//! fixture change its decisions.
 
 mod common;
 
@@ -40,6 +42,13 @@ fn candle_matches_llama_cpp_on_200_observations() {
     eprintln!("parity (llama.cpp defaults): {}", serde_json::to_string(&r).unwrap());
     assert_eq!(r.positions_over_tolerance, 0, "{r:?}");
     assert!(r.identical_actions * 100 >= r.observations * 95, "{r:?}");
+    // 200 observations from the world: same logit tolerance and text rule.
+    let world = obs::world_observations(aerodpo_sim::Split::Seen, 200, cfg.mosaic.view_size).unwrap();
+    let r = parity::run(&vm.model, &tok, &mut session, &world, MAX_ACTION_TOKENS, &dev, |_| {}).unwrap();
+    eprintln!("parity on world renders (flash attention off): {}", serde_json::to_string(&r).unwrap());
+    assert_eq!(r.observations, 200);
+    assert_eq!(r.positions_over_tolerance, 0, "{r:?}");
+    assert!(r.passes(), "{r:?}");
     // The incremental candle decoder produces llama.cpp's tokens too.
     for o in &observations[..5] {
         let c = greedy(&vm.model, &tok, o, MAX_ACTION_TOKENS, &dev).unwrap();
