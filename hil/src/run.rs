@@ -5,8 +5,7 @@
 //! `aerodpo-sim fly --json`.
 
 use crate::sitl::{Drive, Flavour, Quantiles, Speed};
-use aerodpo_sim::plot::TopDown;
-use aerodpo_sim::{Catalog, EndReason, EpisodeResult, EvalReport, Split};
+use aerodpo_sim::{Catalog, EpisodeResult, EvalReport, Split};
 use serde::Serialize;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -535,14 +534,5 @@ fn plot(
     r: &EpisodeResult,
     dir: &Path,
 ) -> Result<(), aerodpo_sim::plot::PlotError> {
-    let world = catalog.world(route.map);
-    let mut map = TopDown::new(&world, &route.objects, 800)?;
-    map.route(route);
-    let c = match r.end {
-        Some(EndReason::Success) => [20, 200, 20],
-        Some(EndReason::Collision) => [255, 0, 0],
-        _ => [255, 140, 0],
-    };
-    map.trajectory(traj, c);
-    map.save(&dir.join(format!("{}_{:04}.png", route.split, route.id)))
+    aerodpo_sim::plot::plot_episode(&catalog.world(route.map), route, traj, r, dir).map(|_| ())
 }

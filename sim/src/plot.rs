@@ -2,6 +2,7 @@
 //! flown trajectories, start and target. Used by `aerodpo-sim render` / `fly --plot`
 //! and by anyone who wants to look at an episode.
 
+use crate::episode::{EndReason, EpisodeResult};
 use crate::geometry::{Kind, Primitive, Shape};
 use crate::routes::Route;
 use crate::world::World;
@@ -158,4 +159,30 @@ pub fn save_png(path: &Path, write: impl FnOnce(&Path) -> image::ImageResult<()>
         other => err(std::io::Error::other(other.to_string())),
     })?;
     std::fs::rename(&tmp, path).map_err(err)
+}
+
+/// The colour of a trajectory by how its episode ended: green success, red collision, orange otherwise.
+pub fn end_colour(end: Option<EndReason>) -> [u8; 3] {
+    match end {
+        Some(EndReason::Success) => [20, 200, 20],
+        Some(EndReason::Collision) => [255, 0, 0],
+        _ => [255, 140, 0],
+    }
+}
+
+/// Draws one flown episode — map, reference path, trajectory coloured by its end —
+/// into `dir/<split>_<route>.png` (800 px) and returns the path written.
+pub fn plot_episode(
+    world: &World,
+    route: &Route,
+    trajectory: &[Pose],
+    result: &EpisodeResult,
+    dir: &Path,
+) -> Result<std::path::PathBuf, PlotError> {
+    let mut map = TopDown::new(world, &route.objects, 800)?;
+    map.route(route);
+    map.trajectory(trajectory, end_colour(result.end));
+    let path = dir.join(format!("{}_{:04}.png", route.split, route.id));
+    map.save(&path)?;
+    Ok(path)
 }

@@ -6,7 +6,7 @@
 use aerodpo_core::{Decision, FrameLayout};
 use aerodpo_sim::plot::{save_png, TopDown};
 use aerodpo_sim::{
-    evaluate_parallel, Catalog, Difficulty, EndReason, Episode, EpisodeResult, Expert, GreedyDirection, Pilot, Split,
+    evaluate_parallel, Catalog, Difficulty, Episode, EpisodeResult, Expert, GreedyDirection, Pilot, Split,
 };
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -351,16 +351,7 @@ fn fly(policy: PolicyName, split: Split, episodes: u32, json: bool, plot: Option
 }
 
 fn plot_episode(ep: &Episode, res: &EpisodeResult, dir: &Path) -> Result<()> {
-    let r = ep.route();
-    let mut map = TopDown::new(ep.world(), &r.objects, 800)?;
-    map.route(r);
-    let c = match res.end {
-        Some(EndReason::Success) => [20, 200, 20],
-        Some(EndReason::Collision) => [255, 0, 0],
-        _ => [255, 140, 0],
-    };
-    map.trajectory(ep.trajectory(), c);
-    map.save(&dir.join(format!("{}_{:04}.png", r.split, r.id)))?;
+    aerodpo_sim::plot::plot_episode(ep.world(), ep.route(), ep.trajectory(), res, dir)?;
     Ok(())
 }
 

@@ -288,17 +288,7 @@ fn progress(n: u64, what: &str) -> indicatif::ProgressBar {
 }
 
 fn plot_episode(ep: &aerodpo_sim::Episode, res: &aerodpo_sim::EpisodeResult, dir: &Path) -> Result<()> {
-    use aerodpo_sim::EndReason;
-    let r = ep.route();
-    let mut map = aerodpo_sim::plot::TopDown::new(ep.world(), &r.objects, 800)?;
-    map.route(r);
-    let c = match res.end {
-        Some(EndReason::Success) => [20, 200, 20],
-        Some(EndReason::Collision) => [255, 0, 0],
-        _ => [255, 140, 0],
-    };
-    map.trajectory(ep.trajectory(), c);
-    map.save(&dir.join(format!("{}_{:04}.png", r.split, r.id)))?;
+    aerodpo_sim::plot::plot_episode(ep.world(), ep.route(), ep.trajectory(), res, dir)?;
     Ok(())
 }
 
