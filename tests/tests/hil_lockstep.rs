@@ -23,13 +23,17 @@ fn target_dir() -> PathBuf {
 }
 
 /// Builds the two binaries (a no-op when they are fresh) and returns their paths.
+///
+/// The build names the whole workspace with its test targets so that its feature
+/// set is the one `cargo test --workspace` resolves: a narrower `-p` build would
+/// resolve other features and rebuild llama.cpp under another hash.
 fn binaries() -> &'static (PathBuf, PathBuf) {
     static B: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     B.get_or_init(|| {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let st = std::process::Command::new(cargo)
             .current_dir(workspace_root())
-            .args(["build", "-q", "-p", "aerodpo-hil", "-p", "aerodpo-runtime", "--bins"])
+            .args(["build", "-q", "--workspace", "--bins", "--tests"])
             .status()
             .expect("cargo build");
         assert!(st.success(), "building aerodpo-hil and aerodpo-fly failed");
