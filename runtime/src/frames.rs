@@ -141,13 +141,19 @@ impl std::fmt::Debug for IceoryxFrameSource {
     }
 }
 
-impl IceoryxFrameSource {
-    /// Opens (or creates) the camera service `service` and its event service.
-    /// Frames not of `expected` layout (when given) are rejected.
-    pub fn open(service: &str, expected: Option<FrameLayout>) -> Result<Self, FrameSourceError> {
+/// The camera's publish-subscribe service and its wake-up event service, opened
+/// (or created) with the one set of settings both ends must agree on.
+struct CameraServices {
+    node: Node<ipc::Service>,
+    frames: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], FrameHeader>,
+    events: iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+}
+
+impl CameraServices {
+    fn open(service: &str) -> Result<Self, FrameSourceError> {
         let node = NodeBuilder::new().create::<ipc::Service>().map_err(|e| ipc_err(service, format!("node: {e:?}")))?;
         let name: ServiceName = service.try_into().map_err(|e| ipc_err(service, format!("service name: {e:?}")))?;
-        let svc = node
+        let frames = node
             .service_builder(&name)
             .publish_subscribe::<[u8]>()
             .user_header::<FrameHeader>()
@@ -159,19 +165,29 @@ impl IceoryxFrameSource {
             .enable_safe_overflow(true)
             .open_or_create()
             .map_err(|e| ipc_err(service, format!("publish-subscribe: {e:?}")))?;
+        let ev_name = event_service_name(service);
+        let ev: ServiceName =
+            ev_name.as_str().try_into().map_err(|e| ipc_err(&ev_name, format!("service name: {e:?}")))?;
+        let events = node
+            .service_builder(&ev)
+            .event()
+            .open_or_create()
+            .map_err(|e| ipc_err(&ev_name, format!("event: {e:?}")))?;
+        Ok(CameraServices { node, frames, events })
+    }
+}
+
+impl IceoryxFrameSource {
+    /// Opens (or creates) the camera service `service` and its event service.
+    /// Frames not of `expected` layout (when given) are rejected.
+    pub fn open(service: &str, expected: Option<FrameLayout>) -> Result<Self, FrameSourceError> {
+        let CameraServices { node, frames: svc, events: event } = CameraServices::open(service)?;
         let subscriber = svc
             .subscriber_builder()
             .buffer_size(SUBSCRIBER_BUFFER)
             .create()
             .map_err(|e| ipc_err(service, format!("subscriber: {e:?}")))?;
         let ev_name = event_service_name(service);
-        let ev: ServiceName =
-            ev_name.as_str().try_into().map_err(|e| ipc_err(&ev_name, format!("service name: {e:?}")))?;
-        let event = node
-            .service_builder(&ev)
-            .event()
-            .open_or_create()
-            .map_err(|e| ipc_err(&ev_name, format!("event: {e:?}")))?;
         let listener = event.listener_builder().create().map_err(|e| ipc_err(&ev_name, format!("listener: {e:?}")))?;
         Ok(IceoryxFrameSource {
             service: service.to_string(),
@@ -261,20 +277,7 @@ impl std::fmt::Debug for IceoryxFramePublisher {
 impl IceoryxFramePublisher {
     /// Opens (or creates) the service for frames of `layout`.
     pub fn open(service: &str, layout: FrameLayout) -> Result<Self, FrameSourceError> {
-        let node = NodeBuilder::new().create::<ipc::Service>().map_err(|e| ipc_err(service, format!("node: {e:?}")))?;
-        let name: ServiceName = service.try_into().map_err(|e| ipc_err(service, format!("service name: {e:?}")))?;
-        let svc = node
-            .service_builder(&name)
-            .publish_subscribe::<[u8]>()
-            .user_header::<FrameHeader>()
-            .max_publishers(MAX_PUBLISHERS)
-            .max_subscribers(MAX_SUBSCRIBERS)
-            .history_size(0)
-            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
-            .subscriber_max_borrowed_samples(SUBSCRIBER_BORROWED)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| ipc_err(service, format!("publish-subscribe: {e:?}")))?;
+        let CameraServices { node, frames: svc, events: event } = CameraServices::open(service)?;
         let publisher = svc
             .publisher_builder()
             .initial_max_slice_len(layout.payload_len())
@@ -282,13 +285,6 @@ impl IceoryxFramePublisher {
             .create()
             .map_err(|e| ipc_err(service, format!("publisher: {e:?}")))?;
         let ev_name = event_service_name(service);
-        let ev: ServiceName =
-            ev_name.as_str().try_into().map_err(|e| ipc_err(&ev_name, format!("service name: {e:?}")))?;
-        let event = node
-            .service_builder(&ev)
-            .event()
-            .open_or_create()
-            .map_err(|e| ipc_err(&ev_name, format!("event: {e:?}")))?;
         let notifier = event.notifier_builder().create().map_err(|e| ipc_err(&ev_name, format!("notifier: {e:?}")))?;
         Ok(IceoryxFramePublisher { service: service.to_string(), layout, publisher, notifier, _node: node, seq: 0 })
     }
