@@ -127,12 +127,29 @@ pub struct MissionSection {
     pub description: String,
 }
 
+/// The clock every timeout of the runtime (decision deadline, stall landing, frame wait,
+/// settle wait) and of its bridge (stream rate, heartbeats, failsafes, command waits) runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClockKind {
+    /// The monotonic wall clock (a real vehicle).
+    #[default]
+    Wall,
+    /// The flight controller's `time_boot_ms` (SYSTEM_TIME, ATTITUDE, LOCAL_POSITION_NED…):
+    /// simulated time in hardware-in-the-loop, at whatever speed the simulator runs.
+    FlightController,
+}
+
 /// `[limits]`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LimitsSection {
+    /// What every timeout below is measured on.
+    pub clock: ClockKind,
     /// Decision deadline, ms; past it the vehicle holds.
     pub decision_timeout_ms: u64,
+    /// A decision still running this long after its deadline lands the vehicle, ms (0: never).
+    pub stall_land_ms: u64,
     /// Frame wait, ms.
     pub frame_timeout_ms: u64,
     /// Consecutive missed frames before the loop ends.
@@ -151,7 +168,9 @@ impl Default for LimitsSection {
     fn default() -> Self {
         let l = LoopLimits::default();
         LimitsSection {
+            clock: ClockKind::Wall,
             decision_timeout_ms: l.decision_timeout.as_millis() as u64,
+            stall_land_ms: l.stall_land_timeout.map_or(0, |d| d.as_millis() as u64),
             frame_timeout_ms: l.frame_timeout.as_millis() as u64,
             max_missed_frames: l.max_missed_frames,
             settle_timeout_ms: l.settle_timeout.as_millis() as u64,
@@ -264,6 +283,9 @@ impl FlyConfig {
         if l.decision_timeout_ms == 0 || l.decision_timeout_ms > 60_000 {
             return bad("limits.decision_timeout_ms", format!("is {}; use 1..=60000", l.decision_timeout_ms));
         }
+        if l.stall_land_ms > 600_000 {
+            return bad("limits.stall_land_ms", format!("is {}; use 0 (never) or 1..=600000", l.stall_land_ms));
+        }
         if l.frame_timeout_ms == 0 || l.frame_timeout_ms > 60_000 {
             return bad("limits.frame_timeout_ms", format!("is {}; use 1..=60000", l.frame_timeout_ms));
         }
@@ -310,6 +332,7 @@ impl FlyConfig {
         let l = &self.limits;
         LoopLimits {
             decision_timeout: Duration::from_millis(l.decision_timeout_ms),
+            stall_land_timeout: (l.stall_land_ms > 0).then(|| Duration::from_millis(l.stall_land_ms)),
             frame_timeout: Duration::from_millis(l.frame_timeout_ms),
             max_missed_frames: l.max_missed_frames,
             settle_timeout: Duration::from_millis(l.settle_timeout_ms),
@@ -370,6 +393,23 @@ mod tests {
         assert_eq!(c.loop_limits().max_steps, 200);
         assert_eq!(c.frame_layout().height(), 2 * c.camera.view_size);
         assert!(!c.mission().description.is_empty());
+        assert_eq!(c.limits.clock, ClockKind::Wall);
+        assert_eq!(c.loop_limits().stall_land_timeout, Some(Duration::from_secs(5)));
+    }
+
+    #[test]
+    fn the_clock_is_chosen_in_the_file() {
+        let text = EXAMPLE.replace("clock = \"wall\"", "clock = \"flight_controller\"");
+        assert_ne!(text, EXAMPLE, "the example names its clock");
+        let c = FlyConfig::parse(&text, Path::new("x.toml")).unwrap();
+        assert_eq!(c.limits.clock, ClockKind::FlightController);
+        let never =
+            FlyConfig::parse(&EXAMPLE.replace("stall_land_ms = 5000", "stall_land_ms = 0"), Path::new("x.toml"))
+                .unwrap();
+        assert_eq!(never.loop_limits().stall_land_timeout, None);
+        let e =
+            FlyConfig::parse(&EXAMPLE.replace("clock = \"wall\"", "clock = \"gps\""), Path::new("x.toml")).unwrap_err();
+        assert!(matches!(e, ConfigError::Parse { .. }) && e.to_string().contains("gps"), "{e}");
     }
 
     #[test]
@@ -380,6 +420,7 @@ mod tests {
             ("view_size = 96", "view_size = 0", "camera.view_size"),
             ("decision_timeout_ms = 500", "decision_timeout_ms = 0", "limits.decision_timeout_ms"),
             ("max_steps = 200", "max_steps = 201", "limits.max_steps"),
+            ("stall_land_ms = 5000", "stall_land_ms = 9999999", "limits.stall_land_ms"),
             ("gpu_layers = 0", "gpu_layers = 0\nthreads = 0", "model.threads"),
             ("description = \"a red water tower on a flat roof\"", "description = \"  \"", "mission.description"),
         ];

@@ -5,15 +5,31 @@
 //! owns the setpoint stream and keeps it alive at its own rate. A decision that
 //! takes longer than `decision_timeout` makes a watchdog thread tell the sink to
 //! hold *at the deadline* (while inference is still running), and the late
-//! decision is thrown away. A stop decision (` LAND` or `00 49 49`) lands.
+//! decision is thrown away; a decision still running `stall_land_timeout` after
+//! its deadline makes the watchdog land the vehicle and ends the loop
+//! ([`EndReason::PolicyStalled`]). A stop decision (` LAND` or `00 49 49`) lands.
+//!
+//! **Time.** Every timeout of the loop (the decision deadline, the stall landing, the
+//! wait for a fresh frame) runs on the [`Clock`] the loop is given: the wall clock on a
+//! real vehicle, the flight controller's clock ([`aerodpo_bridge::FcClock`], its
+//! `time_boot_ms`) in hardware-in-the-loop, where simulated time may run faster or
+//! slower than the wall clock — a 1 s deadline at 4× is 250 ms of wall time — or, in
+//! lockstep, not at all while a decision is pending (thinking is then free; a stall is
+//! the simulator's to detect, see the `aerodpo-hil` README). The wall time a decision
+//! took is still recorded ([`StepRecord::decision_ms`]) next to its clock time.
 
 use crate::frames::{FrameSource, FrameSourceError, FrameStats};
 use crate::policy::{Observation, Policy, StageTimings};
+use aerodpo_bridge::Clock;
 use aerodpo_core::{Decision, DirectionHint, MotionPrimitive, Ned, Pose, UserTurn, MAX_EPISODE_STEPS};
 use serde::Serialize;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Condvar, Mutex};
 use std::time::{Duration, Instant};
+
+/// The longest wall time one frame-source wait blocks before the loop re-reads its clock
+/// (a simulated clock may pass the frame deadline faster than the wall clock).
+pub const FRAME_WAIT_SLICE: Duration = Duration::from_millis(10);
 
 /// What the vehicle reports.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -40,7 +56,8 @@ pub trait MotionSink: Sync {
     fn hold(&self) -> Result<(), SinkError>;
     /// Lands.
     fn land(&self) -> Result<(), SinkError>;
-    /// Waits until the current primitive is finished; `Ok(false)` on timeout.
+    /// Waits until the current primitive is finished; `Ok(false)` on timeout. The timeout
+    /// is on the sink's own clock, which should be the loop's.
     fn wait_settled(&self, timeout: Duration) -> Result<bool, SinkError>;
 }
 
@@ -59,11 +76,14 @@ pub struct Mission {
     pub description: String,
 }
 
-/// Limits of the loop.
+/// Limits of the loop. Every duration is on the loop's [`Clock`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopLimits {
     /// Longest a decision may take before the vehicle holds.
     pub decision_timeout: Duration,
+    /// A decision still running this long after its deadline lands the vehicle and ends
+    /// the loop (the policy is stuck); `None`: hold for as long as it takes.
+    pub stall_land_timeout: Option<Duration>,
     /// Longest to wait for a camera frame before holding.
     pub frame_timeout: Duration,
     /// Consecutive frame timeouts after which the loop ends (holding).
@@ -82,6 +102,7 @@ impl Default for LoopLimits {
     fn default() -> Self {
         LoopLimits {
             decision_timeout: Duration::from_millis(500),
+            stall_land_timeout: Some(Duration::from_secs(5)),
             frame_timeout: Duration::from_millis(500),
             max_missed_frames: 10,
             settle_timeout: Duration::from_secs(15),
@@ -105,6 +126,9 @@ pub enum StepOutcome {
     Landed,
     /// The decision missed its deadline; the sink was told to hold.
     DeadlineMissed,
+    /// The decision was still running `stall_land_timeout` after its deadline: the sink
+    /// was told to hold, then to land.
+    StalledLanded,
     /// The target broke a limit; the sink was told to hold.
     LimitRejected,
     /// The policy failed on this observation; the sink was told to hold.
@@ -128,6 +152,12 @@ pub struct StepRecord {
     pub decision: Option<Decision>,
     /// Decision wall time, ms.
     pub decision_ms: f64,
+    /// Decision time on the loop's clock, ms (what the deadline is measured against).
+    pub decision_clock_ms: f64,
+    /// Loop-clock time (s) at which the watchdog held, if it did during this decision.
+    pub held_at_s: Option<f64>,
+    /// Loop-clock time (s) at which the watchdog landed, if it did during this decision.
+    pub landed_at_s: Option<f64>,
     /// Per-stage timings of the policy.
     pub timings: Option<StageTimings>,
     /// What was done.
@@ -146,6 +176,8 @@ pub enum EndReason {
     CameraLost,
     /// Cancelled from outside; the vehicle holds.
     Cancelled,
+    /// A decision ran `stall_land_timeout` past its deadline: the vehicle held, then landed.
+    PolicyStalled,
 }
 
 /// The loop's log.
@@ -159,6 +191,8 @@ pub struct LoopReport {
     pub frames: FrameStats,
     /// Frame waits that timed out.
     pub frame_timeouts: u32,
+    /// The clock every timeout ran on ([`Clock::name`]: `wall`, `fc`, `manual`).
+    pub clock: &'static str,
 }
 
 /// Why the loop could not go on at all.
@@ -178,39 +212,58 @@ pub enum LoopError {
     Mission(#[from] aerodpo_core::PromptError),
 }
 
-/// Arms a deadline and holds the vehicle when it passes.
-struct Watchdog {
+/// Arms a deadline on the loop's clock; holds the vehicle when it passes and lands it
+/// when the stall-landing time passes too.
+struct Watchdog<'c> {
+    clock: &'c dyn Clock,
     state: Mutex<WatchState>,
     cv: Condvar,
 }
 
 #[derive(Default)]
 struct WatchState {
-    deadline: Option<Instant>,
-    fired: bool,
+    armed: Option<Armed>,
+    /// Clock time of the hold of the current (or last) decision.
+    held_at: Option<Duration>,
+    /// Clock time of the landing of the current (or last) decision.
+    landed_at: Option<Duration>,
     quit: bool,
-    hold_error: Option<SinkError>,
+    sink_error: Option<SinkError>,
 }
 
-impl Watchdog {
-    fn new() -> Self {
-        Watchdog { state: Mutex::new(WatchState::default()), cv: Condvar::new() }
+#[derive(Clone, Copy)]
+struct Armed {
+    hold_at: Duration,
+    land_at: Option<Duration>,
+}
+
+/// What the watchdog did during one decision.
+struct Fired {
+    held_at: Option<Duration>,
+    landed_at: Option<Duration>,
+    sink_error: Option<SinkError>,
+}
+
+impl<'c> Watchdog<'c> {
+    fn new(clock: &'c dyn Clock) -> Self {
+        Watchdog { clock, state: Mutex::new(WatchState::default()), cv: Condvar::new() }
     }
     fn lock(&self) -> std::sync::MutexGuard<'_, WatchState> {
         // A poisoned lock only means a panic elsewhere; the state is plain data.
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
-    fn arm(&self, deadline: Instant) {
+    fn arm(&self, hold_at: Duration, land_at: Option<Duration>) {
         let mut s = self.lock();
-        s.deadline = Some(deadline);
-        s.fired = false;
+        s.armed = Some(Armed { hold_at, land_at });
+        s.held_at = None;
+        s.landed_at = None;
         self.cv.notify_all();
     }
-    /// Disarms; true when the deadline had fired.
-    fn disarm(&self) -> (bool, Option<SinkError>) {
+    /// Disarms; says what fired meanwhile.
+    fn disarm(&self) -> Fired {
         let mut s = self.lock();
-        s.deadline = None;
-        (std::mem::take(&mut s.fired), s.hold_error.take())
+        s.armed = None;
+        Fired { held_at: s.held_at.take(), landed_at: s.landed_at.take(), sink_error: s.sink_error.take() }
     }
     fn quit(&self) {
         self.lock().quit = true;
@@ -222,31 +275,58 @@ impl Watchdog {
             if s.quit {
                 return;
             }
-            match s.deadline {
-                None => s = self.cv.wait(s).unwrap_or_else(|p| p.into_inner()),
-                Some(d) => {
-                    let now = Instant::now();
-                    if now >= d {
-                        s.deadline = None;
-                        s.fired = true;
-                        drop(s);
-                        let r = sink.hold();
-                        s = self.lock();
-                        if let Err(e) = r {
-                            s.hold_error = Some(e);
-                        }
-                    } else {
-                        s = self.cv.wait_timeout(s, d - now).unwrap_or_else(|p| p.into_inner()).0;
+            let Some(a) = s.armed else {
+                s = self.cv.wait(s).unwrap_or_else(|p| p.into_inner());
+                continue;
+            };
+            let now = self.clock.now();
+            if s.held_at.is_none() && now >= a.hold_at {
+                // Marked before the call so the loop, disarming meanwhile, does not hold twice.
+                s.held_at = Some(now);
+                drop(s);
+                let r = sink.hold();
+                s = self.lock();
+                if let Err(e) = r {
+                    s.sink_error.get_or_insert(e);
+                }
+                continue;
+            }
+            match a.land_at {
+                Some(l) if s.held_at.is_some() && s.landed_at.is_none() && now >= l => {
+                    s.landed_at = Some(now);
+                    drop(s);
+                    let r = sink.land();
+                    s = self.lock();
+                    if let Err(e) = r {
+                        s.sink_error.get_or_insert(e);
                     }
+                }
+                _ => {
+                    let next = if s.held_at.is_none() {
+                        a.hold_at
+                    } else if let (Some(l), None) = (a.land_at, s.landed_at) {
+                        l
+                    } else {
+                        // Nothing left to do for this decision.
+                        s = self.cv.wait(s).unwrap_or_else(|p| p.into_inner());
+                        continue;
+                    };
+                    // Sleep on the loop's clock: a simulated clock wakes us when it passes the
+                    // deadline; every clock returns within a short wall-clock slice, so a
+                    // disarm or quit is noticed soon after.
+                    drop(s);
+                    self.clock.sleep_until(next);
+                    s = self.lock();
                 }
             }
         }
     }
 }
 
-/// Runs one episode of the decision loop.
+/// Runs one episode of the decision loop, every timeout on `clock` (see the module docs).
 ///
-/// `cancel` ends the loop (holding) before the next step when set.
+/// `cancel` ends the loop (holding) before the next step, or during a frame wait, when set.
+#[allow(clippy::too_many_arguments)]
 pub fn run_episode<P, F, S, V>(
     policy: &mut P,
     frames: &mut F,
@@ -254,6 +334,7 @@ pub fn run_episode<P, F, S, V>(
     vehicle: &V,
     mission: &Mission,
     limits: &LoopLimits,
+    clock: &dyn Clock,
     cancel: &AtomicBool,
 ) -> Result<LoopReport, LoopError>
 where
@@ -270,8 +351,11 @@ where
     }
     // Validate the description once, before flying.
     UserTurn::new(DirectionHint::StraightAhead, &mission.description)?;
+    if limits.stall_land_timeout.is_some_and(|d| d.is_zero()) {
+        return Err(LoopError::Limits("stall_land_timeout must be > 0 (or None: never land)".into()));
+    }
     policy.begin_episode();
-    let watchdog = Watchdog::new();
+    let watchdog = Watchdog::new(clock);
     std::thread::scope(|scope| {
         scope.spawn(|| watchdog.run(sink));
         let r = episode_body(policy, frames, sink, vehicle, mission, limits, cancel, &watchdog);
@@ -289,8 +373,9 @@ fn episode_body<P: Policy, F: FrameSource, S: MotionSink, V: VehicleStateSource>
     mission: &Mission,
     limits: &LoopLimits,
     cancel: &AtomicBool,
-    watchdog: &Watchdog,
+    watchdog: &Watchdog<'_>,
 ) -> Result<LoopReport, LoopError> {
+    let clock = watchdog.clock;
     let mut steps = Vec::with_capacity(limits.max_steps as usize);
     let mut frame_timeouts = 0u32;
     let mut missed = 0u32;
@@ -309,24 +394,30 @@ fn episode_body<P: Policy, F: FrameSource, S: MotionSink, V: VehicleStateSource>
             .unwrap_or(DirectionHint::StraightAhead);
         let turn = UserTurn::new(hint, &mission.description)?;
         let step = steps.len() as u32;
-        let got = frames.latest(limits.frame_timeout, |view| {
-            let obs = Observation::from_frame(view, &turn);
-            let t0 = Instant::now();
-            watchdog.arm(t0 + limits.decision_timeout);
-            let out = policy.decide(&obs);
-            let ms = t0.elapsed();
-            let (fired, hold_err) = watchdog.disarm();
-            (
-                view.header().seq,
-                out.map_err(|e| e.to_string()),
-                ms,
-                fired || ms > limits.decision_timeout,
-                fired,
-                hold_err,
-            )
-        });
-        let (seq, out, took, late, fired, hold_err) = match got {
+        // Wait for a fresh frame on the loop's clock: short wall-clock waits on the frame
+        // source (it wakes at once when a frame comes), re-reading the clock between them.
+        let frame_deadline = clock.now() + limits.frame_timeout;
+        let got = loop {
+            let slice = frame_deadline.saturating_sub(clock.now()).min(FRAME_WAIT_SLICE);
+            let r = frames.latest(slice, |view| {
+                let obs = Observation::from_frame(view, &turn);
+                let (t0, c0) = (Instant::now(), clock.now());
+                let land_at = limits.stall_land_timeout.map(|l| c0 + limits.decision_timeout + l);
+                watchdog.arm(c0 + limits.decision_timeout, land_at);
+                let out = policy.decide(&obs);
+                let took =
+                    Decided { wall: t0.elapsed(), clock: clock.now().saturating_sub(c0), fired: watchdog.disarm() };
+                (view.header().seq, out.map_err(|e| e.to_string()), took)
+            });
+            match r {
+                Ok(None) if clock.now() < frame_deadline && !cancel.load(Ordering::Relaxed) => continue,
+                r => break r,
+            }
+        };
+        let (seq, out, took) = match got {
             Ok(Some(x)) => x,
+            // Cancelled while waiting: the top of the loop holds and ends.
+            Ok(None) if cancel.load(Ordering::Relaxed) => continue,
             Ok(None) => {
                 frame_timeouts += 1;
                 missed += 1;
@@ -354,6 +445,9 @@ fn episode_body<P: Policy, F: FrameSource, S: MotionSink, V: VehicleStateSource>
                     hint,
                     decision: None,
                     decision_ms: 0.0,
+                    decision_clock_ms: 0.0,
+                    held_at_s: None,
+                    landed_at_s: None,
                     timings: None,
                     outcome: StepOutcome::FrameRejected,
                 });
@@ -361,20 +455,45 @@ fn episode_body<P: Policy, F: FrameSource, S: MotionSink, V: VehicleStateSource>
             }
         };
         missed = 0;
-        if let Some(e) = hold_err {
+        let Decided { wall, clock: took_clock, fired } = took;
+        if let Some(e) = fired.sink_error {
             return Err(LoopError::Sink(e));
         }
-        let decision_ms = took.as_secs_f64() * 1e3;
+        // Late and stalled by the clock, whether or not the watchdog got to act first (a
+        // simulated clock can pass both deadlines while the policy runs).
+        let late = fired.held_at.is_some() || took_clock > limits.decision_timeout;
+        let stalled = fired.landed_at.is_some()
+            || limits.stall_land_timeout.is_some_and(|l| took_clock > limits.decision_timeout + l);
         let mut rec = StepRecord {
             step,
             frame_seq: Some(seq),
             state,
             hint,
             decision: None,
-            decision_ms,
+            decision_ms: wall.as_secs_f64() * 1e3,
+            decision_clock_ms: took_clock.as_secs_f64() * 1e3,
+            held_at_s: fired.held_at.map(|t| t.as_secs_f64()),
+            landed_at_s: fired.landed_at.map(|t| t.as_secs_f64()),
             timings: None,
             outcome: StepOutcome::PolicyFailed,
         };
+        if stalled {
+            if let Ok(o) = &out {
+                rec.decision = Some(o.decision);
+                rec.timings = Some(o.timings);
+            }
+            if fired.landed_at.is_none() {
+                if fired.held_at.is_none() {
+                    sink.hold()?;
+                }
+                sink.land()?;
+            }
+            tracing::warn!(step, clock_ms = rec.decision_clock_ms, "policy stalled: landed");
+            rec.outcome = StepOutcome::StalledLanded;
+            steps.push(rec);
+            break EndReason::PolicyStalled;
+        }
+        let fired = fired.held_at.is_some();
         match out {
             Err(e) => {
                 tracing::warn!(step, "policy failed: {e}");
@@ -413,5 +532,12 @@ fn episode_body<P: Policy, F: FrameSource, S: MotionSink, V: VehicleStateSource>
         }
         steps.push(rec);
     };
-    Ok(LoopReport { steps, end, frames: frames.stats(), frame_timeouts })
+    Ok(LoopReport { steps, end, frames: frames.stats(), frame_timeouts, clock: clock.name() })
+}
+
+/// How one decision went: its wall and clock durations and what the watchdog did meanwhile.
+struct Decided {
+    wall: Duration,
+    clock: Duration,
+    fired: Fired,
 }

@@ -1,8 +1,11 @@
 //! The decision loop with the real fixture policy and real iceoryx2 frames,
-//! against a recording vehicle (a kinematic stand-in for the firmware bridge).
+//! against a recording vehicle (a kinematic stand-in for the firmware bridge), on the
+//! wall clock and on a manual clock (simulated time: deadlines and frame waits follow
+//! it, not the wall clock).
 
 mod common;
 
+use aerodpo_bridge::{Clock, ManualClock, WallClock};
 use aerodpo_core::{DirectionHint, FrameLayout, MotionPrimitive, Ned, Pose};
 use aerodpo_runtime::bench::synthetic_observations;
 use aerodpo_runtime::decision_loop::{EndReason, StepOutcome};
@@ -158,7 +161,8 @@ fn flies_steps_with_hints_from_the_target_bearing() {
     let start = Pose { position: Ned::new(0.0, 0.0, -5.0), yaw_rad: 0.3 };
     let v = RecordingVehicle::new(start);
     let m = mission();
-    let r = run_episode(&mut p, &mut frames, &v, &v, &m, &limits(), &AtomicBool::new(false)).unwrap();
+    let r =
+        run_episode(&mut p, &mut frames, &v, &v, &m, &limits(), &WallClock::new(), &AtomicBool::new(false)).unwrap();
     assert_eq!(r.end, EndReason::StepLimit);
     assert_eq!(r.steps.len(), 6);
     let submits: Vec<MotionPrimitive> =
@@ -199,7 +203,8 @@ fn a_stop_decision_lands() {
     let mut p = policy();
     bias_land(&mut p, 1000.0); // LAND whenever the grammar allows it
     let v = RecordingVehicle::new(Pose::default());
-    let r = run_episode(&mut p, &mut frames, &v, &v, &mission(), &limits(), &AtomicBool::new(false)).unwrap();
+    let r = run_episode(&mut p, &mut frames, &v, &v, &mission(), &limits(), &WallClock::new(), &AtomicBool::new(false))
+        .unwrap();
     assert_eq!(r.end, EndReason::Landed);
     assert_eq!(r.steps.len(), 1);
     assert!(r.steps[0].decision.unwrap().land);
@@ -216,7 +221,8 @@ fn a_late_decision_holds_and_is_dropped() {
     let v = RecordingVehicle::new(Pose::default());
     // No real decision takes under a nanosecond.
     let l = LoopLimits { decision_timeout: Duration::from_nanos(1), max_steps: 3, ..limits() };
-    let r = run_episode(&mut p, &mut frames, &v, &v, &mission(), &l, &AtomicBool::new(false)).unwrap();
+    let r =
+        run_episode(&mut p, &mut frames, &v, &v, &mission(), &l, &WallClock::new(), &AtomicBool::new(false)).unwrap();
     assert_eq!(r.end, EndReason::StepLimit);
     assert!(r.steps.iter().all(|s| s.outcome == StepOutcome::DeadlineMissed && s.decision.is_some()));
     let ev = v.events();
@@ -252,7 +258,8 @@ fn the_hold_comes_at_the_deadline_while_inference_still_runs() {
     let runner = std::thread::spawn(move || {
         // iceoryx2 ports stay on the thread that opened them.
         let mut frames = IceoryxFrameSource::open(&svc, None).unwrap();
-        let r = run_episode(&mut p, &mut frames, &*v2, &*v2, &mission(), &l, &AtomicBool::new(false));
+        let r =
+            run_episode(&mut p, &mut frames, &*v2, &*v2, &mission(), &l, &WallClock::new(), &AtomicBool::new(false));
         r.unwrap()
     });
     // The decision is blocked; the watchdog must hold on its own.
@@ -275,15 +282,187 @@ fn no_camera_means_hold_then_stop() {
     let mut p = policy();
     let v = RecordingVehicle::new(Pose::default());
     let l = LoopLimits { frame_timeout: Duration::from_millis(20), max_missed_frames: 3, ..limits() };
-    let r = run_episode(&mut p, &mut frames, &v, &v, &mission(), &l, &AtomicBool::new(false)).unwrap();
+    let r =
+        run_episode(&mut p, &mut frames, &v, &v, &mission(), &l, &WallClock::new(), &AtomicBool::new(false)).unwrap();
     assert_eq!(r.end, EndReason::CameraLost);
     assert_eq!(r.frame_timeouts, 3);
     assert!(r.steps.is_empty());
     assert_eq!(v.events(), vec![Event::Hold; 3]);
     // Invalid limits are refused before anything moves.
     let bad = LoopLimits { max_steps: 0, ..limits() };
-    assert!(run_episode(&mut p, &mut frames, &v, &v, &mission(), &bad, &AtomicBool::new(false)).is_err());
+    assert!(
+        run_episode(&mut p, &mut frames, &v, &v, &mission(), &bad, &WallClock::new(), &AtomicBool::new(false)).is_err()
+    );
     let cancel = AtomicBool::new(true);
-    let r = run_episode(&mut p, &mut frames, &v, &v, &mission(), &limits(), &cancel).unwrap();
+    let r = run_episode(&mut p, &mut frames, &v, &v, &mission(), &limits(), &WallClock::new(), &cancel).unwrap();
     assert_eq!(r.end, EndReason::Cancelled);
+}
+
+/// A policy that takes `think[i]` of the loop's (manual) clock for decision `i`: the clock
+/// moves while it decides, as simulated time does while a real policy runs.
+struct Thinks {
+    inner: LlamaPolicy,
+    clock: Arc<ManualClock>,
+    think: Vec<Duration>,
+    n: usize,
+}
+
+impl Policy for Thinks {
+    type Error = aerodpo_runtime::DecideError;
+    fn decide(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, Self::Error> {
+        let out = self.inner.decide(obs);
+        self.clock.advance(self.think[self.n.min(self.think.len() - 1)]);
+        self.n += 1;
+        out
+    }
+}
+
+fn holds_and_lands(ev: &[Event]) -> (usize, usize) {
+    (ev.iter().filter(|e| **e == Event::Hold).count(), ev.iter().filter(|e| **e == Event::Land).count())
+}
+
+#[test]
+fn deadlines_are_measured_on_the_loop_clock_not_the_wall_clock() {
+    let svc = service("sim-deadline");
+    let mut frames = IceoryxFrameSource::open(&svc, None).unwrap();
+    let _cam = Camera::start(&svc);
+    let mut inner = policy();
+    bias_land(&mut inner, -1000.0);
+    let clock = Arc::new(ManualClock::new());
+    let ms = Duration::from_millis;
+    // On time, late, on time, stuck past the stall landing.
+    let mut p = Thinks { inner, clock: clock.clone(), think: vec![ms(400), ms(1500), ms(200), ms(10_000)], n: 0 };
+    let v = RecordingVehicle::new(Pose { position: Ned::new(0.0, 0.0, -20.0), yaw_rad: 0.0 });
+    let l = LoopLimits {
+        decision_timeout: Duration::from_secs(1),
+        stall_land_timeout: Some(Duration::from_secs(3)),
+        max_steps: 10,
+        ..limits()
+    };
+    let r = run_episode(&mut p, &mut frames, &v, &v, &mission(), &l, &*clock, &AtomicBool::new(false)).unwrap();
+    assert_eq!(r.clock, "manual");
+    assert_eq!(r.end, EndReason::PolicyStalled);
+    let outcomes: Vec<StepOutcome> = r.steps.iter().map(|s| s.outcome).collect();
+    assert!(matches!(outcomes[0], StepOutcome::Moved { .. } | StepOutcome::LimitRejected), "{outcomes:?}");
+    assert_eq!(outcomes[1], StepOutcome::DeadlineMissed);
+    assert!(matches!(outcomes[2], StepOutcome::Moved { .. } | StepOutcome::LimitRejected), "{outcomes:?}");
+    assert_eq!(outcomes[3], StepOutcome::StalledLanded);
+    assert_eq!(outcomes.len(), 4);
+    // Exactly the clock time the policy took, whatever the wall clock did.
+    let clock_ms: Vec<f64> = r.steps.iter().map(|s| s.decision_clock_ms).collect();
+    assert_eq!(clock_ms, vec![400.0, 1500.0, 200.0, 10_000.0]);
+    // The late decision was dropped (one hold); the stuck one held and landed once each.
+    let ev = v.events();
+    let submits = ev.iter().filter(|e| matches!(e, Event::Submit(_))).count();
+    assert_eq!(submits, outcomes.iter().filter(|o| matches!(o, StepOutcome::Moved { .. })).count());
+    let limit_holds = outcomes.iter().filter(|o| **o == StepOutcome::LimitRejected).count();
+    assert_eq!(holds_and_lands(&ev), (2 + limit_holds, 1), "{ev:?}");
+    assert_eq!(ev.last(), Some(&Event::Land));
+    // Whoever held (the watchdog, or the loop when the decision returned first), it was at
+    // the clock time the late decision reached.
+    for s in &r.steps[1..=1] {
+        assert!(s.held_at_s.is_none_or(|t| t == 0.4 + 1.5), "{:?}", s.held_at_s);
+    }
+}
+
+/// A policy that tells when it starts deciding and then waits for a go-ahead.
+struct Announced {
+    inner: LlamaPolicy,
+    started: mpsc::Sender<()>,
+    gate: mpsc::Receiver<()>,
+}
+
+impl Policy for Announced {
+    type Error = aerodpo_runtime::DecideError;
+    fn decide(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, Self::Error> {
+        let _ = self.started.send(());
+        let _ = self.gate.recv_timeout(Duration::from_secs(30));
+        self.inner.decide(obs)
+    }
+}
+
+fn wait_for(v: &RecordingVehicle, e: &Event) {
+    let t0 = Instant::now();
+    while !v.events().contains(e) {
+        // A bound for a broken build only, not a speed requirement.
+        assert!(t0.elapsed() < Duration::from_secs(20), "no {e:?}: {:?}", v.events());
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+#[test]
+fn a_stuck_decision_holds_then_lands_on_the_loop_clock_while_inference_runs() {
+    let svc = service("sim-stall");
+    let _cam = Camera::start(&svc);
+    let mut inner = policy();
+    bias_land(&mut inner, -1000.0);
+    let (started_tx, started) = mpsc::channel();
+    let (go, gate) = mpsc::channel();
+    let mut p = Announced { inner, started: started_tx, gate };
+    let clock = Arc::new(ManualClock::new());
+    let v = Arc::new(RecordingVehicle::new(Pose::default()));
+    let l = LoopLimits {
+        decision_timeout: Duration::from_secs(1),
+        stall_land_timeout: Some(Duration::from_secs(3)),
+        max_steps: 3,
+        ..limits()
+    };
+    let (v2, c2) = (v.clone(), clock.clone());
+    let runner = std::thread::spawn(move || {
+        let mut frames = IceoryxFrameSource::open(&svc, None).unwrap();
+        run_episode(&mut p, &mut frames, &*v2, &*v2, &mission(), &l, &*c2, &AtomicBool::new(false)).unwrap()
+    });
+    started.recv_timeout(Duration::from_secs(20)).expect("the decision started");
+    // The loop's clock stands still (lockstep: the simulator waits for the decision): wall
+    // time passing must not fire a deadline of the loop's clock.
+    std::thread::sleep(Duration::from_millis(150));
+    assert!(v.events().is_empty(), "held on the wall clock: {:?}", v.events());
+    clock.set(Duration::from_millis(1200));
+    wait_for(&v, &Event::Hold);
+    // 1.2 s < 1 s + 3 s: holding, not landing.
+    assert_eq!(holds_and_lands(&v.events()), (1, 0));
+    clock.set(Duration::from_millis(4500));
+    wait_for(&v, &Event::Land);
+    go.send(()).unwrap();
+    let r = runner.join().unwrap();
+    assert_eq!(r.end, EndReason::PolicyStalled);
+    assert_eq!(r.steps.len(), 1);
+    let s = &r.steps[0];
+    assert_eq!(s.outcome, StepOutcome::StalledLanded);
+    assert_eq!((s.held_at_s, s.landed_at_s), (Some(1.2), Some(4.5)));
+    assert_eq!(s.decision_clock_ms, 4500.0);
+    assert_eq!(v.events(), vec![Event::Hold, Event::Land]);
+}
+
+#[test]
+fn frame_waits_run_on_the_loop_clock() {
+    let svc = service("sim-dark");
+    let clock = Arc::new(ManualClock::new());
+    let v = Arc::new(RecordingVehicle::new(Pose::default()));
+    let l = LoopLimits { frame_timeout: Duration::from_secs(1), max_missed_frames: 3, ..limits() };
+    let (v2, c2) = (v.clone(), clock.clone());
+    let done = Arc::new(AtomicBool::new(false));
+    let d2 = done.clone();
+    let runner = std::thread::spawn(move || {
+        let mut frames = IceoryxFrameSource::open(&svc, None).unwrap();
+        let mut p = policy();
+        let r = run_episode(&mut p, &mut frames, &*v2, &*v2, &mission(), &l, &*c2, &AtomicBool::new(false));
+        d2.store(true, Ordering::Release);
+        r.unwrap()
+    });
+    // A frozen clock never times a frame wait out, however long the wall clock runs.
+    std::thread::sleep(Duration::from_millis(150));
+    assert!(v.events().is_empty(), "{:?}", v.events());
+    // 100 ms of loop time per step: three waits of 1 s each.
+    let t0 = Instant::now();
+    while !done.load(Ordering::Acquire) {
+        assert!(t0.elapsed() < Duration::from_secs(30), "the loop did not end");
+        clock.advance(Duration::from_millis(100));
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let r = runner.join().unwrap();
+    assert_eq!(r.end, EndReason::CameraLost);
+    assert_eq!(r.frame_timeouts, 3);
+    assert!(clock.now() >= Duration::from_secs(3), "{:?}", clock.now());
+    assert_eq!(v.events(), vec![Event::Hold; 3]);
 }

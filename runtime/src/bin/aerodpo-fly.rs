@@ -15,11 +15,10 @@ use aerodpo_bridge::{
 use aerodpo_core::{DirectionHint, UserTurn};
 use aerodpo_runtime::bench::run_bench;
 use aerodpo_runtime::bridge_sink::{BridgeSink, SinkOptions};
-use aerodpo_runtime::config::Autopilot;
-use aerodpo_runtime::config::FlyConfig;
+use aerodpo_runtime::config::{Autopilot, ClockKind, FlyConfig};
 use aerodpo_runtime::decision_loop::LoopError;
 use aerodpo_runtime::frames::{FrameSource, IceoryxFrameSource, PngFrameSource};
-use aerodpo_runtime::{run_episode, DecodeMode, LlamaConfig, LlamaPolicy, Observation, Policy};
+use aerodpo_runtime::{run_episode, DecodeMode, LlamaConfig, LlamaPolicy, Observation, Policy, PolicyOutput};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use std::collections::BTreeMap;
@@ -91,11 +90,20 @@ struct RunArgs {
     /// Print the validated configuration as JSON on stdout before flying.
     #[arg(long)]
     json: bool,
-    /// Run the bridge on the flight controller's clock (its `time_boot_ms`) instead of the
-    /// wall clock: every rate, timeout and failsafe of the link then follows simulated time
-    /// (hardware-in-the-loop worlds running faster or slower than real time).
+    /// Run on the flight controller's clock (its `time_boot_ms`) instead of the wall clock,
+    /// whatever `limits.clock` says: the decision deadline, the stall landing, the frame and
+    /// settle waits and every rate, timeout and failsafe of the link then follow simulated
+    /// time (hardware-in-the-loop worlds running faster or slower than real time).
     #[arg(long)]
     fc_clock: bool,
+    /// Fault injection (hardware-in-the-loop tests): decision number `--stall-at-step`
+    /// blocks this many ms of wall time before deciding, while the bridge, its setpoint
+    /// stream and the loop's watchdog keep running.
+    #[arg(long)]
+    stall_policy_ms: Option<u64>,
+    /// Which decision `--stall-policy-ms` stalls (0-based, counting decisions).
+    #[arg(long, default_value_t = 2)]
+    stall_at_step: u32,
     /// Announce each motion primitive to the vehicle (MAV_CMD_USER_1) and wait for the
     /// vehicle to report it finished, so a simulated world steps exactly with the policy.
     #[arg(long)]
@@ -185,8 +193,9 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
 fn run(args: RunArgs) -> Result<ExitCode> {
     let path = &args.config;
     let cfg = FlyConfig::load(path)?;
-    let mut policy = LlamaPolicy::load(&cfg.model.dir, &cfg.llama_config())
+    let policy = LlamaPolicy::load(&cfg.model.dir, &cfg.llama_config())
         .with_context(|| format!("loading the model of {}", path.display()))?;
+    let clock_kind = if args.fc_clock { ClockKind::FlightController } else { cfg.limits.clock };
     let frames = IceoryxFrameSource::open(&cfg.camera.service, Some(cfg.frame_layout()))?;
     if args.json {
         let v = serde_json::json!({
@@ -203,7 +212,9 @@ fn run(args: RunArgs) -> Result<ExitCode> {
             "mavlink": { "address": cfg.mavlink.address, "autopilot": cfg.mavlink.autopilot, "setpoint_hz": cfg.mavlink.setpoint_hz },
             "mission": { "target_ned": cfg.mission.target_ned, "description": cfg.mission.description },
             "limits": {
+                "clock": clock_kind,
                 "decision_timeout_ms": cfg.limits.decision_timeout_ms,
+                "stall_land_ms": cfg.limits.stall_land_ms,
                 "max_steps": cfg.limits.max_steps,
                 "max_altitude_m": cfg.limits.max_altitude_m,
                 "geofence_radius_m": cfg.limits.geofence_radius_m,
@@ -211,16 +222,24 @@ fn run(args: RunArgs) -> Result<ExitCode> {
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
     }
-    let (bcfg, _key_file) = bridge_config(&cfg, &args)?;
-    let clock: Arc<dyn Clock> = if args.fc_clock { Arc::new(FcClock::new()) } else { Arc::new(WallClock::new()) };
-    let bridge = Bridge::connect_with_clock(bcfg, clock)
+    let (bcfg, _key_file) = bridge_config(&cfg, &args, clock_kind)?;
+    // One clock for the bridge and the decision loop: the loop's deadlines and the link's
+    // failsafes then agree on what time it is.
+    let clock: Arc<dyn Clock> = match clock_kind {
+        ClockKind::FlightController => Arc::new(FcClock::new()),
+        ClockKind::Wall => Arc::new(WallClock::new()),
+    };
+    let bridge = Bridge::connect_with_clock(bcfg, clock.clone())
         .with_context(|| format!("connecting to the flight controller at {}", cfg.mavlink.address))?;
     let here = bridge.wait_state(Duration::from_secs(5), |s| s.pose().is_some()).and_then(|s| s.altitude_m());
     let stream = bridge.launch(args.takeoff_alt.or(here)).context("launch (stream, external mode, arm, take-off)")?;
     let sink = BridgeSink::new(bridge, stream, SinkOptions { announce: args.announce });
     let mut frames = TimedFrames { inner: frames, latency_ms: Vec::new() };
     let cancel = AtomicBool::new(false);
-    let result = run_episode(&mut policy, &mut frames, &sink, &sink, &cfg.mission(), &cfg.loop_limits(), &cancel);
+    let mut policy =
+        Stalling { inner: policy, stall: args.stall_policy_ms.map(|ms| (args.stall_at_step, ms)), step: 0 };
+    let limits = cfg.loop_limits();
+    let result = run_episode(&mut policy, &mut frames, &sink, &sink, &cfg.mission(), &limits, &*clock, &cancel);
     let stream_stats = sink.stream().stats();
     let send_times: Vec<f64> = sink.stream().send_times().iter().map(|t| t.as_secs_f64()).collect();
     let (code, log, error) = match result {
@@ -240,7 +259,8 @@ fn run(args: RunArgs) -> Result<ExitCode> {
             "frame_to_decision_ms": frames.latency_ms,
             "stream": stream_stats,
             "setpoint_send_times_s": send_times,
-            "clock": if args.fc_clock { "flight_controller" } else { "wall" },
+            "clock": clock_kind,
+            "stall_injected": args.stall_policy_ms.map(|ms| serde_json::json!({ "step": args.stall_at_step, "ms": ms })),
         });
         write_atomic(out, serde_json::to_string(&v)?.as_bytes())?;
     }
@@ -252,7 +272,11 @@ fn run(args: RunArgs) -> Result<ExitCode> {
 const EXIT_VEHICLE_ENDED: u8 = 3;
 
 /// The bridge configuration of a fly.toml (and the temporary signing key file it may need).
-fn bridge_config(cfg: &FlyConfig, args: &RunArgs) -> Result<(BridgeConfig, Option<tempfile_key::KeyFile>)> {
+fn bridge_config(
+    cfg: &FlyConfig,
+    args: &RunArgs,
+    clock: ClockKind,
+) -> Result<(BridgeConfig, Option<tempfile_key::KeyFile>)> {
     let address: LinkAddress =
         cfg.mavlink.address.parse().with_context(|| format!("mavlink.address {:?}", cfg.mavlink.address))?;
     let mut b = BridgeConfig::new(address);
@@ -262,7 +286,10 @@ fn bridge_config(cfg: &FlyConfig, args: &RunArgs) -> Result<(BridgeConfig, Optio
         Autopilot::Px4 => AutopilotChoice::Px4,
         Autopilot::Ardupilot => AutopilotChoice::ArduPilot,
     };
-    b.clock = if args.fc_clock { ClockChoice::FlightController } else { ClockChoice::Wall };
+    b.clock = match clock {
+        ClockKind::FlightController => ClockChoice::FlightController,
+        ClockKind::Wall => ClockChoice::Wall,
+    };
     b.stream.rate_hz = f64::from(cfg.mavlink.setpoint_hz);
     b.limits.max_altitude_m = cfg.limits.max_altitude_m;
     b.limits.min_altitude_m = 0.1;
@@ -324,6 +351,34 @@ fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     Ok(())
+}
+
+/// The policy, with an optional injected stall (`--stall-policy-ms`) before one decision.
+struct Stalling {
+    inner: LlamaPolicy,
+    /// (step, wall ms).
+    stall: Option<(u32, u64)>,
+    step: u32,
+}
+
+impl Policy for Stalling {
+    type Error = aerodpo_runtime::DecideError;
+
+    fn decide(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, Self::Error> {
+        if let Some((at, ms)) = self.stall {
+            if self.step == at {
+                tracing::warn!(step = at, ms, "injected policy stall");
+                std::thread::sleep(Duration::from_millis(ms));
+            }
+        }
+        self.step += 1;
+        self.inner.decide(obs)
+    }
+
+    fn begin_episode(&mut self) {
+        self.step = 0;
+        self.inner.begin_episode();
+    }
 }
 
 /// A frame source that records, per decision, the time from the frame's stamp (wall
