@@ -14,7 +14,7 @@
 
 use super::ops::{attention, gelu_tanh, LayerNorm, Linear};
 use crate::config::VisionConfig;
-use candle_core::{Module, Result, Tensor};
+use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 /// One pre-norm encoder block.
@@ -51,8 +51,16 @@ impl VisionBlock {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, n, e) = x.dims3()?;
         let hd = e / self.n_head;
-        // Attention: (B, N, E) → (B, H, N, Dh), unmasked.
         let h = self.ln1.forward(x)?;
+        if super::ops::fused() && x.dtype() == DType::F32 {
+            // Heads indexed in place on (B, N, H·Dh): one attention node, no copies.
+            let (q, k, v) = (self.q.forward(&h)?, self.k.forward(&h)?, self.v.forward(&h)?);
+            let a = super::fused::attention(&q, &k, &v, self.n_head, self.n_head, false)?;
+            let x = (x + self.out.forward(&a)?)?;
+            let h = gelu_tanh(&self.up.forward(&self.ln2.forward(&x)?)?)?;
+            return &x + self.down.forward(&h)?;
+        }
+        // Attention: (B, N, E) → (B, H, N, Dh), unmasked.
         let split = |t: Tensor| t.reshape((b, n, self.n_head, hd))?.transpose(1, 2)?.contiguous();
         let q = split(self.q.forward(&h)?)?;
         let k = split(self.k.forward(&h)?)?;
@@ -118,13 +126,18 @@ impl VisionTower {
         let p = self.patch;
         let g = s / p;
         // 1. Stride-P conv as a GEMM: (B, 3, g, P, g, P) → (B, g, g, 3, P, P) → (B·g², 3P²).
-        let cols = pixels
-            .reshape((b, 3, g, p, g, p))?
-            .permute((0, 2, 4, 1, 3, 5))?
-            .contiguous()?
-            .reshape((b * g * g, 3 * p * p))?;
+        let cols = pixels.reshape((b, 3, g, p, g, p))?.permute((0, 2, 4, 1, 3, 5))?.contiguous()?.reshape((
+            b,
+            g * g,
+            3 * p * p,
+        ))?;
         let w = self.patch_w.reshape((self.hidden, 3 * p * p))?;
-        let x = super::ops::add_rows(&cols.matmul(&w.t()?)?, &self.patch_b)?.reshape((b, g * g, self.hidden))?;
+        let x = if super::ops::fused() && cols.dtype() == DType::F32 {
+            super::fused::dense(&cols, &w, Some(&self.patch_b))?
+        } else {
+            let cols = cols.reshape((b * g * g, 3 * p * p))?;
+            super::ops::add_rows(&cols.matmul(&w.t()?)?, &self.patch_b)?.reshape((b, g * g, self.hidden))?
+        };
         // 2. Position embedding, pre-LN, blocks, post-LN.
         let mut x = self.pre_ln.forward(&super::ops::add_rows(&x, &self.pos)?)?;
         for blk in &self.blocks {

@@ -2,12 +2,14 @@
 //!
 //! * [`qwen3`] — the text decoder (llama.cpp arch `qwen3`).
 //! * [`clip`] — the vision encoder + `mlp` projector (llama.cpp `clip`).
+//! * [`fused`] — one-node training ops (dense, norms, RoPE, SwiGLU, attention).
 //! * [`TinyVla`] — both, fed one mosaic and a prompt split at the image.
 //!
 //! Every tensor is created through a [`VarBuilder`] under its GGUF name, so a
 //! [`candle_nn::VarMap`] of the model is at once the checkpoint and the export.
 
 pub mod clip;
+pub mod fused;
 pub mod ops;
 pub mod qwen3;
 

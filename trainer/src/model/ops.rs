@@ -19,15 +19,30 @@ impl RmsNorm {
     pub fn new(dim: usize, eps: f32, vb: VarBuilder) -> Result<Self> {
         Ok(Self { weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?, eps: eps as f64 })
     }
+
+    /// Normalises every run of `dim` elements of `x` (e.g. each head of a
+    /// `(B, L, H·Dh)` projection): one fused op, no reshape.
+    pub fn forward_groups(&self, x: &Tensor) -> Result<Tensor> {
+        if fused() && x.dtype() == DType::F32 {
+            return super::fused::rms_norm(x, &self.weight, self.eps as f32);
+        }
+        let dims = x.dims().to_vec();
+        let k = self.weight.elem_count();
+        let last = dims.last().copied().unwrap_or(0);
+        if k == 0 || last % k != 0 {
+            candle_core::bail!("rms norm of {k} over a last dimension of {last}");
+        }
+        let mut split = dims.clone();
+        split.pop();
+        split.extend([last / k, k]);
+        self.forward(&x.reshape(split)?)?.reshape(dims)
+    }
 }
 
 impl Module for RmsNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if fused() && x.dtype() == DType::F32 {
-            return mul_rows(
-                &x.contiguous()?.apply_op1(Normalize { eps: self.eps as f32, center: false })?,
-                &self.weight,
-            );
+            return super::fused::rms_norm(x, &self.weight, self.eps as f32);
         }
         let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
         let inv = (ms + self.eps)?.sqrt()?.recip()?;
@@ -57,8 +72,7 @@ impl LayerNorm {
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if fused() && x.dtype() == DType::F32 {
-            let xhat = x.contiguous()?.apply_op1(Normalize { eps: self.eps as f32, center: true })?;
-            return add_rows(&mul_rows(&xhat, &self.weight)?, &self.bias);
+            return super::fused::layer_norm(x, &self.weight, &self.bias, self.eps as f32);
         }
         let mean = x.mean_keepdim(D::Minus1)?;
         let xc = x.broadcast_sub(&mean)?;
@@ -86,6 +100,9 @@ impl Linear {
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if fused() && x.dtype() == DType::F32 {
+            return super::fused::dense(x, &self.weight, self.bias.as_ref());
+        }
         // (…, in) x (in, out): flatten the leading dims so one GEMM runs.
         let dims = x.dims().to_vec();
         let in_dim = dims[dims.len() - 1];
@@ -201,7 +218,7 @@ pub fn set_fused(on: bool) {
     FUSED.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
-fn fused() -> bool {
+pub(crate) fn fused() -> bool {
     FUSED.load(std::sync::atomic::Ordering::Relaxed)
 }
 
@@ -209,83 +226,6 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f3
     let CpuStorage::F32(v) = s else { candle_core::bail!("{op}: f32 tensor expected") };
     let Some((a, b)) = l.contiguous_offsets() else { candle_core::bail!("{op}: contiguous tensor expected") };
     Ok(&v[a..b])
-}
-
-/// Normalisation over the last dimension without the affine part, fused forward
-/// and backward: `x̂ = x · r` with `r = 1/√(mean x² + ε)` (RMSNorm) or
-/// `x̂ = (x − μ) · r` with `r = 1/√(var + ε)` (LayerNorm, `center`). Backward:
-/// `dx = r · (g − x̂ · mean(g ⊙ x̂))`, minus `r · mean(g)` when centred.
-#[derive(Debug, Clone, Copy)]
-struct Normalize {
-    eps: f32,
-    center: bool,
-}
-
-impl Normalize {
-    /// `(mean, r)` of one row.
-    fn stats(&self, x: &[f32]) -> (f32, f32) {
-        let n = x.len() as f32;
-        let mu = if self.center { x.iter().sum::<f32>() / n } else { 0.0 };
-        let var = x.iter().map(|v| (v - mu) * (v - mu)).sum::<f32>() / n;
-        (mu, 1.0 / (var + self.eps).sqrt())
-    }
-}
-
-impl CustomOp1 for Normalize {
-    fn name(&self) -> &'static str {
-        if self.center {
-            "layer-normalize"
-        } else {
-            "rms-normalize"
-        }
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l, self.name())?;
-        let k = l.dims().last().copied().unwrap_or(1).max(1);
-        let mut out = vec![0f32; x.len()];
-        for (o, xr) in out.chunks_exact_mut(k).zip(x.chunks_exact(k)) {
-            let (mu, r) = self.stats(xr);
-            for (o, &v) in o.iter_mut().zip(xr) {
-                *o = (v - mu) * r;
-            }
-        }
-        Ok((CpuStorage::F32(out), l.shape().clone()))
-    }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op2_no_bwd(&arg.detach().contiguous()?, &NormalizeBwd(*self))?))
-    }
-}
-
-/// The backward of [`Normalize`]: `(g, x) ↦ dx`.
-#[derive(Debug, Clone, Copy)]
-struct NormalizeBwd(Normalize);
-
-impl CustomOp2 for NormalizeBwd {
-    fn name(&self) -> &'static str {
-        "normalize-bwd"
-    }
-
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = contiguous_f32(s1, l1, self.name())?;
-        let x = contiguous_f32(s2, l2, self.name())?;
-        if g.len() != x.len() {
-            candle_core::bail!("{}: shapes differ", self.name());
-        }
-        let k = l1.dims().last().copied().unwrap_or(1).max(1);
-        let n = k as f32;
-        let mut out = vec![0f32; g.len()];
-        for ((o, gr), xr) in out.chunks_exact_mut(k).zip(g.chunks_exact(k)).zip(x.chunks_exact(k)) {
-            let (mu, r) = self.0.stats(xr);
-            let gm = if self.0.center { gr.iter().sum::<f32>() / n } else { 0.0 };
-            let gx = gr.iter().zip(xr).map(|(a, v)| a * (v - mu) * r).sum::<f32>() / n;
-            for ((o, &a), &v) in o.iter_mut().zip(gr).zip(xr) {
-                *o = r * (a - gm - (v - mu) * r * gx);
-            }
-        }
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
-    }
 }
 
 /// Softmax over the last dimension as one fused op with a fused backward
@@ -382,8 +322,10 @@ impl CustomOp1 for GeluTanh {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l, self.name())?;
-        let out: Vec<f32> =
-            x.iter().map(|&v| 0.5 * v * (1.0 + (SQRT_2_OVER_PI * v * (1.0 + GELU_C * v * v)).tanh())).collect();
+        let out: Vec<f32> = x
+            .iter()
+            .map(|&v| 0.5 * v * (1.0 + super::fused::tanh(SQRT_2_OVER_PI * v * (1.0 + GELU_C * v * v))))
+            .collect();
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
@@ -411,7 +353,7 @@ impl CustomOp2 for GeluTanhBwd {
             .iter()
             .zip(x)
             .map(|(&g, &v)| {
-                let t = (SQRT_2_OVER_PI * v * (1.0 + GELU_C * v * v)).tanh();
+                let t = super::fused::tanh(SQRT_2_OVER_PI * v * (1.0 + GELU_C * v * v));
                 let d = 0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_C * v * v);
                 g * d
             })

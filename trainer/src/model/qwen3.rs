@@ -6,6 +6,7 @@
 //! `blk.N.{attn_norm, attn_q, attn_k, attn_v, attn_output, attn_q_norm,
 //! attn_k_norm, ffn_norm, ffn_gate, ffn_up, ffn_down}.weight`.
 
+use super::fused;
 use super::ops::{attention, causal_mask, silu, Linear, RmsNorm};
 use crate::config::TextConfig;
 use candle_core::{DType, Device, Module, Result, Tensor, D};
@@ -80,6 +81,15 @@ impl Attention {
     fn forward(&self, x: &Tensor, cos: &Tensor, sin: &Tensor, mask: &Tensor) -> Result<Tensor> {
         let (b, l, _) = x.dims3()?;
         let hd = self.head_dim;
+        if super::ops::fused() && x.dtype() == DType::F32 {
+            // One node per step on the (B, L, H·Dh) layout the projections give:
+            // per-head norm, RoPE and causal GQA attention index the heads in
+            // place, so nothing is transposed, expanded or copied.
+            let q = fused::rope(&self.q_norm.forward_groups(&self.q.forward(x)?)?, cos, sin, hd)?;
+            let k = fused::rope(&self.k_norm.forward_groups(&self.k.forward(x)?)?, cos, sin, hd)?;
+            let y = fused::attention(&q, &k, &self.v.forward(x)?, self.n_head, self.n_kv, true)?;
+            return self.o.forward(&y);
+        }
         // 1. Projections (B, L, H·Dh) → (B, L, H, Dh), per-head RMSNorm on q, k.
         let q = self.q_norm.forward(&self.q.forward(x)?.reshape((b, l, self.n_head, hd))?)?;
         let k = self.k_norm.forward(&self.k.forward(x)?.reshape((b, l, self.n_kv, hd))?)?;
@@ -126,6 +136,9 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if super::ops::fused() && x.dtype() == DType::F32 {
+            return self.down.forward(&fused::swiglu(&self.gate.forward(x)?, &self.up.forward(x)?)?);
+        }
         self.down.forward(&silu(&self.gate.forward(x)?)?.mul(&self.up.forward(x)?)?)
     }
 }
