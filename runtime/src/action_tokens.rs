@@ -4,12 +4,21 @@
 //! with bins `00..=98`, optionally ` LAND` — so instead of asking llama.cpp's
 //! grammar sampler to walk the whole vocabulary at every step, the runtime keeps
 //! the few tokens whose pieces can occur in an action text and checks them
-//! against the text so far. It admits exactly what the grammar sampler admits
-//! (same pieces, EOG only on a complete text), which is what makes the fast
-//! path's greedy choice equal to the plain path's; the unit tests prove the
-//! prefix test against the core grammar.
+//! against the text so far.
+//!
+//! A vocabulary usually spells the same text in several ways (a digit token and
+//! its byte-fallback token, `▁` and `<0x20>`, `▁LAND` and `▁` + `LAND`). The
+//! model was trained on one of them: the spelling llama.cpp's tokenizer gives
+//! the action text. [`ActionVocab::canonical`] keeps exactly that spelling, as a
+//! table of which token may start at which character offset, built by
+//! tokenizing texts that put every bin value in every slot. Both decoding paths
+//! choose among these tokens only, so separators and the end after ` LAND` are
+//! forced (one candidate) and the fast path takes them without looking at
+//! logits. The unit tests prove the prefix test against the core grammar; the
+//! integration tests check the table against llama.cpp's tokenizer and grammar.
 
-use aerodpo_core::action::{BINS_TEXT_LEN, LAND_SUFFIX, MAX_ACTION_TEXT_LEN};
+use aerodpo_core::action::{BINS_TEXT_LEN, BIN_COUNT, LAND_SUFFIX, MAX_ACTION_TEXT_LEN};
+use aerodpo_core::{ActionBins, Decision};
 
 /// The text of an action being generated (fixed capacity, no allocation).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -81,6 +90,60 @@ struct Entry {
     id: i32,
     /// `None` for an end-of-generation token.
     piece: Option<([u8; MAX_ACTION_TEXT_LEN], u8)>,
+    /// Bit `k` set: the token may start at character offset `k` of an action text.
+    starts: u16,
+}
+
+/// Every character offset (`0..=MAX_ACTION_TEXT_LEN`).
+const ANY_OFFSET: u16 = (1 << (MAX_ACTION_TEXT_LEN + 1)) - 1;
+
+/// Why the canonical spelling of action texts could not be taken from a tokenizer.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum CanonicalError {
+    /// The tokenizer spelled an action text with a token that is not an action piece.
+    #[error("the tokenizer spells {text:?} with token {id}, whose piece is not part of an action text")]
+    ForeignToken {
+        /// The action text.
+        text: String,
+        /// The token.
+        id: i32,
+    },
+    /// The tokenizer's pieces do not add up to the text.
+    #[error("the tokenizer's tokens for {text:?} spell {got:?}")]
+    Mismatch {
+        /// The action text.
+        text: String,
+        /// What the pieces spell.
+        got: String,
+    },
+    /// The table built from the tokenizer spells a text in more than one way (or none).
+    #[error("the canonical token table spells {text:?} in {n} ways; the tokenizer is not position-consistent")]
+    Ambiguous {
+        /// The action text.
+        text: String,
+        /// How many spellings.
+        n: usize,
+    },
+    /// The vocabulary has no end-of-generation token.
+    #[error("the vocabulary has no end-of-generation token")]
+    NoEog,
+}
+
+/// The action texts tokenized to build the canonical table: every bin value in
+/// every slot (the other slots varied), with and without ` LAND`.
+pub fn covering_texts() -> Vec<String> {
+    let mut out = Vec::with_capacity(6 * BIN_COUNT as usize);
+    for b in 0..BIN_COUNT {
+        let (p, q) = ((b as u32 * 37 + 11) % BIN_COUNT as u32, (b as u32 * 53 + 29) % BIN_COUNT as u32);
+        let (p, q) = (p as u8, q as u8);
+        for (f, d, y) in [(b, p, q), (q, b, p), (p, q, b)] {
+            let Ok(bins) = ActionBins::new(f, d, y) else { continue };
+            for land in [false, true] {
+                out.push(Decision { bins, land }.to_string());
+            }
+        }
+    }
+    out
 }
 
 /// The tokens that can take part in an action text, in id order.
@@ -103,13 +166,16 @@ pub enum Next {
 }
 
 impl ActionVocab {
-    /// Builds the table from `(token id, piece bytes, is_eog)` of the whole vocabulary.
+    /// Builds the table from `(token id, piece bytes, is_eog)` of the whole
+    /// vocabulary, keeping every token whose piece can occur in an action text
+    /// at any offset (every spelling; see [`ActionVocab::canonical`] for the one
+    /// the decoders use).
     pub fn new(tokens: impl IntoIterator<Item = (i32, Vec<u8>, bool)>) -> Self {
         let mut entries: Vec<Entry> = tokens
             .into_iter()
             .filter_map(|(id, piece, eog)| {
                 if eog {
-                    return Some(Entry { id, piece: None });
+                    return Some(Entry { id, piece: None, starts: ANY_OFFSET });
                 }
                 let ok = !piece.is_empty()
                     && piece.len() <= MAX_ACTION_TEXT_LEN
@@ -117,12 +183,118 @@ impl ActionVocab {
                 ok.then(|| {
                     let mut b = [0u8; MAX_ACTION_TEXT_LEN];
                     b[..piece.len()].copy_from_slice(&piece);
-                    Entry { id, piece: Some((b, piece.len() as u8)) }
+                    Entry { id, piece: Some((b, piece.len() as u8)), starts: ANY_OFFSET }
                 })
             })
             .collect();
         entries.sort_by_key(|e| e.id);
         ActionVocab { entries }
+    }
+
+    /// The canonical table: like [`ActionVocab::new`], but a token may start
+    /// only at the offsets where `tokenize` (the model's tokenizer, no special
+    /// tokens) put it in some of the [`covering_texts`]. Fails when the tokenizer
+    /// uses a token that is not an action piece, when its pieces do not spell the
+    /// text, or when the resulting table spells a covering text in more than one way.
+    pub fn canonical(
+        tokens: impl IntoIterator<Item = (i32, Vec<u8>, bool)>,
+        mut tokenize: impl FnMut(&str) -> Vec<i32>,
+    ) -> Result<Self, CanonicalError> {
+        let mut v = Self::new(tokens);
+        if !v.entries.iter().any(|e| e.piece.is_none()) {
+            return Err(CanonicalError::NoEog);
+        }
+        for e in v.entries.iter_mut().filter(|e| e.piece.is_some()) {
+            e.starts = 0;
+        }
+        let texts = covering_texts();
+        for text in &texts {
+            let ids = tokenize(text);
+            let mut at = 0usize;
+            let mut got = Vec::new();
+            for id in ids {
+                let foreign = || CanonicalError::ForeignToken { text: text.clone(), id };
+                let i = v.index(id).ok_or_else(foreign)?;
+                let (b, n) = v.entries[i].piece.ok_or_else(foreign)?;
+                let piece = &b[..n as usize];
+                got.extend_from_slice(piece);
+                if !text.as_bytes()[at.min(text.len())..].starts_with(piece) {
+                    return Err(CanonicalError::Mismatch {
+                        text: text.clone(),
+                        got: String::from_utf8_lossy(&got).into_owned(),
+                    });
+                }
+                v.entries[i].starts |= 1 << at;
+                at += piece.len();
+            }
+            if at != text.len() {
+                return Err(CanonicalError::Mismatch {
+                    text: text.clone(),
+                    got: String::from_utf8_lossy(&got).into_owned(),
+                });
+            }
+        }
+        // Drop the pieces the tokenizer never uses: they are no candidates at all.
+        v.entries.retain(|e| e.starts != 0);
+        for text in &texts {
+            let n = v.count_spellings(text.as_bytes());
+            if n != 1 {
+                return Err(CanonicalError::Ambiguous { text: text.clone(), n });
+            }
+        }
+        Ok(v)
+    }
+
+    fn index(&self, id: i32) -> Option<usize> {
+        self.entries.binary_search_by_key(&id, |e| e.id).ok()
+    }
+
+    /// `suffix[k]`: the number of ways the table spells `text[k..]` from offset `k` (saturating).
+    fn suffix_counts(&self, text: &[u8]) -> [usize; MAX_ACTION_TEXT_LEN + 1] {
+        let mut suf = [0usize; MAX_ACTION_TEXT_LEN + 1];
+        if text.len() > MAX_ACTION_TEXT_LEN {
+            return suf;
+        }
+        suf[text.len()] = 1;
+        for k in (0..text.len()).rev() {
+            let mut n = 0usize;
+            for e in &self.entries {
+                if let Some((b, len)) = &e.piece {
+                    let p = &b[..*len as usize];
+                    if e.starts & (1 << k) != 0 && text[k..].starts_with(p) {
+                        n = n.saturating_add(suf[k + p.len()]);
+                    }
+                }
+            }
+            suf[k] = n;
+        }
+        suf
+    }
+
+    /// In how many ways the table spells `text` (end of generation not counted).
+    pub fn count_spellings(&self, text: &[u8]) -> usize {
+        self.suffix_counts(text)[0]
+    }
+
+    /// The table's spelling of `text` when there is exactly one (end of generation not included).
+    pub fn spell(&self, text: &[u8]) -> Option<Vec<i32>> {
+        let suf = self.suffix_counts(text);
+        if suf[0] != 1 {
+            return None;
+        }
+        let mut out = Vec::new();
+        let mut k = 0;
+        while k < text.len() {
+            let e = self.entries.iter().find(|e| {
+                e.piece.as_ref().is_some_and(|(b, len)| {
+                    let p = &b[..*len as usize];
+                    e.starts & (1 << k) != 0 && text[k..].starts_with(p) && suf[k + p.len()] == 1
+                })
+            })?;
+            out.push(e.id);
+            k += e.piece.as_ref().map_or(0, |(_, len)| *len as usize);
+        }
+        Some(out)
     }
 
     /// Number of tokens kept.
@@ -137,8 +309,17 @@ impl ActionVocab {
     fn allowed(&self, text: &ActionText, e: &Entry) -> bool {
         match &e.piece {
             None => text.is_complete(),
-            Some((b, n)) => text.admits(&b[..*n as usize]),
+            Some((b, n)) => e.starts & (1 << text.len) != 0 && text.admits(&b[..*n as usize]),
         }
+    }
+
+    /// The kept tokens that may start at the current offset of `text` (end of
+    /// generation included), ascending: the candidates llama.cpp's grammar
+    /// sampler chooses among on the plain path. The grammar decides which of
+    /// them the text admits.
+    pub fn candidates<'a>(&'a self, text: &ActionText) -> impl Iterator<Item = i32> + 'a {
+        let bit = 1u16 << text.len;
+        self.entries.iter().filter(move |e| e.piece.is_none() || e.starts & bit != 0).map(|e| e.id)
     }
 
     /// Every kept token id (end-of-generation tokens included), ascending.
@@ -153,7 +334,7 @@ impl ActionVocab {
 
     /// The piece of a kept token.
     pub fn piece(&self, id: i32) -> Option<&[u8]> {
-        let i = self.entries.binary_search_by_key(&id, |e| e.id).ok()?;
+        let i = self.index(id)?;
         self.entries[i].piece.as_ref().map(|(b, n)| &b[..*n as usize])
     }
 
@@ -296,5 +477,98 @@ mod tests {
         let flat = vec![1.0f32; 15];
         assert_eq!(v.choose(&ActionText::default(), &flat, |_| 0.0), Some(0));
         assert_eq!(v.choose(&ActionText::default(), &flat, |id| if id == 7 { 0.5 } else { 0.0 }), Some(7));
+    }
+
+    /// A vocabulary shaped like the models': digits, `▁`, the prefixes of `▁LAND`
+    /// and `LAND`, byte-fallback tokens for digits and the space, and EOG.
+    fn spm_like() -> Vec<(i32, Vec<u8>, bool)> {
+        let mut v: Vec<(i32, Vec<u8>, bool)> =
+            vec![(1, b"<|endoftext|>".to_vec(), true), (3, b"<|im_end|>".to_vec(), true)];
+        v.push((4 + 0x20, b" ".to_vec(), false)); // <0x20>
+        for d in 0..10 {
+            v.push((4 + 0x30 + d, vec![b'0' + d as u8], false)); // <0x30>..
+            v.push((276 + d, vec![b'0' + d as u8], false));
+        }
+        v.push((260, b" ".to_vec(), false));
+        for (i, p) in [" L", " LA", " LAN", " LAND", "LA", "LAN", "LAND", "L", "A", "N", "D"].iter().enumerate() {
+            v.push((521 + i as i32, p.as_bytes().to_vec(), false));
+        }
+        v.push((700, b"hello".to_vec(), false));
+        v
+    }
+
+    /// What llama.cpp's SPM tokenizer does with an action text on that vocabulary.
+    fn spm_tokenize(text: &str) -> Vec<i32> {
+        let (bins, land) = text.split_at(text.len().min(BINS_TEXT_LEN));
+        let mut out: Vec<i32> = bins.bytes().map(|c| if c == b' ' { 260 } else { 276 + (c - b'0') as i32 }).collect();
+        if !land.is_empty() {
+            out.push(524);
+        }
+        out
+    }
+
+    #[test]
+    fn canonical_table_forces_separators_and_the_end_after_land() {
+        let v = ActionVocab::canonical(spm_like(), spm_tokenize).unwrap();
+        // Ten digits, `▁`, `▁LAND` and two EOG tokens: no byte fallbacks, no bare `LAND`.
+        assert_eq!(v.len(), 14);
+        let mut t = ActionText::default();
+        assert_eq!(v.next(&t), Next::Choose);
+        assert!(!v.allowed_ids(&t).contains(&(4 + 0x30)), "byte-fallback digits are not canonical");
+        t.push(b"4");
+        assert_eq!(v.next(&t), Next::Choose);
+        t.push(b"2");
+        assert_eq!(v.next(&t), Next::Forced(260));
+        for p in [b" ", b"1", b"1"] {
+            t.push(p);
+        }
+        assert_eq!(v.next(&t), Next::Forced(260));
+        for p in [b" ", b"9", b"8"] {
+            t.push(p);
+        }
+        // After the bins: end of generation or `▁LAND`, never a lone `▁` (a dead end here).
+        assert_eq!(v.next(&t), Next::Choose);
+        assert_eq!(v.allowed_ids(&t), vec![1, 3, 524]);
+        assert_eq!(v.candidates(&t).collect::<Vec<_>>(), vec![1, 3, 524]);
+        let logits: Vec<f32> = (0..800).map(|i| if i == 260 { 100.0 } else { 0.0 }).collect();
+        assert_eq!(v.choose(&t, &logits, |_| 0.0), Some(1), "the lone space is no candidate");
+        t.push(b" LAND");
+        assert_eq!(v.next(&t), Next::Done);
+        // Every covering text has exactly the tokenizer's spelling.
+        for text in covering_texts() {
+            assert_eq!(v.spell(text.as_bytes()), Some(spm_tokenize(&text)), "{text}");
+        }
+        assert_eq!(covering_texts().len(), 6 * 99);
+        // The permissive table spells the same text in many ways.
+        assert!(ActionVocab::new(spm_like()).count_spellings(b"42 11 98 LAND") > 1000);
+    }
+
+    #[test]
+    fn canonical_table_rejects_tokenizers_it_cannot_follow() {
+        let e = ActionVocab::canonical(spm_like(), |t| {
+            let mut v = spm_tokenize(t);
+            v[0] = 700;
+            v
+        })
+        .unwrap_err();
+        assert!(matches!(e, CanonicalError::ForeignToken { id: 700, .. }), "{e}");
+        let e = ActionVocab::canonical(spm_like(), |t| spm_tokenize(t)[1..].to_vec()).unwrap_err();
+        assert!(matches!(e, CanonicalError::Mismatch { .. }), "{e}");
+        assert!(e.to_string().contains("spell"), "{e}");
+        // ` LAND` sometimes as `▁LAND`, sometimes as `▁` + `LAND`: two spellings at offset 8.
+        let mut k = 0;
+        let e = ActionVocab::canonical(spm_like(), |t| {
+            k += 1;
+            let mut v = spm_tokenize(t);
+            if v.len() == 9 && k % 4 == 0 {
+                v.pop();
+                v.extend([260, 527]);
+            }
+            v
+        })
+        .unwrap_err();
+        assert!(matches!(e, CanonicalError::Ambiguous { n: 2, .. }), "{e}");
+        let no_eog: Vec<_> = spm_like().into_iter().filter(|t| !t.2).collect();
+        assert_eq!(ActionVocab::canonical(no_eog, spm_tokenize).unwrap_err(), CanonicalError::NoEog);
     }
 }

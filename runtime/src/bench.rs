@@ -192,6 +192,9 @@ pub struct BenchReport {
     pub mean_decode_calls: [f64; 2],
     /// Mean prompt positions reused from the KV cache by the fast path.
     pub mean_reused_tokens: f64,
+    /// Fraction of observations where the bare loop's unconstrained greedy picks
+    /// were exactly the runtime's tokens (then end of generation).
+    pub bare_greedy_agreement: f64,
 }
 
 /// Why the benchmark failed.
@@ -228,6 +231,7 @@ pub fn run_bench(
     let obs = synthetic_observations(seed, warmup + n, view);
     let (mut tp, mut tf, mut tb) = (Vec::new(), Vec::new(), Vec::<BareTimings>::new());
     let (mut agree, mut toks, mut calls_p, mut calls_f, mut reused) = (0usize, 0usize, 0usize, 0usize, 0usize);
+    let mut greedy_agree = 0usize;
     for (i, o) in obs.iter().enumerate() {
         let turn = UserTurn::new(o.hint, o.description).map_err(DecideError::from)?;
         let ob = Observation::new(&o.rgb, o.width, o.height, &turn).map_err(|e| BenchError::Args(e.to_string()))?;
@@ -248,6 +252,7 @@ pub fn run_bench(
         calls_p += p.decode_calls as usize;
         calls_f += f.decode_calls as usize;
         reused += f.reused_tokens as usize;
+        greedy_agree += usize::from(b.greedy_agrees);
     }
     let bq = |f: fn(&BareTimings) -> f64| quantiles(&tb.iter().map(f).collect::<Vec<_>>());
     let bare = BareQuantiles {
@@ -275,6 +280,7 @@ pub fn run_bench(
         mean_tokens: toks as f64 / m,
         mean_decode_calls: [calls_p as f64 / m, calls_f as f64 / m],
         mean_reused_tokens: reused as f64 / m,
+        bare_greedy_agreement: greedy_agree as f64 / m,
     })
 }
 

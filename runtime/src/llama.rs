@@ -295,6 +295,10 @@ pub struct LlamaPolicy {
     mode: DecodeMode,
     last_tokens: Vec<LlamaToken>,
     prompt: String,
+    /// The plain path's candidate buffer (reused: no allocation per token).
+    candidates: Vec<LlamaTokenData>,
+    /// The tokenized prompt head and its text (constant across steps: tokenized once).
+    head_chunks: Option<(String, MtmdInputChunks)>,
 }
 
 // SAFETY: every llama.cpp object here is owned by the policy and used only
@@ -390,15 +394,13 @@ impl LlamaPolicy {
             return Err(LoadError::NoVision { mmproj: files.mmproj.clone() });
         }
         let vocab_handle = model_ref.vocab();
-        let vocab = ActionVocab::new(model_ref.tokens(true).map(|(t, piece)| (t.0, piece, vocab_handle.is_eog(t))));
-        for d in b"0123456789 " {
-            if !model_ref.tokens(true).any(|(t, p)| p == [*d] && !vocab_handle.is_eog(t)) {
-                return Err(LoadError::Vocab {
-                    path: files.model.clone(),
-                    reason: format!("no single-character token for {:?}", *d as char),
-                });
-            }
-        }
+        // Both paths choose among the canonical spellings of action texts only
+        // (what the tokenizer gives them, so what the model was trained on).
+        let vocab = ActionVocab::canonical(
+            model_ref.tokens(true).map(|(t, piece)| (t.0, piece, vocab_handle.is_eog(t))),
+            |text| vocab_handle.tokenize(text.as_bytes(), false, false).into_iter().map(|t| t.0).collect(),
+        )
+        .map_err(|e| LoadError::Vocab { path: files.model.clone(), reason: e.to_string() })?;
         let plain_sampler = build_plain_sampler(model_ref, &BTreeMap::new())
             .map_err(|reason| LoadError::Grammar { path: files.model.clone(), reason })?;
         let expect_size = files.card.as_ref().and_then(|c| c.mosaic).map(|[w, h]| (w, h));
@@ -425,6 +427,8 @@ impl LlamaPolicy {
             mode: cfg.mode,
             last_tokens: Vec::with_capacity(MAX_ACTION_TOKENS),
             prompt: String::with_capacity(1024),
+            candidates: Vec::new(),
+            head_chunks: None,
         })
     }
 
@@ -465,7 +469,8 @@ impl LlamaPolicy {
     pub fn piece(&self, t: LlamaToken) -> Vec<u8> {
         self.model.vocab().token_to_piece(t, true, None)
     }
-    /// The tokens that can spell an action text (digits, space, pieces of ` LAND`), end of generation excluded.
+    /// The tokens of the canonical spelling of action texts (the tokenizer's:
+    /// digits, the space, ` LAND` as the vocabulary has it), end of generation excluded.
     pub fn action_token_ids(&self) -> Vec<LlamaToken> {
         self.model.tokens(true).filter(|(t, _)| self.vocab.piece(t.0).is_some()).map(|(t, _)| t).collect()
     }
@@ -493,6 +498,23 @@ impl LlamaPolicy {
             return None;
         }
         Some(self.vocab.allowed_ids(&t).into_iter().map(LlamaToken).collect())
+    }
+
+    /// The canonical tokens that may start after `text` (end of generation
+    /// included, whether or not the text is complete), ascending: what the plain
+    /// path hands llama.cpp's grammar sampler. `None` if `text` is no action prefix.
+    pub fn canonical_candidates(&self, text: &str) -> Option<Vec<LlamaToken>> {
+        let mut t = ActionText::default();
+        if !text.is_empty() && !t.push(text.as_bytes()) {
+            return None;
+        }
+        Some(self.vocab.candidates(&t).map(LlamaToken).collect())
+    }
+
+    /// The canonical spelling of an action text (the tokens both paths produce
+    /// for it), or `None` when the table does not spell it exactly one way.
+    pub fn canonical_spelling(&self, text: &str) -> Option<Vec<LlamaToken>> {
+        self.vocab.spell(text.as_bytes()).map(|v| v.into_iter().map(LlamaToken).collect())
     }
 
     /// Adds `bias` to the logits of the given tokens before every greedy choice
@@ -578,6 +600,20 @@ impl LlamaPolicy {
         Decision::parse(text).map_err(|source| DecideError::Parse { text: text.to_string(), source })
     }
 
+    /// The tokenized prompt head (the constant template text before the image),
+    /// taken out of the cache or tokenized when the head changed. Put it back
+    /// with [`LlamaPolicy::keep_head`].
+    fn take_head(&mut self, head: &str) -> Result<(String, MtmdInputChunks), DecideError> {
+        match self.head_chunks.take() {
+            Some((text, chunks)) if text == head => Ok((text, chunks)),
+            _ => Ok((head.to_string(), self.tokenize(head, true, None)?)),
+        }
+    }
+
+    fn keep_head(&mut self, head: (String, MtmdInputChunks)) {
+        self.head_chunks = Some(head);
+    }
+
     fn decide_plain(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, DecideError> {
         let t0 = Instant::now();
         self.prompt = self.prompt_text(obs)?;
@@ -585,19 +621,20 @@ impl LlamaPolicy {
             .map_err(|e| DecideError::Tokenize(e.to_string()))?;
         // The head (template text before the image) is evaluated as its own call
         // so that llama.cpp's decode timer stops before the vision encoder runs;
-        // the tokens are the same as the whole prompt's (checked once).
+        // the tokens are the same as the whole prompt's (checked once). The whole
+        // prompt is evaluated every step; only the head's tokenization is kept.
         let full = std::mem::take(&mut self.prompt);
         let cut = full.find(&self.marker);
         if let (None, Some(c)) = (self.prefix_ok, cut) {
             self.prefix_ok = Some(self.split_is_exact(&full, &full[..c], &full[c..], &bitmap)?);
         }
         enum Prompt {
-            Split(MtmdInputChunks, MtmdInputChunks),
+            Split((String, MtmdInputChunks), MtmdInputChunks),
             Whole(MtmdInputChunks),
         }
         let chunks = match cut {
             Some(c) if c > 0 && self.prefix_ok == Some(true) => {
-                Prompt::Split(self.tokenize(&full[..c], true, None)?, self.tokenize(&full[c..], false, Some(&bitmap))?)
+                Prompt::Split(self.take_head(&full[..c])?, self.tokenize(&full[c..], false, Some(&bitmap))?)
             }
             _ => Prompt::Whole(self.tokenize(&full, true, Some(&bitmap))?),
         };
@@ -605,14 +642,16 @@ impl LlamaPolicy {
         let tokenize_ms = t0.elapsed().as_secs_f64() * 1e3;
         self.ctx.clear_kv_cache();
         self.prefix = None;
-        let (mut n_past, encode_ms, prefill_ms, n_prompt) = match &chunks {
+        let (mut n_past, encode_ms, prefill_ms, n_prompt) = match chunks {
             Prompt::Split(h, rest) => {
-                let (n0, e0, p0) = self.eval(h, 0, false)?;
-                let (n1, e1, p1) = self.eval(rest, n0, true)?;
+                let r0 = self.eval(&h.1, 0, false);
+                self.keep_head(h);
+                let (n0, e0, p0) = r0?;
+                let (n1, e1, p1) = self.eval(&rest, n0, true)?;
                 (n1, e0 + e1, p0 + p1, n1)
             }
             Prompt::Whole(w) => {
-                let (n, e, p) = self.eval(w, 0, true)?;
+                let (n, e, p) = self.eval(&w, 0, true)?;
                 (n, e, p, n)
             }
         };
@@ -621,40 +660,50 @@ impl LlamaPolicy {
         self.last_tokens.clear();
         let mut text = ActionText::default();
         let mut calls = 0u32;
+        let mut cand = std::mem::take(&mut self.candidates);
         loop {
             // llama.cpp's logit-bias, grammar and greedy samplers, applied to the
-            // tokens whose pieces can occur in an action text at all (plus end of
-            // generation): every other token is rejected by the grammar anyway, so
-            // the choice is the same as over the whole vocabulary (see
-            // `grammar_allowed` and its test) without walking it per token.
+            // canonical action tokens that may start here (plus end of
+            // generation): the grammar decides which of them the text admits.
+            // Every other token is either rejected by the grammar anyway or a
+            // non-canonical spelling (see `grammar_allowed` and its test), so no
+            // walk over the whole vocabulary per token.
             let logits = self.ctx.get_logits_ith(-1);
-            let data: Vec<LlamaTokenData> = self
-                .vocab
-                .ids()
-                .filter_map(|id| logits.get(id as usize).map(|&l| LlamaTokenData::new(LlamaToken(id), l, 0.0)))
-                .collect();
-            let mut arr = LlamaTokenDataArray::new(data, false);
+            cand.clear();
+            cand.extend(
+                self.vocab
+                    .candidates(&text)
+                    .filter_map(|id| logits.get(id as usize).map(|&l| LlamaTokenData::new(LlamaToken(id), l, 0.0))),
+            );
+            let mut arr = LlamaTokenDataArray::new(cand, false);
             arr.apply_sampler(&mut self.plain_sampler);
-            let Some(tok) =
-                arr.selected_token().filter(|t| arr.data.iter().any(|d| d.id() == *t && d.logit().is_finite()))
-            else {
+            let chosen =
+                arr.selected_token().filter(|t| arr.data.iter().any(|d| d.id() == *t && d.logit().is_finite()));
+            cand = arr.data;
+            let Some(tok) = chosen else {
+                self.candidates = cand;
                 return Err(DecideError::Stuck { text: text.as_str().to_string() });
             };
             self.plain_sampler.accept(tok);
-            if self.model.vocab().is_eog(tok) {
+            if self.vocab.is_eog(tok.0) {
                 break;
             }
-            let piece = self.model.vocab().token_to_piece(tok, true, None);
-            if !text.push(&piece) || self.last_tokens.len() >= MAX_ACTION_TOKENS {
+            let piece = self.vocab.piece(tok.0).unwrap_or_default();
+            if !text.push(piece) || self.last_tokens.len() >= MAX_ACTION_TOKENS {
                 let mut s = text.as_str().to_string();
-                s.push_str(&String::from_utf8_lossy(&piece));
+                s.push_str(&String::from_utf8_lossy(piece));
+                self.candidates = cand;
                 return Err(DecideError::Stuck { text: s });
             }
             self.last_tokens.push(tok);
-            self.decode_one(&[tok], n_past)?;
+            if let Err(e) = self.decode_one(&[tok], n_past) {
+                self.candidates = cand;
+                return Err(e);
+            }
             n_past += 1;
             calls += 1;
         }
+        self.candidates = cand;
         let decision = self.finish(text.as_str())?;
         let decode_ms = t1.elapsed().as_secs_f64() * 1e3;
         Ok(PolicyOutput {
@@ -871,6 +920,10 @@ pub struct BareTimings {
     pub decode_ms: f64,
     /// Everything, ms.
     pub total_ms: f64,
+    /// Plain greedy over the whole vocabulary (no grammar) picked exactly the
+    /// given tokens, then end of generation: the runtime's decision is the
+    /// model's unconstrained greedy answer.
+    pub greedy_agrees: bool,
 }
 
 impl LlamaPolicy {
@@ -879,6 +932,7 @@ impl LlamaPolicy {
     /// `tokenize` + `eval_chunks`, then plain greedy sampling without grammar,
     /// feeding `tokens` (the runtime's action tokens, so both do the same work)
     /// one decoder call each, and a last greedy sample where generation would end.
+    /// It also reports whether its greedy picks were those tokens.
     pub fn bare_reference(
         &mut self,
         prompt: &str,
@@ -900,13 +954,21 @@ impl LlamaPolicy {
             .map_err(|e| DecideError::Eval(e.to_string()))?;
         let t2 = Instant::now();
         let mut greedy = LlamaSampler::greedy();
+        let mut agrees = true;
         for (i, &t) in tokens.iter().enumerate() {
-            let _ = greedy.sample(&self.ctx, -1);
+            agrees &= greedy.sample(&self.ctx, -1) == t;
             self.decode_one(&[t], n_past + i as i32)?;
         }
-        let _ = greedy.sample(&self.ctx, -1);
+        let last = greedy.sample(&self.ctx, -1);
         let t3 = Instant::now();
+        agrees &= self.model.vocab().is_eog(last);
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
-        Ok(BareTimings { tokenize_ms: ms(t0, t1), eval_ms: ms(t1, t2), decode_ms: ms(t2, t3), total_ms: ms(t0, t3) })
+        Ok(BareTimings {
+            tokenize_ms: ms(t0, t1),
+            eval_ms: ms(t1, t2),
+            decode_ms: ms(t2, t3),
+            total_ms: ms(t0, t3),
+            greedy_agrees: agrees,
+        })
     }
 }

@@ -99,6 +99,11 @@ fn fast_path_equals_plain_path_on_200_observations() {
         assert_eq!(a.decision, b.decision, "observation {i}");
         assert_eq!(plain.last_tokens(), fast.last_tokens(), "observation {i}");
         assert!(b.decode_calls <= a.decode_calls, "observation {i}");
+        // One token per call on the plain path; the fast path batches both
+        // separators with the digit before them and stops without decoding the
+        // last token: six calls for every action.
+        assert_eq!(a.decode_calls, a.generated_tokens, "observation {i}");
+        assert_eq!(b.decode_calls, 6, "observation {i}: {}", b.decision);
         forced_batches += usize::from(b.decode_calls < a.decode_calls);
         lands += usize::from(a.decision.land);
         seen.insert(a.decision);
@@ -252,39 +257,80 @@ fn lora_adapters_load_apply_and_mismatches_are_rejected() {
 }
 
 /// The fast path's automaton admits exactly the tokens llama.cpp's grammar
-/// sampler admits over the whole vocabulary, at every step of several texts —
-/// which is also why the plain path may apply the grammar to that subset only.
+/// sampler admits among the canonical candidates, at every step of several
+/// texts — which is also why the plain path may apply the grammar to those
+/// candidates only.
 #[test]
 fn automaton_admits_exactly_what_the_llama_grammar_admits() {
     let p = load(DecodeMode::Plain);
-    let pieces: Vec<(LlamaToken, Vec<u8>)> = p.action_token_ids().into_iter().map(|t| (t, p.piece(t))).collect();
-    for text in ["94 88 88 LAND", "09 49 00", "98 00 98 LAND", "00 99", "90 89 19"] {
-        // Spell the text with the longest matching pieces.
-        let (mut toks, mut bounds, mut i) = (Vec::new(), vec![0usize], 0usize);
-        let b = text.as_bytes();
-        while i < b.len() {
-            let Some((t, n)) = pieces
-                .iter()
-                .filter(|(_, pc)| b[i..].starts_with(pc))
-                .map(|(t, pc)| (*t, pc.len()))
-                .max_by_key(|&(t, n)| (n, std::cmp::Reverse(t.0)))
-            else {
-                break;
-            };
-            toks.push(t);
-            i += n;
-            bounds.push(i);
+    for text in ["94 88 88 LAND", "09 49 00", "98 00 98 LAND", "00 99", "90 89 19", "42 11 98"] {
+        // The canonical spelling (the table spells any digits, valid bins or not).
+        let toks = p.canonical_spelling(text).unwrap();
+        let valid = (0..=text.len())
+            .rev()
+            .find(|&k| aerodpo_runtime::action_tokens::is_action_prefix(&text.as_bytes()[..k]))
+            .unwrap();
+        let mut end = 0usize;
+        let mut bounds = vec![0usize];
+        for &t in &toks {
+            end += p.piece(t).len();
+            bounds.push(end);
         }
         for (k, &end) in bounds.iter().enumerate() {
-            let prefix = &text[..end];
-            let Some(auto) = p.automaton_allowed(prefix) else {
-                // "00 99": the grammar rejected the '9' after '9'; stop at the last valid prefix.
-                assert!(!aerodpo_runtime::action_tokens::is_action_prefix(prefix.as_bytes()));
+            if end > valid {
                 break;
-            };
-            let gram = p.grammar_allowed(&toks[..k]).unwrap();
+            }
+            let prefix = &text[..end];
+            let auto = p.automaton_allowed(prefix).unwrap();
+            let cand = p.canonical_candidates(prefix).unwrap();
+            let gram: Vec<LlamaToken> =
+                p.grammar_allowed(&toks[..k]).unwrap().into_iter().filter(|t| cand.contains(t)).collect();
             assert_eq!(auto, gram, "after {prefix:?}");
-            assert!(!gram.is_empty());
+            assert!(!gram.is_empty(), "after {prefix:?}");
+        }
+        if valid < text.len() {
+            // The next character of `text` is admitted by neither.
+            assert!(p.automaton_allowed(&text[..valid + 1]).is_none());
         }
     }
+    // After the bins: end of generation or ` LAND` in one token; a lone space is
+    // no candidate (the tokenizer never ends the bins that way).
+    let after = p.automaton_allowed("42 11 98").unwrap();
+    let pieces: Vec<String> = after.iter().map(|&t| String::from_utf8_lossy(&p.piece(t)).into_owned()).collect();
+    assert!(pieces.iter().any(|s| s == " LAND"), "{pieces:?}");
+    assert!(!pieces.iter().any(|s| s == " "), "{pieces:?}");
+    // Separators are the only candidate after two digits.
+    let sep = p.automaton_allowed("42").unwrap();
+    assert_eq!(sep.len(), 1);
+    assert_eq!(p.piece(sep[0]), b" ");
+}
+
+/// The canonical table spells every action text exactly as llama.cpp's
+/// tokenizer does: all (forward, down) and all (down, yaw) pairs, with and
+/// without ` LAND` (the third bin varied), and it spells each in one way only.
+#[test]
+fn canonical_spelling_is_the_tokenizers_on_every_bin_pair() {
+    let p = load(DecodeMode::Fast);
+    let vocab = p.model().vocab();
+    let mut rng = ChaCha8Rng::seed_from_u64(77);
+    let mut n = 0;
+    for a in 0..99u8 {
+        for b in 0..99u8 {
+            let c = rng.gen_range(0..99u8);
+            let land = rng.gen_bool(0.5);
+            for bins in [(a, b, c), (c, a, b)] {
+                let d = Decision { bins: aerodpo_core::ActionBins::new(bins.0, bins.1, bins.2).unwrap(), land };
+                let text = d.to_string();
+                let want = vocab.tokenize(text.as_bytes(), false, false);
+                assert_eq!(p.canonical_spelling(&text).as_deref(), Some(&want[..]), "{text:?}");
+                n += 1;
+            }
+        }
+    }
+    assert_eq!(n, 2 * 99 * 99);
+    // The byte-fallback spellings exist in the vocabulary but are no candidates.
+    let all_spaces: Vec<LlamaToken> = p.model().tokens(true).filter(|(_, pc)| pc == b" ").map(|(t, _)| t).collect();
+    assert!(all_spaces.len() >= 2, "the fixture has a second spelling of the space: {all_spaces:?}");
+    let canon: Vec<LlamaToken> = p.action_token_ids();
+    assert_eq!(all_spaces.iter().filter(|t| canon.contains(t)).count(), 1);
 }
