@@ -126,16 +126,18 @@ pub fn exp(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     let x = x.clamp(-87.3, 88.7);
-    // Round to nearest with the 1.5·2²³ trick (no branch, no libm `round`).
-    let n = (x * LOG2E + 12_582_912.0) - 12_582_912.0;
+    // Round to nearest with the 1.5·2²³ trick: `t`'s low mantissa bits hold `n`
+    // (no libm `round`, no float→int cast; integer ops wrap so nothing branches).
+    let t = x * LOG2E + 12_582_912.0;
+    let n = t - 12_582_912.0;
+    let ni = (t.to_bits() as i32).wrapping_sub(0x4B40_0000);
     let r = x - n * LN2_HI - n * LN2_LO;
     let p =
         1.0 + r * (1.0 + r * (0.5 + r * (0.166_666_67 + r * (0.041_666_668 + r * (0.008_333_452 + r * 0.001_388_89)))));
-    // 2ⁿ for n ∈ [−126, 128): n = 128 is reached only at the clamp; split it in two.
-    let ni = n as i32;
+    // 2ⁿ for n ∈ [−126, 128]: n = 128 is reached only at the clamp; split it in two.
     let half = ni >> 1;
-    let s1 = f32::from_bits(((half + 127) as u32) << 23);
-    let s2 = f32::from_bits(((ni - half + 127) as u32) << 23);
+    let s1 = f32::from_bits((half.wrapping_add(127) as u32) << 23);
+    let s2 = f32::from_bits((ni.wrapping_sub(half).wrapping_add(127) as u32) << 23);
     p * s1 * s2
 }
 
@@ -149,6 +151,51 @@ pub fn tanh(x: f32) -> f32 {
 #[inline(always)]
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
+}
+
+/// Lanes of the reductions below: independent partial sums let the compiler
+/// vectorise them (a single f32 accumulator forces one add at a time).
+const LANES: usize = 16;
+
+/// `Σ f(a, b)` over two slices of one length in [`LANES`] partial sums
+/// (iterators, not indices: no bounds or overflow checks in the loop).
+#[inline(always)]
+fn lane_sum2(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f32 {
+    let b = &b[..a.len()];
+    let mut acc = [0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for ((s, &x), &y) in acc.iter_mut().zip(x).zip(y) {
+            *s += f(x, y);
+        }
+    }
+    ra.iter().zip(rb).fold(acc.iter().sum::<f32>(), |s, (&x, &y)| s + f(x, y))
+}
+
+/// `Σ x`.
+#[inline(always)]
+fn sum(x: &[f32]) -> f32 {
+    lane_sum2(x, x, |a, _| a)
+}
+
+/// `Σ a ⊙ b` (`b` at least as long as `a`).
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    lane_sum2(a, b, |x, y| x * y)
+}
+
+/// `max x` (−∞ when empty).
+#[inline(always)]
+fn max(x: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let mut it = x.chunks_exact(LANES);
+    for c in &mut it {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = a.max(v);
+        }
+    }
+    it.remainder().iter().chain(&acc).copied().fold(f32::NEG_INFINITY, f32::max)
 }
 
 // ---------------------------------------------------------------------------
@@ -298,8 +345,8 @@ pub fn dense(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
 /// `(mean, r)` of one row: `r = 1/√(var + ε)` about the mean (`center`) or 0.
 fn stats(x: &[f32], eps: f32, center: bool) -> (f32, f32) {
     let n = x.len() as f32;
-    let mu = if center { x.iter().sum::<f32>() / n } else { 0.0 };
-    let var = x.iter().map(|v| (v - mu) * (v - mu)).sum::<f32>() / n;
+    let mu = if center { sum(x) / n } else { 0.0 };
+    let var = lane_sum2(x, x, |v, _| (v - mu) * (v - mu)) / n;
     (mu, 1.0 / (var + eps).sqrt())
 }
 
@@ -349,20 +396,20 @@ impl Norm {
                 let mut gw = vec![0f32; k];
                 let mut gb = vec![0f32; k];
                 let mut xh = vec![0f32; k];
+                let mut gwx = vec![0f32; k];
                 for ((o, gr), xr) in gx.chunks_exact_mut(k).zip(g.chunks_exact(k)).zip(x.chunks_exact(k)) {
                     let (mu, r) = stats(xr, self.eps, self.center);
-                    let (mut sg, mut sgx) = (0f32, 0f32);
-                    for ((((h, &v), &a), &w), (dw, db)) in
-                        xh.iter_mut().zip(xr).zip(gr).zip(w).zip(gw.iter_mut().zip(gb.iter_mut()))
+                    for (((h, &v), &a), (dw, db)) in xh.iter_mut().zip(xr).zip(gr).zip(gw.iter_mut().zip(gb.iter_mut()))
                     {
                         *h = (v - mu) * r;
                         *dw += a * *h;
                         *db += a;
-                        sg += a * w;
-                        sgx += a * w * *h;
                     }
-                    let gm = if self.center { sg / n } else { 0.0 };
-                    let gxm = sgx / n;
+                    let gm = if self.center { dot(gr, w) / n } else { 0.0 };
+                    for ((t, &a), &w) in gwx.iter_mut().zip(gr).zip(w) {
+                        *t = a * w;
+                    }
+                    let gxm = dot(&gwx, &xh) / n;
                     for (((o, &a), &w), &h) in o.iter_mut().zip(gr).zip(w).zip(&xh) {
                         *o = r * (a * w - gm - h * gxm);
                     }
@@ -531,12 +578,15 @@ impl CustomOp2 for SwiGlu {
     fn bwd(&self, a: &Tensor, u: &Tensor, _res: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (ga, gu) = with_data2(a, u, |a, u| {
             with_data(g, |g| {
+                if u.len() != a.len() || g.len() != a.len() {
+                    candle_core::bail!("swiglu-bwd: shapes differ");
+                }
                 let mut ga = vec![0f32; a.len()];
                 let mut gu = vec![0f32; a.len()];
-                for i in 0..a.len() {
-                    let s = sigmoid(a[i]);
-                    ga[i] = g[i] * u[i] * s * (1.0 + a[i] * (1.0 - s));
-                    gu[i] = g[i] * a[i] * s;
+                for ((((da, du), &a), &u), &g) in ga.iter_mut().zip(gu.iter_mut()).zip(a).zip(u).zip(g) {
+                    let s = sigmoid(a);
+                    *da = g * u * s * (1.0 + a * (1.0 - s));
+                    *du = g * a * s;
                 }
                 Ok((ga, gu))
             })
@@ -629,13 +679,11 @@ impl Attention {
         for (i, row) in p.chunks_exact_mut(l).enumerate() {
             let n = if self.causal { i + 1 } else { l };
             let (live, masked) = row.split_at_mut(n);
-            let m = live.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0f32;
+            let m = max(live);
             for v in live.iter_mut() {
                 *v = exp(*v - m);
-                sum += *v;
             }
-            let inv = 1.0 / sum;
+            let inv = 1.0 / sum(live);
             for v in live.iter_mut() {
                 *v *= inv;
             }
@@ -743,9 +791,9 @@ impl CustomOp3 for Attention {
                         )?;
                         // dS = P ⊙ (dP − rowsum(dP ⊙ P)).
                         for (dr, pr) in dp.chunks_exact_mut(l).zip(p.chunks_exact(l)) {
-                            let dot: f32 = dr.iter().zip(pr).map(|(a, b)| a * b).sum();
+                            let d = dot(dr, pr);
                             for (a, &b) in dr.iter_mut().zip(pr) {
-                                *a = b * (*a - dot);
+                                *a = b * (*a - d);
                             }
                         }
                         // dQ = scale·dS K;  dK += scale·dSᵀ Q.
@@ -834,6 +882,16 @@ mod tests {
             let (x, y) = (ga.get(v.as_tensor()).unwrap(), gb.get(v.as_tensor()).unwrap());
             assert!(flat(x).iter().any(|g| *g != 0.0), "{what}: input {i} got no gradient");
             close(&flat(x), &flat(y), tol, &format!("{what}: gradient of input {i}"));
+        }
+    }
+
+    #[test]
+    fn reductions_match_sequential() {
+        for n in [0, 1, 15, 16, 17, 40, 161] {
+            let (a, b) = (rnd(n, n as u64), rnd(n, 7 + n as u64));
+            assert!((sum(&a) - a.iter().sum::<f32>()).abs() < 1e-5);
+            assert!((dot(&a, &b) - a.iter().zip(&b).map(|(x, y)| x * y).sum::<f32>()).abs() < 1e-5);
+            assert_eq!(max(&a), a.iter().copied().fold(f32::NEG_INFINITY, f32::max));
         }
     }
 
