@@ -46,10 +46,20 @@ pub struct RunConfig {
     pub drop_frames: f64,
     /// Delay before each frame, ms.
     pub frame_delay_ms: u64,
-    /// Stop the runtime process for this long (SIGSTOP … SIGCONT) at `stall_at_step`.
+    /// Stall the runtime's policy for this long (wall ms) on decision `stall_at_step`: the
+    /// decision blocks while the runtime's bridge, setpoint stream and watchdog keep running.
     pub stall_policy_ms: Option<u64>,
-    /// Step at which the stall happens.
+    /// Freeze the whole runtime process for this long (SIGSTOP … SIGCONT, wall ms) once
+    /// `stall_at_step` steps are done: nothing of it runs, not even its setpoint stream.
+    pub freeze_runtime_ms: Option<u64>,
+    /// Step at which the stall or freeze happens.
     pub stall_at_step: u32,
+    /// The runtime's decision deadline, ms of simulated time (the runtime runs on the
+    /// world's clock in every time mode).
+    pub decision_timeout_ms: u64,
+    /// The runtime lands when a decision is still running this long after its deadline,
+    /// ms of simulated time (0: never).
+    pub stall_land_ms: u64,
     /// Kill the runtime process after this many steps.
     pub kill_runtime_at_step: Option<u32>,
     /// Probability of losing a MAVLink message (each way).
@@ -235,21 +245,24 @@ fn fly_toml(
     flavour: Flavour,
     target: [f32; 3],
     description: &str,
-    lockstep: bool,
+    decision_ms: u64,
+    stall_land_ms: u64,
 ) -> String {
     let threads = threads.map(|t| format!("threads = {t}\nthreads_batch = {t}\n")).unwrap_or_default();
     let ap = match flavour {
         Flavour::Px4 => "px4",
         Flavour::Ardupilot => "ardupilot",
     };
-    // In lockstep the world waits for each decision, so a slow decision on a loaded machine
-    // must not count as late; in real time the deadline is the real one.
-    let (decision_ms, frame_ms) = if lockstep { (60_000, 5_000) } else { (2_000, 1_000) };
+    // Every timeout on the world's clock: in lockstep simulated time stands still while a
+    // decision runs (a slow machine never makes one late); at N× the deadline is N times
+    // shorter in wall time, as it must be for the flight to mean what it would at 1×.
+    let frame_ms = 1_000;
     format!(
         "[model]\ndir = {}\n{threads}decode = \"fast\"\n\n[camera]\nservice = {}\nview_size = {view}\ndepth = false\n\n\
          [mavlink]\naddress = \"udpin:127.0.0.1:{port}\"\nautopilot = \"{ap}\"\nsetpoint_hz = 20.0\n\n\
          [mission]\ntarget_ned = [{}, {}, {}]\ndescription = {}\n\n\
-         [limits]\ndecision_timeout_ms = {decision_ms}\nframe_timeout_ms = {frame_ms}\nmax_missed_frames = 10\n\
+         [limits]\nclock = \"flight_controller\"\ndecision_timeout_ms = {decision_ms}\nstall_land_ms = {stall_land_ms}\n\
+         frame_timeout_ms = {frame_ms}\nmax_missed_frames = 10\n\
          settle_timeout_ms = 30000\nmax_steps = 200\nmax_altitude_m = 1000.0\ngeofence_radius_m = 5000.0\n",
         toml_str(&model.display().to_string()),
         toml_str(service),
@@ -357,7 +370,6 @@ fn run_one(
     let port = free_udp_port()?;
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
     let service = format!("aerodpo/hil/{}/{nanos}/camera", std::process::id());
-    let lockstep = cfg.speed == Speed::Lockstep;
     let t = route.target;
     let toml = fly_toml(
         model,
@@ -368,7 +380,8 @@ fn run_one(
         cfg.flavour,
         [t.north, t.east, t.down],
         &route.description,
-        lockstep,
+        cfg.decision_timeout_ms,
+        cfg.stall_land_ms,
     );
     let fly_cfg = dir.join("fly.toml");
     std::fs::write(&fly_cfg, toml).map_err(io_err(format!("writing {}", fly_cfg.display())))?;
@@ -426,9 +439,15 @@ fn run_one(
             }
         });
     }
+    let mut notes = Vec::new();
     let mut fly_cmd = Command::new(&cfg.fly_bin);
+    fly_cmd.args(["run", "--fc-clock", "--announce"]);
+    if let Some(ms) = cfg.stall_policy_ms {
+        fly_cmd.args(["--stall-policy-ms", &ms.to_string(), "--stall-at-step", &cfg.stall_at_step.to_string()]);
+        notes.push(format!("runtime policy stalled {ms} ms (wall) on decision {}", cfg.stall_at_step));
+    }
     fly_cmd
-        .args(["run", "--fc-clock", "--announce", "--config"])
+        .arg("--config")
         .arg(&fly_cfg)
         .arg("--report")
         .arg(dir.join("runtime.json"))
@@ -436,7 +455,6 @@ fn run_one(
         .stdout(log("runtime.out")?)
         .stderr(log("runtime.log")?);
     let mut fly = Reaped { child: Some(fly_cmd.spawn().map_err(io_err("starting aerodpo-fly run"))?) };
-    let mut notes = Vec::new();
     let mut stalled = false;
     let mut killed = false;
     let deadline = t0 + cfg.episode_timeout;
@@ -450,13 +468,13 @@ fn run_one(
                     notes.push(format!("runtime killed after step {step}"));
                 }
             }
-            if let (Some(ms), false) = (cfg.stall_policy_ms, stalled) {
+            if let (Some(ms), false) = (cfg.freeze_runtime_ms, stalled) {
                 if step >= cfg.stall_at_step {
                     if let Some(pid) = fly.pid() {
                         signal(pid, libc::SIGSTOP);
                         std::thread::sleep(Duration::from_millis(ms));
                         signal(pid, libc::SIGCONT);
-                        notes.push(format!("runtime stalled {ms} ms after step {step}"));
+                        notes.push(format!("runtime process frozen {ms} ms (wall) after step {step}"));
                     }
                     stalled = true;
                 }

@@ -8,8 +8,19 @@
 //!   HEARTBEAT at 1 Hz, all stamped with simulated `time_boot_ms`.
 //! * **PX4 rules.** OFFBOARD is accepted only after > 1 s of > 2 Hz setpoints; in OFFBOARD,
 //!   1 s without a setpoint is offboard loss: hold (AUTO.LOITER), then land after
-//!   [`SitlConfig::loss_land_s`]. **ArduPilot rules.** GUIDED needs no stream; a velocity
-//!   target is dropped (hold) after `GUID_TIMEOUT` (3 s) without a new one.
+//!   [`SitlConfig::loss_land_s`]. **ArduPilot rules** (ArduCopter `mode_guided.cpp`,
+//!   `GCS_Mavlink.cpp`): GUIDED needs no stream and has no companion-loss failsafe;
+//!   frames LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED and BODY_OFFSET_NED are accepted, any
+//!   other frame stops guided control (hold); `GUID_TIMEOUT` (3 s) without a new target
+//!   zeroes a velocity target and stops a yaw rate, while a position target is held
+//!   (ArduPilot applies the timeout to velocity, acceleration, angle and rate targets only).
+//! * **Landing.** LAND (commanded, or a failsafe's) descends at the stack's default rates —
+//!   PX4 `MPC_Z_V_AUTO_DN` 1.5 m/s above `MPC_LAND_ALT1` (10 m), blending to
+//!   `MPC_LAND_SPEED` 0.7 m/s at `MPC_LAND_ALT2` (5 m); ArduPilot `WPNAV_SPEED_DN` 1.5 m/s
+//!   above `LAND_ALT_LOW` (10 m), then `LAND_SPEED` 0.5 m/s — to the surface under the
+//!   vehicle (ground or roof), reports the touchdown, and disarms after the land detector's
+//!   delay (PX4 `COM_DISARM_LAND` 2 s, ArduPilot 1 s), all in simulated time. The descent
+//!   comes after the episode's last step: the episode's result and trajectory are untouched.
 //! * **Steps.** The world steps on announced primitives
 //!   ([`aerodpo_runtime::bridge_sink::ANNOUNCE_COMMAND`]): the announcement starts one action
 //!   of the episode (`begin_action`), which runs to completion under
@@ -19,9 +30,15 @@
 //!   episode is the stop decision. A collision is reported by STATUSTEXT and disarms.
 //! * **Time.** [`Speed::Factor`] paces simulated time at N × the wall clock;
 //!   [`Speed::Lockstep`] advances it only while the runtime keeps up — never more than
-//!   [`LOCKSTEP_WINDOW_MS`] past the bridge clock stamped on the last setpoint, and not at all while a frame
-//!   waits for its decision. If the runtime falls silent for `lockstep_timeout`, time runs
-//!   at 1× so the failsafes act.
+//!   [`LOCKSTEP_WINDOW_MS`] past the bridge clock stamped on the last setpoint, and not at all
+//!   while a frame waits for its decision — so a decision costs no simulated time and the
+//!   runtime's simulated-time deadline cannot fire by thinking alone. The stall guard is the
+//!   world's, on the wall clock: when a frame stays unanswered (no announced primitive, no
+//!   LAND) for `lockstep_timeout`, or the runtime sends nothing at all for that long, the
+//!   lockstep is *released* — time runs at 1× — until the runtime answers; every
+//!   simulated-time timer (the runtime's decision deadline and stall landing, its bridge's
+//!   failsafes, PX4's offboard loss) then acts as it would on a vehicle. Each release and
+//!   resumption is an event of the record.
 //! * **Camera.** Mosaics (+ depth) rendered straight into loaned iceoryx2 samples: one per
 //!   step in lockstep (re-sent while unanswered), at `camera_hz` of simulated time otherwise.
 
@@ -47,6 +64,38 @@ pub const LOCKSTEP_WINDOW_MS: u64 = 100;
 pub const OFFBOARD_LOSS_MS: u64 = 1000;
 /// ArduPilot `GUID_TIMEOUT`, ms.
 pub const GUID_TIMEOUT_MS: u64 = 3000;
+/// Descent rate of LAND above the slow-down height (PX4 `MPC_Z_V_AUTO_DN`, ArduPilot `WPNAV_SPEED_DN`), m/s.
+pub const LAND_FAST_MPS: f32 = 1.5;
+/// Height above the surface where LAND slows down (PX4 `MPC_LAND_ALT1`, ArduPilot `LAND_ALT_LOW`), m.
+pub const LAND_SLOW_ALT_M: f32 = 10.0;
+/// PX4 `MPC_LAND_ALT2`: below it PX4 descends at `MPC_LAND_SPEED`, m.
+pub const PX4_LAND_ALT2_M: f32 = 5.0;
+/// PX4 `MPC_LAND_SPEED`, m/s.
+pub const PX4_LAND_SPEED_MPS: f32 = 0.7;
+/// ArduPilot `LAND_SPEED`, m/s.
+pub const ARDUPILOT_LAND_SPEED_MPS: f32 = 0.5;
+
+/// LAND's descent rate at `agl_m` above the surface, m/s (the stack's default parameters).
+pub fn land_rate_mps(flavour: Flavour, agl_m: f32) -> f32 {
+    match flavour {
+        Flavour::Px4 if agl_m >= LAND_SLOW_ALT_M => LAND_FAST_MPS,
+        Flavour::Px4 if agl_m <= PX4_LAND_ALT2_M => PX4_LAND_SPEED_MPS,
+        Flavour::Px4 => {
+            let k = (agl_m - PX4_LAND_ALT2_M) / (LAND_SLOW_ALT_M - PX4_LAND_ALT2_M);
+            PX4_LAND_SPEED_MPS + k * (LAND_FAST_MPS - PX4_LAND_SPEED_MPS)
+        }
+        Flavour::Ardupilot if agl_m >= LAND_SLOW_ALT_M => LAND_FAST_MPS,
+        Flavour::Ardupilot => ARDUPILOT_LAND_SPEED_MPS,
+    }
+}
+
+/// Simulated time from touchdown to disarm (PX4 `COM_DISARM_LAND`; ArduPilot's land detector), ms.
+pub fn disarm_after_touchdown_ms(flavour: Flavour) -> u64 {
+    match flavour {
+        Flavour::Px4 => 2000,
+        Flavour::Ardupilot => 1000,
+    }
+}
 /// Our MAVLink system and component id (an autopilot).
 pub const SYSTEM_ID: u8 = 1;
 /// Our component id.
@@ -246,6 +295,9 @@ pub struct SitlStats {
     pub setpoint_jitter_sim_ms: Quantiles,
     /// Setpoint inter-arrival on the wall clock, ms.
     pub setpoint_interval_wall_ms: Quantiles,
+    /// Times the lockstep was released (time ran at 1×: the runtime silent, or a frame
+    /// unanswered, for `lockstep_timeout` of wall time).
+    pub lockstep_releases: u64,
     /// Simulated seconds at the end.
     pub sim_time_s: f64,
     /// Wall seconds of the whole run.
@@ -265,6 +317,8 @@ pub struct SitlRecord {
     pub stats: SitlStats,
     /// Whether the vehicle ended disarmed, holding or landing, and where.
     pub final_state: FinalState,
+    /// Where and when a LAND reached the surface (absent: no landing, or not finished).
+    pub touchdown: Option<Touchdown>,
     /// The raw samples behind the quantiles in `stats` (so runs can be pooled).
     pub samples: Samples,
 }
@@ -282,6 +336,32 @@ pub struct Samples {
     pub setpoint_jitter_sim_ms: Vec<f64>,
     /// See [`SitlStats::setpoint_interval_wall_ms`].
     pub setpoint_interval_wall_ms: Vec<f64>,
+}
+
+/// A LAND that reached the surface.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Touchdown {
+    /// Simulated time of the touchdown, s.
+    pub t_s: f64,
+    /// Simulated seconds from the start of the descent.
+    pub descent_s: f64,
+    /// Height the descent started from, above the surface, m.
+    pub from_agl_m: f32,
+    /// Where (NED; `down` = −surface height).
+    pub position: Ned,
+    /// Height of the surface landed on (0 = open ground, else a roof), m.
+    pub surface_m: f32,
+}
+
+/// A LAND in progress: the vehicle's pose from its start on (the episode's own pose stays
+/// where its last step left it).
+#[derive(Debug, Clone, Copy)]
+struct Landing {
+    pose: Pose,
+    since_ms: u64,
+    from_agl_m: f32,
+    rate_mps: f32,
+    touchdown_ms: Option<u64>,
 }
 
 /// The vehicle at the end.
@@ -400,7 +480,10 @@ struct Sitl<'a> {
     last_rx_wall: Instant,
     any_rx: bool,
     loss_hold_since: Option<u64>,
-    land_since: Option<u64>,
+    landing: Option<Landing>,
+    touchdown: Option<Touchdown>,
+    await_since_wall: Option<Instant>,
+    released: bool,
     last_hb_ms: Option<u64>,
     last_frozen_tx: Instant,
     last_frame_wall: Instant,
@@ -420,6 +503,18 @@ struct Sitl<'a> {
 fn unix_ns() -> u64 {
     // The frame stamp is for latency measurement only; the world never reads it.
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+}
+
+/// What ArduCopter flies once `GUID_TIMEOUT` passed without a new target: `sp` is the
+/// setpoint as it would be flown now, `last` the last one received (`rate`: its yaw was a rate).
+fn guided_timeout(sp: Setpoint, last: Setpoint, rate: bool) -> Setpoint {
+    match last.position {
+        // Velocity control: zero velocity, heading held.
+        None => Setpoint::HOLD,
+        // Position (+ velocity) control: the position is held, the velocity feed-forward
+        // zeroed, a yaw rate stopped (heading held).
+        Some(p) => Setpoint { position: Some(p), velocity: None, yaw_rad: if rate { None } else { sp.yaw_rad } },
+    }
 }
 
 /// The decision whose primitive from `pose` is exactly `target` (heading and position), if any.
@@ -487,7 +582,10 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
         last_rx_wall: now,
         any_rx: false,
         loss_hold_since: None,
-        land_since: None,
+        landing: None,
+        touchdown: None,
+        await_since_wall: None,
+        released: false,
         last_hb_ms: None,
         last_frozen_tx: now - Duration::from_secs(1),
         last_frame_wall: now,
@@ -519,15 +617,38 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
             break;
         }
         s.receive();
-        // Done: the episode ended and the runtime has gone quiet (or never came).
+        // Done: the episode ended, a landing is over (touched down and disarmed) and the
+        // runtime has gone quiet (or never came).
         if s.phase == Phase::Ended {
             let quiet = s.last_rx_wall.elapsed() > Duration::from_millis(1500);
+            let landing = s.armed && s.mode == Mode::Land;
             let since = s.ended_at_wall.get_or_insert_with(Instant::now).elapsed();
-            if (quiet && since > Duration::from_millis(300)) || since > Duration::from_secs(30) {
+            if (!landing && quiet && since > Duration::from_millis(300)) || since > Duration::from_secs(300) {
                 break;
             }
         }
+        // The lockstep's stall guard (wall clock): a silent runtime, or a frame unanswered.
+        match (s.phase, s.await_since_wall) {
+            (Phase::Await, None) => s.await_since_wall = Some(Instant::now()),
+            (Phase::Await, Some(_)) => {}
+            _ => s.await_since_wall = None,
+        }
         let silent = s.any_rx && s.last_rx_wall.elapsed() > cfg.lockstep_timeout;
+        let unanswered = s.await_since_wall.is_some_and(|t| t.elapsed() > cfg.lockstep_timeout);
+        let release = silent || unanswered;
+        if cfg.speed == Speed::Lockstep && release != s.released && s.phase != Phase::Ended {
+            s.released = release;
+            if release {
+                s.stats.lockstep_releases += 1;
+                let why = if unanswered { "no decision on the frame" } else { "nothing from the runtime" };
+                s.event(format!(
+                    "lockstep released: {why} for {:.1} s of wall time; simulated time runs at 1x",
+                    cfg.lockstep_timeout.as_secs_f64()
+                ));
+            } else {
+                s.event("lockstep resumed: the runtime answered".into());
+            }
+        }
         let advance = match cfg.speed {
             Speed::Factor(f) => {
                 if s.phase == Phase::Await && s.now_ms == 0 {
@@ -537,9 +658,12 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
                 s.now_ms + SUBSTEP_MS <= target
             }
             Speed::Lockstep => {
-                if silent {
-                    // The runtime is gone or stuck: let time run at 1× so failsafes act.
-                    last_tick_wall.elapsed() >= Duration::from_millis(SUBSTEP_MS)
+                if release {
+                    // The runtime is gone or stuck: time runs at 1× while it is in control, so
+                    // its timers and the link's act as on a vehicle; once the autopilot took
+                    // over (hold, land) only the autopilot's timers are left: 10×.
+                    let period = if s.mode == Mode::External { SUBSTEP_MS } else { 2 };
+                    last_tick_wall.elapsed() >= Duration::from_millis(period)
                 } else {
                     match s.phase {
                         Phase::Await => false,
@@ -592,7 +716,8 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
         trajectory: s.ep.trajectory().to_vec(),
         events: s.events.clone(),
         stats: s.stats.clone(),
-        final_state: FinalState { armed: s.armed, mode: s.mode.label(cfg.flavour).into(), pose: s.ep.pose() },
+        final_state: FinalState { armed: s.armed, mode: s.mode.label(cfg.flavour).into(), pose: s.pose() },
+        touchdown: s.touchdown,
         samples: Samples {
             step_world_wall_ms: s.step_world_ms.clone(),
             step_wall_ms: s.step_wall_ms.clone(),
@@ -646,10 +771,67 @@ impl Sitl<'_> {
         self.send(&hb);
     }
 
+    /// The vehicle's pose: the episode's, or the landing's once a LAND began.
+    fn pose(&self) -> Pose {
+        self.landing.map_or_else(|| self.ep.pose(), |l| l.pose)
+    }
+
+    fn velocity(&self) -> Ned {
+        match self.landing {
+            Some(l) if l.touchdown_ms.is_none() => Ned::new(0.0, 0.0, l.rate_mps),
+            Some(_) => Ned::ZERO,
+            None => self.ep.vehicle().velocity(),
+        }
+    }
+
+    fn surface_m(&self, p: Ned) -> f32 {
+        self.ep.world().surface_height(p.north, p.east)
+    }
+
+    /// One sub-step of LAND: descend to the surface, touch down, disarm after the delay.
+    fn land_tick(&mut self) {
+        let dt = SUBSTEP_MS as f32 / 1e3;
+        let flavour = self.cfg.flavour;
+        let Some(mut l) = self.landing else { return };
+        match l.touchdown_ms {
+            None => {
+                let surface = self.surface_m(l.pose.position);
+                let agl = l.pose.position.altitude() - surface;
+                l.rate_mps = land_rate_mps(flavour, agl);
+                if agl <= l.rate_mps * dt {
+                    l.pose.position.down = -surface;
+                    l.touchdown_ms = Some(self.now_ms);
+                    let td = Touchdown {
+                        t_s: self.now_ms as f64 / 1e3,
+                        descent_s: self.now_ms.saturating_sub(l.since_ms) as f64 / 1e3,
+                        from_agl_m: l.from_agl_m,
+                        position: l.pose.position,
+                        surface_m: surface,
+                    };
+                    self.touchdown = Some(td);
+                    let on = if surface > 0.0 { format!("a roof at {surface:.1} m") } else { "the ground".into() };
+                    self.event(format!(
+                        "touchdown on {on} after {:.1} s of descent from {:.1} m",
+                        td.descent_s, td.from_agl_m
+                    ));
+                } else {
+                    l.pose.position.down += l.rate_mps * dt;
+                }
+                self.landing = Some(l);
+            }
+            Some(t) if self.now_ms >= t + disarm_after_touchdown_ms(flavour) => {
+                self.set_armed(false, "landed");
+                if self.phase != Phase::Ended {
+                    self.end_episode();
+                }
+            }
+            Some(_) => {}
+        }
+    }
+
     fn send_state(&mut self) {
-        let v = self.ep.vehicle();
-        let p = v.pose();
-        let vel = v.velocity();
+        let p = self.pose();
+        let vel = self.velocity();
         let t = self.boot_ms();
         self.send(&mav::MavMessage::LOCAL_POSITION_NED(mav::LOCAL_POSITION_NED_DATA {
             time_boot_ms: t,
@@ -686,7 +868,13 @@ impl Sitl<'_> {
             self.mode = m;
             let label = m.label(self.cfg.flavour);
             self.event(format!("mode {label} ({why})"));
-            self.land_since = (m == Mode::Land).then_some(self.now_ms);
+            if m == Mode::Land && self.armed && self.landing.is_none() {
+                let pose = self.ep.pose();
+                let agl = pose.position.altitude() - self.surface_m(pose.position);
+                let rate_mps = land_rate_mps(self.cfg.flavour, agl);
+                self.landing =
+                    Some(Landing { pose, since_ms: self.now_ms, from_agl_m: agl, rate_mps, touchdown_ms: None });
+            }
             if m != Mode::Hold {
                 self.loss_hold_since = None;
             }
@@ -744,12 +932,22 @@ impl Sitl<'_> {
 
     #[allow(deprecated)]
     fn on_setpoint(&mut self, d: &mav::SET_POSITION_TARGET_LOCAL_NED_DATA) {
+        use mav::MavFrame as Fr;
         let mask = d.type_mask.bits();
         let frame = d.coordinate_frame;
-        let local = frame == mav::MavFrame::MAV_FRAME_LOCAL_NED;
-        let body = frame == mav::MavFrame::MAV_FRAME_BODY_NED;
-        if !(local || body) {
+        let ardupilot = self.cfg.flavour == Flavour::Ardupilot;
+        // PX4 takes LOCAL_NED and BODY_NED; ArduCopter also the two offset frames.
+        let local = frame == Fr::MAV_FRAME_LOCAL_NED;
+        let local_offset = ardupilot && frame == Fr::MAV_FRAME_LOCAL_OFFSET_NED;
+        let body = frame == Fr::MAV_FRAME_BODY_NED || (ardupilot && frame == Fr::MAV_FRAME_BODY_OFFSET_NED);
+        if !(local || local_offset || body) {
             self.stats.setpoints_ignored += 1;
+            if ardupilot && self.mode == Mode::External {
+                // ArduCopter: "input is not valid so stop" — guided control re-initialised to
+                // a stop where the vehicle is.
+                self.last_sp = Some((self.now_ms, Setpoint::HOLD, false));
+                self.event(format!("GUIDED stopped: setpoint in unsupported frame {frame:?}"));
+            }
             return;
         }
         let use_pos = mask & 0b111 == 0;
@@ -766,7 +964,9 @@ impl Sitl<'_> {
             }
         };
         let position = use_pos.then(|| {
-            if body {
+            if body || local_offset {
+                // Relative to where the vehicle is (ArduPilot adds the current position for
+                // LOCAL_OFFSET_NED, BODY_NED and BODY_OFFSET_NED; body frames rotate by yaw).
                 let (n, e) = rot(d.x, d.y);
                 self.ep.pose().position + Ned::new(n, e, d.z)
             } else {
@@ -832,7 +1032,9 @@ impl Sitl<'_> {
                     self.event("OFFBOARD refused: no setpoint stream > 2 Hz for > 1 s".into());
                     return self.ack(c.command, R::MAV_RESULT_TEMPORARILY_REJECTED);
                 }
-                if m == Mode::External && self.phase == Phase::Ended {
+                // The episode is over, or a landing has begun (the world's episode pose stays
+                // where the descent started): no going back to external control.
+                if m == Mode::External && (self.phase == Phase::Ended || self.landing.is_some()) {
                     return self.ack(c.command, R::MAV_RESULT_DENIED);
                 }
                 self.ack(c.command, R::MAV_RESULT_ACCEPTED);
@@ -980,12 +1182,7 @@ impl Sitl<'_> {
                         }
                     }
                 }
-                (_, Mode::Land) if self.land_since.is_some_and(|t0| self.now_ms >= t0 + 1000) => {
-                    self.set_armed(false, "landed");
-                    if self.phase != Phase::Ended {
-                        self.end_episode();
-                    }
-                }
+                (_, Mode::Land) => self.land_tick(),
                 _ => {}
             }
         }
@@ -1039,12 +1236,12 @@ impl Sitl<'_> {
                 None => Setpoint::HOLD,
             },
         };
-        // ArduPilot drops a velocity target after GUID_TIMEOUT.
+        // ArduPilot's GUID_TIMEOUT: velocity (and yaw-rate) targets stop, a position
+        // target is held (`ModeGuided::get_timeout_ms`: velocity, acceleration, angle and
+        // rates only).
         let sp = match (self.cfg.flavour, self.cfg.drive, self.last_sp) {
-            (Flavour::Ardupilot, Drive::Setpoints, Some((t, _, _)))
-                if sp.position.is_none() && self.now_ms > t + GUID_TIMEOUT_MS =>
-            {
-                Setpoint::HOLD
+            (Flavour::Ardupilot, Drive::Setpoints, Some((t, last, rate))) if self.now_ms > t + GUID_TIMEOUT_MS => {
+                guided_timeout(sp, last, rate)
             }
             _ => sp,
         };
@@ -1185,6 +1382,30 @@ mod tests {
         assert!("0".parse::<Speed>().is_err());
         assert!("fast".parse::<Speed>().is_err());
         assert!("nan".parse::<Speed>().is_err());
+    }
+
+    #[test]
+    fn land_descends_at_each_stacks_default_rates() {
+        assert_eq!(land_rate_mps(Flavour::Px4, 30.0), LAND_FAST_MPS);
+        assert_eq!(land_rate_mps(Flavour::Px4, 3.0), PX4_LAND_SPEED_MPS);
+        // Blended between MPC_LAND_ALT1 and MPC_LAND_ALT2.
+        assert!((land_rate_mps(Flavour::Px4, 7.5) - 1.1).abs() < 1e-6);
+        assert_eq!(land_rate_mps(Flavour::Ardupilot, 30.0), LAND_FAST_MPS);
+        assert_eq!(land_rate_mps(Flavour::Ardupilot, 9.9), ARDUPILOT_LAND_SPEED_MPS);
+        assert!(disarm_after_touchdown_ms(Flavour::Px4) > disarm_after_touchdown_ms(Flavour::Ardupilot));
+    }
+
+    #[test]
+    fn guided_timeout_stops_velocity_and_yaw_rate_but_holds_a_position() {
+        let v = Setpoint { position: None, velocity: Some(Ned::new(2.0, 0.0, 0.0)), yaw_rad: Some(0.3) };
+        assert_eq!(guided_timeout(v, v, true), Setpoint::HOLD);
+        let p = Ned::new(10.0, -4.0, -20.0);
+        let pv = Setpoint { position: Some(p), velocity: Some(Ned::new(1.0, 0.0, 0.0)), yaw_rad: Some(1.0) };
+        let after = guided_timeout(pv, pv, false);
+        assert_eq!((after.position, after.velocity, after.yaw_rad), (Some(p), None, Some(1.0)));
+        // A yaw rate stops (heading held); the position stays the target.
+        let after = guided_timeout(pv, pv, true);
+        assert_eq!((after.position, after.yaw_rad), (Some(p), None));
     }
 
     #[test]

@@ -152,6 +152,8 @@ pub struct StepRecord {
     pub decision: Option<Decision>,
     /// Decision wall time, ms.
     pub decision_ms: f64,
+    /// Loop-clock time at which the decision started (the deadline counts from here), s.
+    pub decision_started_s: f64,
     /// Decision time on the loop's clock, ms (what the deadline is measured against).
     pub decision_clock_ms: f64,
     /// Loop-clock time (s) at which the watchdog held, if it did during this decision.
@@ -405,8 +407,12 @@ fn episode_body<P: Policy, F: FrameSource, S: MotionSink, V: VehicleStateSource>
                 let land_at = limits.stall_land_timeout.map(|l| c0 + limits.decision_timeout + l);
                 watchdog.arm(c0 + limits.decision_timeout, land_at);
                 let out = policy.decide(&obs);
-                let took =
-                    Decided { wall: t0.elapsed(), clock: clock.now().saturating_sub(c0), fired: watchdog.disarm() };
+                let took = Decided {
+                    wall: t0.elapsed(),
+                    started: c0,
+                    clock: clock.now().saturating_sub(c0),
+                    fired: watchdog.disarm(),
+                };
                 (view.header().seq, out.map_err(|e| e.to_string()), took)
             });
             match r {
@@ -445,6 +451,7 @@ fn episode_body<P: Policy, F: FrameSource, S: MotionSink, V: VehicleStateSource>
                     hint,
                     decision: None,
                     decision_ms: 0.0,
+                    decision_started_s: clock.now().as_secs_f64(),
                     decision_clock_ms: 0.0,
                     held_at_s: None,
                     landed_at_s: None,
@@ -455,7 +462,7 @@ fn episode_body<P: Policy, F: FrameSource, S: MotionSink, V: VehicleStateSource>
             }
         };
         missed = 0;
-        let Decided { wall, clock: took_clock, fired } = took;
+        let Decided { wall, started, clock: took_clock, fired } = took;
         if let Some(e) = fired.sink_error {
             return Err(LoopError::Sink(e));
         }
@@ -471,6 +478,7 @@ fn episode_body<P: Policy, F: FrameSource, S: MotionSink, V: VehicleStateSource>
             hint,
             decision: None,
             decision_ms: wall.as_secs_f64() * 1e3,
+            decision_started_s: started.as_secs_f64(),
             decision_clock_ms: took_clock.as_secs_f64() * 1e3,
             held_at_s: fired.held_at.map(|t| t.as_secs_f64()),
             landed_at_s: fired.landed_at.map(|t| t.as_secs_f64()),
@@ -538,6 +546,7 @@ fn episode_body<P: Policy, F: FrameSource, S: MotionSink, V: VehicleStateSource>
 /// How one decision went: its wall and clock durations and what the watchdog did meanwhile.
 struct Decided {
     wall: Duration,
+    started: Duration,
     clock: Duration,
     fired: Fired,
 }

@@ -429,6 +429,7 @@ fn a_stuck_decision_holds_then_lands_on_the_loop_clock_while_inference_runs() {
     assert_eq!(r.steps.len(), 1);
     let s = &r.steps[0];
     assert_eq!(s.outcome, StepOutcome::StalledLanded);
+    assert_eq!(s.decision_started_s, 0.0);
     assert_eq!((s.held_at_s, s.landed_at_s), (Some(1.2), Some(4.5)));
     assert_eq!(s.decision_clock_ms, 4500.0);
     assert_eq!(v.events(), vec![Event::Hold, Event::Land]);

@@ -1,6 +1,7 @@
 //! HIL in lockstep: the real `aerodpo-fly` process flying the world behind MAVLink and
 //! iceoryx2 gives exactly the metrics of the same model evaluated in process on the same
-//! routes; and a killed runtime leaves the vehicle holding or landed, with a report.
+//! routes; a killed runtime leaves the vehicle holding or landed, with a report; and at 4×
+//! a policy stall longer than the runtime's simulated-time deadline holds, then lands.
 //!
 //! The model is the project's own random-init tiny VLA (seed 7 of `configs/fixture.toml`:
 //! unlike the committed seed-0 fixture, which lands at once, it flies several metres per
@@ -85,7 +86,10 @@ fn config(split: Split, episodes: u32, logs: &Path, kill_at: Option<u32>, faults
         drop_frames: faults.0,
         frame_delay_ms: faults.1,
         stall_policy_ms: None,
+        freeze_runtime_ms: None,
         stall_at_step: 0,
+        decision_timeout_ms: 2000,
+        stall_land_ms: 5000,
         kill_runtime_at_step: kill_at,
         mavlink_loss: faults.2,
         episode_timeout: Duration::from_secs(180),
@@ -209,5 +213,56 @@ fn accelerated_ardupilot_flight_flies_the_setpoints_and_lands() {
     assert!(e.events.iter().any(|s| s.contains("mode GUIDED")), "{:?}", e.events);
     let fs = e.final_state.as_ref().unwrap();
     assert!(fs["armed"] == false || fs["mode"] == "LAND" || fs["mode"] == "LOITER", "{fs}");
+    let _ = std::fs::remove_dir_all(&logs);
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+}
+
+#[test]
+fn a_policy_stall_past_the_simulated_deadline_at_4x_holds_then_lands() {
+    let logs = logs_dir("stall-x4");
+    let mut cfg = config(Split::Seen, 1, &logs, None, (0.0, 0, 0.0));
+    cfg.speed = Speed::Factor(4.0);
+    cfg.drive = Drive::Setpoints;
+    // Simulated time: hold 1 s into the decision (250 ms of wall time at 4×), land 2 s later
+    // (3 s simulated = 750 ms wall) — both inside a 2 s wall-clock stall, which on the wall
+    // clock would have reached neither the landing nor, at 1 s, much past the hold.
+    cfg.decision_timeout_ms = 1000;
+    cfg.stall_land_ms = 2000;
+    cfg.stall_policy_ms = Some(2000);
+    cfg.stall_at_step = 1;
+    let rep = run_episodes(&cfg, |_, _| {}).expect("HIL run");
+    let e = &rep.episodes[0];
+    assert_eq!(e.runtime_end.as_deref(), Some("policy_stalled"), "{e:?}");
+    assert_eq!(e.runtime_exit, Some(0), "{e:?}");
+    let rt = json(&e.log_dir.join("runtime.json"));
+    assert_eq!(rt["clock"], "flight_controller");
+    let steps = rt["log"]["steps"].as_array().unwrap();
+    let s = steps.last().unwrap();
+    assert_eq!(s["outcome"]["kind"], "stalled_landed", "{s}");
+    assert_eq!(s["step"], 1, "{s}");
+    let t0 = s["decision_started_s"].as_f64().unwrap();
+    let (held, landed) = (s["held_at_s"].as_f64().unwrap(), s["landed_at_s"].as_f64().unwrap());
+    // The hold at the deadline, the landing a stall-landing later, on the simulated clock
+    // (each noticed at the first telemetry past it)...
+    assert!(held >= t0 + 1.0 && landed >= t0 + 3.0 && landed > held, "from {t0} s: held {held} s, landed {landed} s");
+    assert!(s["decision_clock_ms"].as_f64().unwrap() >= 3000.0, "{s}");
+    // ...which ran ahead of the wall clock: the whole decision took less wall time than the
+    // deadline plus the stall landing.
+    assert!(s["decision_ms"].as_f64().unwrap() < 3000.0, "{s}");
+    // The world: a LAND commanded during the stall, flown down to a touchdown, disarmed.
+    let w = json(&e.log_dir.join("world.json"));
+    assert!(e.events.iter().any(|x| x.contains("mode AUTO.LAND (commanded)")), "{:?}", e.events);
+    assert!(e.events.iter().any(|x| x.contains("touchdown")), "{:?}", e.events);
+    assert!(!e.events.iter().any(|x| x.contains("offboard lost")), "the stream kept running: {:?}", e.events);
+    let td = &w["touchdown"];
+    assert!(td["descent_s"].as_f64().unwrap() > 0.0, "{td}");
+    let fs = e.final_state.as_ref().unwrap();
+    assert_eq!(fs["armed"], false, "{fs}");
+    let p = &fs["pose"]["position"];
+    assert!((p["down"].as_f64().unwrap() + td["surface_m"].as_f64().unwrap()).abs() < 1e-3, "on the surface: {fs}");
+    assert!(p["north"].as_f64().unwrap().abs() < 5000.0 && p["east"].as_f64().unwrap().abs() < 5000.0);
     let _ = std::fs::remove_dir_all(&logs);
 }

@@ -82,7 +82,8 @@ struct SitlArgs {
     /// Camera rate in simulated time when not in lockstep, Hz.
     #[arg(long, default_value_t = 10.0)]
     camera_hz: f64,
-    /// In lockstep: wall seconds of runtime silence after which time runs at 1× (failsafes act).
+    /// In lockstep: wall seconds of runtime silence, or of a frame left unanswered, after which
+    /// time runs at 1× until the runtime answers (every simulated-time timer then acts).
     #[arg(long, default_value_t = 5.0)]
     lockstep_timeout_s: f64,
     /// After an offboard-loss hold, land after this many simulated seconds.
@@ -142,20 +143,35 @@ struct RunArgs {
     /// The aerodpo-fly binary (default: next to this one).
     #[arg(long)]
     fly_bin: Option<PathBuf>,
-    /// Stop the runtime process for this many ms (SIGSTOP/SIGCONT) once, after step `--stall-at-step`.
+    /// Stall the runtime's policy for this many ms of wall time on decision `--stall-at-step`
+    /// (its bridge, setpoint stream and deadline watchdog keep running): past the simulated
+    /// decision deadline the vehicle holds, past the stall landing it lands.
     #[arg(long)]
     stall_policy_ms: Option<u64>,
-    /// The step after which `--stall-policy-ms` applies.
+    /// Freeze the whole runtime process for this many ms of wall time (SIGSTOP/SIGCONT) once,
+    /// after step `--stall-at-step`: its setpoint stream stops too (PX4 offboard loss).
+    #[arg(long)]
+    freeze_runtime_ms: Option<u64>,
+    /// The decision (0-based) that `--stall-policy-ms` stalls; the step after which
+    /// `--freeze-runtime-ms` applies.
     #[arg(long, default_value_t = 2)]
     stall_at_step: u32,
+    /// The runtime's decision deadline, ms of simulated time (past it the vehicle holds).
+    #[arg(long, default_value_t = 2000)]
+    decision_timeout_ms: u64,
+    /// A decision still running this long after its deadline makes the runtime land, ms of
+    /// simulated time (0: hold for as long as it takes).
+    #[arg(long, default_value_t = 5000)]
+    stall_land_ms: u64,
     /// Kill the runtime process after this many steps.
     #[arg(long)]
     kill_runtime_at_step: Option<u32>,
     /// Wall-clock limit per episode, s.
     #[arg(long, default_value_t = 900)]
     episode_timeout_s: u64,
-    /// In lockstep: wall seconds of runtime silence after which the world's time runs at 1×
-    /// (so a dead or stuck runtime meets the vehicle's failsafes).
+    /// In lockstep: wall seconds of runtime silence, or of a frame left unanswered, after
+    /// which the world's time runs at 1× until the runtime answers (so a dead or stuck
+    /// runtime meets its own simulated-time deadlines and the vehicle's failsafes).
     #[arg(long, default_value_t = 5.0)]
     lockstep_timeout_s: f64,
     /// Print the full report as JSON on stdout (metrics under "report", as `aerodpo-sim fly --json`).
@@ -258,6 +274,12 @@ fn run(a: RunArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    if a.decision_timeout_ms == 0 || a.decision_timeout_ms > 60_000 {
+        bail!("--decision-timeout-ms {} is outside 1..=60000", a.decision_timeout_ms);
+    }
+    if a.stall_land_ms > 600_000 {
+        bail!("--stall-land-ms {} is outside 0..=600000", a.stall_land_ms);
+    }
     if !(a.lockstep_timeout_s > 0.0 && a.lockstep_timeout_s.is_finite()) {
         bail!("--lockstep-timeout-s must be positive");
     }
@@ -284,7 +306,10 @@ fn run(a: RunArgs) -> Result<()> {
         drop_frames: a.faults.drop_frames,
         frame_delay_ms: a.faults.frame_delay_ms,
         stall_policy_ms: a.stall_policy_ms,
+        freeze_runtime_ms: a.freeze_runtime_ms,
         stall_at_step: a.stall_at_step,
+        decision_timeout_ms: a.decision_timeout_ms,
+        stall_land_ms: a.stall_land_ms,
         kill_runtime_at_step: a.kill_runtime_at_step,
         mavlink_loss: a.faults.mavlink_loss,
         episode_timeout: Duration::from_secs(a.episode_timeout_s.max(10)),
@@ -329,10 +354,11 @@ fn run(a: RunArgs) -> Result<()> {
     for e in &rep.episodes {
         let res = e.result.map(|r| format!("{:?} after {} steps, NE {:.1} m", r.end, r.steps, r.ne_m));
         println!(
-            "  route {:>4}: {}  runtime exit {:?}{}",
+            "  route {:>4}: {}  runtime exit {:?} ({}){}",
             e.route,
             res.unwrap_or_else(|| "no result".into()),
             e.runtime_exit,
+            e.runtime_end.as_deref().or(e.runtime_vehicle_error.as_deref()).unwrap_or("no log"),
             if e.notes.is_empty() { String::new() } else { format!("  [{}]", e.notes.join("; ")) }
         );
     }
