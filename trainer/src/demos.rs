@@ -14,6 +14,20 @@
 //! off-distribution states (a single round of DAgger with a synthetic learner),
 //! chosen because it needs no learned policy and costs one render + one plan.
 //!
+//! **Near-target states** ([`DemoOptions::near_target`]). A route has one stop
+//! among ~60 moves, so the stop decision is nearly unsupervised. Per route the
+//! recorder can also place the vehicle at seeded random poses around the target
+//! (horizontal distance `0..near_target_max_m`, 3–12 m above it, any heading),
+//! labelled ` LAND` within [`DemoOptions::land_radius_m`] (3-D) and with the
+//! expert's move otherwise: thousands of stops with negatives just outside.
+//!
+//! **Learner flights (DAgger)** ([`Flight::Learner`]). A learned policy flies the
+//! route; every state it visits is recorded with the expert's label (same stop
+//! rule). When the learner's action would end the episode by a collision, a stop
+//! or leaving the map while the expert would do otherwise, that step is undone and
+//! the expert's action is flown instead, so the flight goes on and covers the whole
+//! route (learner states after its mistakes, not only up to the first one).
+//!
 //! **Resumable and deterministic.** Routes are cut into fixed shards of
 //! [`DemoOptions::shard_routes`] routes; shard `k` holds routes
 //! `start + k·R .. start + (k+1)·R` and is a pure function of the seed and those
@@ -24,7 +38,8 @@
 //! as an uninterrupted run.
 
 use aerodpo_core::{Decision, DirectionHint, Ned, UserTurn};
-use aerodpo_sim::{Catalog, Episode, Expert, Pilot, Split};
+use aerodpo_sim::pilot::EXPERT_LAND_RADIUS_M;
+use aerodpo_sim::{Catalog, EndReason, Episode, Expert, Pilot, Split, Status, LAND};
 use arrow_array::{
     Array, ArrayRef, BinaryArray, BooleanArray, RecordBatch, StringArray, StructArray, UInt32Array, UInt8Array,
 };
@@ -104,6 +119,56 @@ pub struct DemoOptions {
     pub perturb_yaw_rad: f32,
     /// Seed of the perturbations.
     pub seed: u64,
+    /// Who flies each route (and whose states are recorded).
+    #[serde(default)]
+    pub flight: Flight,
+    /// Identity of the learner for [`Flight::Learner`] (its directory and a digest
+    /// of its files), so a directory is never resumed with another learner.
+    #[serde(default)]
+    pub learner: Option<String>,
+    /// Near-target states recorded per route.
+    #[serde(default)]
+    pub near_target: u32,
+    /// Largest horizontal distance of a near-target state from the target, m.
+    #[serde(default = "default_near_target_max")]
+    pub near_target_max_m: f32,
+    /// Relabelled states (near-target, learner) this close to the target (3-D) are
+    /// labelled ` LAND`, m. The expert's own flight keeps its own landing radius.
+    #[serde(default = "default_land_radius")]
+    pub land_radius_m: f32,
+}
+
+fn default_near_target_max() -> f32 {
+    35.0
+}
+
+fn default_land_radius() -> f32 {
+    EXPERT_LAND_RADIUS_M
+}
+
+/// Who flies the routes of a recording.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Flight {
+    /// The expert flies; its own states are recorded (plus perturbed ones).
+    #[default]
+    Expert,
+    /// A learned policy flies; its states are recorded with the expert's labels.
+    Learner,
+    /// Nobody flies: only near-target states are recorded.
+    None,
+}
+
+impl std::str::FromStr for Flight {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "expert" => Ok(Flight::Expert),
+            "learner" => Ok(Flight::Learner),
+            "none" => Ok(Flight::None),
+            _ => Err(format!("unknown flight {s:?}: expected expert, learner or none")),
+        }
+    }
 }
 
 impl Default for DemoOptions {
@@ -119,6 +184,11 @@ impl Default for DemoOptions {
             perturb_z_m: 2.0,
             perturb_yaw_rad: 0.8,
             seed: 0,
+            flight: Flight::Expert,
+            learner: None,
+            near_target: 0,
+            near_target_max_m: default_near_target_max(),
+            land_radius_m: default_land_radius(),
         }
     }
 }
@@ -313,15 +383,39 @@ fn png_of(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>, String> {
 
 use image::ImageEncoder;
 
-/// Records the samples of one route.
+/// The expert's label of a relabelled state: ` LAND` within `land_radius_m`, else
+/// what `expert` does there.
+fn label(expert: &mut Expert, ep: &Episode, opts: &DemoOptions) -> anyhow::Result<Decision> {
+    if ep.distance_to_target() <= opts.land_radius_m {
+        return Ok(LAND);
+    }
+    expert.decide(ep)
+}
+
+/// Records the samples of one route flown by the expert (see [`record_route_with`]).
 pub fn record_route(catalog: &Catalog, opts: &DemoOptions, index: u32) -> Result<Vec<Sample>, DataError> {
+    record_route_with(catalog, opts, index, None)
+}
+
+/// Records the samples of one route: near-target states, then the flight of
+/// [`DemoOptions::flight`] (`learner` must be given for [`Flight::Learner`]).
+pub fn record_route_with<'p>(
+    catalog: &Catalog,
+    opts: &DemoOptions,
+    index: u32,
+    learner: Option<&mut (dyn Pilot + 'p)>,
+) -> Result<Vec<Sample>, DataError> {
     let err = |m: String| DataError::Route { split: opts.split, route: index, message: m };
     let route = catalog.route(opts.split, index).map_err(|e| err(e.to_string()))?;
     let mut ep = Episode::new(catalog.world(route.map), route);
     let mut expert = Expert::new();
     expert.reset(&ep);
     // One stream per route: shards are independent of each other and of order.
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ (index as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let route_seed = opts.seed ^ (index as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    let mut rng = ChaCha8Rng::seed_from_u64(route_seed);
+    // Near-target poses draw from their own stream: adding them leaves the
+    // flight's perturbations (and so its samples) unchanged.
+    let mut near_rng = ChaCha8Rng::seed_from_u64(route_seed ^ 0x6E65_6172_7461_7267);
     let v = opts.view_size;
     let mut rgb = vec![0u8; (v * 2 * v * 3) as usize];
     let mut out = Vec::new();
@@ -339,9 +433,51 @@ pub fn record_route(catalog: &Catalog, opts: &DemoOptions, index: u32) -> Result
         });
         Ok(())
     };
+    if opts.near_target > 0 {
+        let start = ep.snapshot();
+        let target = ep.route().target;
+        for _ in 0..opts.near_target {
+            let r = near_rng.gen_range(0.0..=opts.near_target_max_m);
+            let bearing = near_rng.gen_range(-std::f32::consts::PI..std::f32::consts::PI);
+            let above = near_rng.gen_range(3.0..=12.0);
+            // Half the poses look roughly at the target (as when arriving), half anywhere.
+            let look = if near_rng.gen_bool(0.5) {
+                near_rng.gen_range(-0.6..=0.6)
+            } else {
+                near_rng.gen_range(-std::f32::consts::PI..std::f32::consts::PI)
+            };
+            let at = Ned {
+                north: target.north - r * bearing.cos(),
+                east: target.east - r * bearing.sin(),
+                down: target.down - above,
+            };
+            let pose = ep.pose();
+            let yaw = aerodpo_core::wrap_angle(bearing + look - pose.yaw_rad);
+            if ep.perturb(at - pose.position, yaw).is_ok() {
+                // A fresh expert plans from this pose.
+                let mut e2 = Expert::new();
+                let d = label(&mut e2, &ep, opts).map_err(|e| err(format!("expert near the target: {e:#}")))?;
+                push(&ep, &d, true, &mut rgb)?;
+            }
+            ep.restore(&start).map_err(|e| err(e.to_string()))?;
+        }
+    }
+    let mut learner = match (opts.flight, learner) {
+        (Flight::None, _) => return Ok(out),
+        (Flight::Learner, None) => return Err(err("a learner flight needs a learner policy".into())),
+        (Flight::Learner, Some(l)) => {
+            l.reset(&ep);
+            Some(l)
+        }
+        (Flight::Expert, _) => None,
+    };
     while !ep.is_done() {
-        let d = expert.decide(&ep).map_err(|e| err(format!("expert: {e:#}")))?;
-        push(&ep, &d, false, &mut rgb)?;
+        let d = if learner.is_none() {
+            expert.decide(&ep).map_err(|e| err(format!("expert: {e:#}")))?
+        } else {
+            label(&mut expert, &ep, opts).map_err(|e| err(format!("expert on a learner state: {e:#}")))?
+        };
+        push(&ep, &d, learner.is_some(), &mut rgb)?;
         if !d.land && rng.gen::<f32>() < opts.perturb_prob {
             let off = Ned {
                 north: rng.gen_range(-1.0..=1.0) * opts.perturb_xy_m,
@@ -357,7 +493,24 @@ pub fn record_route(catalog: &Catalog, opts: &DemoOptions, index: u32) -> Result
             }
             ep.restore(&snap).map_err(|e| err(e.to_string()))?;
         }
-        ep.step(&d);
+        match learner.as_deref_mut() {
+            None => {
+                ep.step(&d);
+            }
+            Some(l) => {
+                let dl = l.decide(&ep).map_err(|e| err(format!("learner {}: {e:#}", l.name())))?;
+                let snap = ep.snapshot();
+                let o = ep.step(&dl);
+                let fatal = matches!(
+                    o.status,
+                    Status::Ended(EndReason::Collision | EndReason::StoppedFar | EndReason::OutOfBounds)
+                );
+                if fatal && dl != d {
+                    ep.restore(&snap).map_err(|e| err(e.to_string()))?;
+                    ep.step(&d);
+                }
+            }
+        }
     }
     Ok(out)
 }
@@ -371,13 +524,35 @@ pub struct RecordSummary {
     pub written: u32,
     /// Samples in all shards.
     pub samples: usize,
-    /// Of which perturbed recovery states.
+    /// Of which relabelled states (perturbed, near-target or learner states).
     pub perturbed: usize,
+    /// Samples labelled with a stop (` LAND`).
+    pub stops: usize,
 }
 
 /// Records `opts` into `out`, skipping shards that already exist and read back.
 /// `progress(routes_done)` is called after each route.
-pub fn record(out: &Path, opts: &DemoOptions, mut progress: impl FnMut(u32)) -> Result<RecordSummary, DataError> {
+pub fn record(out: &Path, opts: &DemoOptions, progress: impl FnMut(u32)) -> Result<RecordSummary, DataError> {
+    record_with(out, opts, None, progress)
+}
+
+/// Like [`record`], with the learner policy of a [`Flight::Learner`] recording.
+pub fn record_with<'p>(
+    out: &Path,
+    opts: &DemoOptions,
+    mut learner: Option<&mut (dyn Pilot + 'p)>,
+    mut progress: impl FnMut(u32),
+) -> Result<RecordSummary, DataError> {
+    if opts.flight == Flight::Learner && learner.is_none() {
+        return Err(DataError::Options("a learner flight needs a learner policy (--learner DIR)".into()));
+    }
+    if opts.flight == Flight::None && opts.near_target == 0 {
+        return Err(DataError::Options("--flight none records only near-target states: give --near-target N".into()));
+    }
+    let finite_non_negative = |x: f32| x.is_finite() && x >= 0.0;
+    if !finite_non_negative(opts.land_radius_m) || !finite_non_negative(opts.near_target_max_m) {
+        return Err(DataError::Options("--land-radius and --near-target-max must be finite and ≥ 0".into()));
+    }
     if opts.routes == 0 || opts.shard_routes == 0 {
         return Err(DataError::Options("--routes and --shard-routes must be at least 1".into()));
     }
@@ -410,7 +585,7 @@ pub fn record(out: &Path, opts: &DemoOptions, mut progress: impl FnMut(u32)) -> 
     }
     let catalog = Catalog::new();
     let n_shards = opts.routes.div_ceil(opts.shard_routes);
-    let (mut written, mut samples, mut perturbed, mut done) = (0, 0, 0, 0);
+    let (mut written, mut samples, mut perturbed, mut stops, mut done) = (0, 0, 0, 0, 0);
     for k in 0..n_shards {
         let path = out.join(shard_name(k));
         let lo = opts.start + k * opts.shard_routes;
@@ -431,7 +606,7 @@ pub fn record(out: &Path, opts: &DemoOptions, mut progress: impl FnMut(u32)) -> 
             None => {
                 let mut s = Vec::new();
                 for i in lo..hi {
-                    s.extend(record_route(&catalog, opts, i)?);
+                    s.extend(record_route_with(&catalog, opts, i, learner.as_deref_mut())?);
                     progress(done + i - lo + 1);
                 }
                 write_shard(&path, &s)?;
@@ -443,10 +618,11 @@ pub fn record(out: &Path, opts: &DemoOptions, mut progress: impl FnMut(u32)) -> 
         progress(done);
         samples += shard.len();
         perturbed += shard.iter().filter(|s| s.perturbed).count();
+        stops += shard.iter().filter(|s| s.action.ends_with(aerodpo_core::action::LAND_SUFFIX)).count();
     }
-    let summary = RecordSummary { shards: n_shards, written, samples, perturbed };
+    let summary = RecordSummary { shards: n_shards, written, samples, perturbed, stops };
     let mpath = out.join(MANIFEST_FILE);
-    let m = serde_json::json!({"options": opts, "shards": n_shards, "samples": samples, "perturbed": perturbed});
+    let m = serde_json::json!({"options": opts, "shards": n_shards, "samples": samples, "perturbed": perturbed, "stops": stops});
     crate::fsutil::write_atomic(&mpath, m.to_string().as_bytes()).map_err(|e| io(&mpath, e))?;
     Ok(summary)
 }

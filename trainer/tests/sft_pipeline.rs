@@ -5,7 +5,7 @@
 mod common;
 
 use aerodpo_sim::{Catalog, GreedyDirection, Split};
-use aerodpo_trainer::demos::{self, DataError, DemoOptions};
+use aerodpo_trainer::demos::{self, DataError, DemoOptions, Flight};
 use aerodpo_trainer::sft::{self, SftError, SftOptions};
 use aerodpo_trainer::ModelConfig;
 use candle_core::Device;
@@ -64,6 +64,80 @@ fn demos_are_deterministic_and_resume_without_loss_or_duplicates() {
     demos::record(&c, &opts(1, 8), |_| {}).unwrap();
     assert_ne!(files(&c)[0].1, full[0].1);
     assert!(matches!(demos::record(&a, &opts(3, 8), |_| {}), Err(DataError::OptionsMismatch { .. })));
+}
+
+fn near(routes: u32, flight: Flight) -> DemoOptions {
+    DemoOptions { near_target: 6, land_radius_m: 12.0, flight, ..opts(routes, 5) }
+}
+
+#[test]
+fn near_target_states_are_seeded_resumable_and_leave_the_flight_unchanged() {
+    let t = tempfile::tempdir().unwrap();
+    let (a, b) = (t.path().join("a"), t.path().join("b"));
+    let s = demos::record(&a, &near(3, Flight::None), |_| {}).unwrap();
+    // Only near-target states: every one relabelled, some stops and some moves.
+    assert_eq!(s.perturbed, s.samples);
+    assert!(s.samples > 9 && s.samples <= 18, "{s:?}");
+    assert!(s.stops > 0 && s.stops < s.samples, "{s:?}");
+    let full = files(&a);
+    demos::record(&b, &near(3, Flight::None), |_| {}).unwrap();
+    std::fs::remove_file(b.join(demos::shard_name(2))).unwrap();
+    assert_eq!(demos::record(&b, &near(3, Flight::None), |_| {}).unwrap().written, 1);
+    assert_eq!(files(&b), full, "resumed bytes equal an uninterrupted run");
+    // Adding near-target states to an expert flight leaves the flight's samples as they were.
+    let plain = demos::record(&t.path().join("p"), &opts(1, 5), |_| {}).unwrap();
+    let both_dir = t.path().join("n");
+    let both = demos::record(&both_dir, &near(1, Flight::Expert), |_| {}).unwrap();
+    let flight: Vec<_> = demos::read_dir(&t.path().join("p")).unwrap();
+    let with_near = demos::read_dir(&both_dir).unwrap();
+    assert_eq!(with_near.len(), plain.samples + s_first_route(&a));
+    assert_eq!(&with_near[with_near.len() - flight.len()..], &flight[..]);
+    assert_eq!(both.samples, with_near.len());
+    // --flight none without near-target states, or a learner flight without a learner, is refused.
+    let e = demos::record(&t.path().join("x"), &DemoOptions { near_target: 0, ..near(1, Flight::None) }, |_| {});
+    assert!(matches!(e, Err(DataError::Options(_))));
+    let e = demos::record(&t.path().join("y"), &near(1, Flight::Learner), |_| {});
+    assert!(matches!(e, Err(DataError::Options(_))));
+}
+
+fn s_first_route(dir: &Path) -> usize {
+    demos::read_shard(&dir.join(demos::shard_name(0))).unwrap().len()
+}
+
+#[test]
+fn learner_flights_are_relabelled_by_the_expert_and_resumable() {
+    let t = tempfile::tempdir().unwrap();
+    let o = DemoOptions {
+        flight: Flight::Learner,
+        learner: Some("greedy-direction".into()),
+        perturb_prob: 0.0,
+        land_radius_m: 12.0,
+        ..opts(2, 1)
+    };
+    let a = t.path().join("a");
+    let s = demos::record_with(&a, &o, Some(&mut GreedyDirection), |_| {}).unwrap();
+    let samples = demos::read_dir(&a).unwrap();
+    assert_eq!((s.samples, s.perturbed), (samples.len(), samples.len()));
+    // The labels are the expert's, not the learner's: greedy-direction never climbs
+    // by more than it descends towards the target, the expert plans around buildings.
+    let expert_only = demos::read_dir(&{
+        let e = t.path().join("e");
+        demos::record(&e, &DemoOptions { perturb_prob: 0.0, ..opts(2, 1) }, |_| {}).unwrap();
+        e
+    })
+    .unwrap();
+    assert_ne!(samples, expert_only, "the learner's states differ from the expert's");
+    let full = files(&a);
+    let b = t.path().join("b");
+    demos::record_with(&b, &o, Some(&mut GreedyDirection), |_| {}).unwrap();
+    std::fs::remove_file(b.join(demos::shard_name(0))).unwrap();
+    let s2 = demos::record_with(&b, &o, Some(&mut GreedyDirection), |_| {}).unwrap();
+    assert_eq!(s2.written, 1);
+    assert_eq!(files(&b), full, "same learner, same bytes");
+    // The directory is pinned to its learner.
+    let other = DemoOptions { learner: Some("another".into()), ..o.clone() };
+    let e = demos::record_with(&b, &other, Some(&mut GreedyDirection), |_| {});
+    assert!(matches!(e, Err(DataError::OptionsMismatch { .. })));
 }
 
 #[test]
@@ -197,6 +271,32 @@ fn sft_cli_learns_exports_and_eval_prints_the_fly_report_shape() {
     let keys = |v: &serde_json::Value| v.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
     assert_eq!(keys(&got), keys(&serde_json::to_value(&reference).unwrap()));
     assert_eq!(std::fs::read_dir(&plots).unwrap().count(), 2);
+    // --start and --baseline: greedy-direction on seen route 1 equals the library's run of that route.
+    let out = Command::new(bin)
+        .args([
+            "eval",
+            "--split",
+            "seen",
+            "--episodes",
+            "1",
+            "--start",
+            "1",
+            "--baseline",
+            "greedy-direction",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let got: aerodpo_sim::EvalReport = serde_json::from_slice(&out.stdout).unwrap();
+    let (_, two) = aerodpo_sim::evaluate(&Catalog::new(), Split::Seen, 2, &mut GreedyDirection, |_, _| {}).unwrap();
+    let want = aerodpo_sim::EvalReport::from_results(Split::Seen, &two[1..]);
+    assert_eq!(serde_json::to_value(&got).unwrap(), serde_json::to_value(&want).unwrap());
+    let out = Command::new(bin)
+        .args(["eval", "--split", "seen", "--episodes", "1", "--start", "300", "--baseline", "expert"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--start 300"));
     // Bad input: a model directory without the files.
     let out = Command::new(bin)
         .args(["eval", "--split", "seen", "--episodes", "1", "--model"])

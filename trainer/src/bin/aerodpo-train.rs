@@ -182,6 +182,29 @@ enum Cmd {
         /// Seed of the perturbations (same seed and options, same bytes).
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Who flies each route: expert (its states, plus perturbed ones), learner
+        /// (the model of --learner flies, every state it visits is labelled by the
+        /// expert: a DAgger round) or none (near-target states only).
+        #[arg(long, default_value = "expert")]
+        flight: demos::Flight,
+        /// Model directory (model.gguf + mmproj.gguf) of the learner for --flight learner,
+        /// flown through the runtime's LlamaPolicy as `eval` does.
+        #[arg(long)]
+        learner: Option<PathBuf>,
+        /// llama.cpp threads of the learner.
+        #[arg(long, default_value_t = 1)]
+        learner_threads: u32,
+        /// Near-target states per route: seeded poses around the target labelled LAND
+        /// within --land-radius and with the expert's move otherwise.
+        #[arg(long, default_value_t = 0)]
+        near_target: u32,
+        /// Largest horizontal distance of a near-target state from the target, m.
+        #[arg(long, default_value_t = 35.0)]
+        near_target_max: f32,
+        /// Relabelled states (near-target, learner) within this 3-D distance of the
+        /// target are labelled LAND, m (the expert's own flight lands at 8 m).
+        #[arg(long, default_value_t = 8.0)]
+        land_radius: f32,
         /// Print a JSON summary on stdout.
         #[arg(long)]
         json: bool,
@@ -190,9 +213,10 @@ enum Cmd {
     /// AdamW with warmup + cosine, gradient clipping, checkpoints; then export
     /// model.gguf + mmproj.gguf into OUT/model, loss.png and metrics.json into OUT.
     Sft {
-        /// Directory of demonstration shards (from `demos`).
-        #[arg(long)]
-        data: PathBuf,
+        /// Directories of demonstration shards (from `demos`), one or more: their
+        /// samples are concatenated in the order given.
+        #[arg(long, required = true, num_args = 1..)]
+        data: Vec<PathBuf>,
         /// Model config (TOML), e.g. configs/tiny.toml.
         #[arg(long)]
         config: PathBuf,
@@ -253,14 +277,20 @@ enum Cmd {
     /// shape of `aerodpo-sim fly`.
     Eval {
         /// Model directory (model.gguf, mmproj.gguf, optional config.toml).
-        #[arg(long)]
-        model: PathBuf,
+        #[arg(long, required_unless_present = "baseline")]
+        model: Option<PathBuf>,
+        /// Fly a non-learning baseline instead of a model: greedy-direction or expert.
+        #[arg(long, conflicts_with = "model")]
+        baseline: Option<String>,
         /// Split: seen, unseen-object, unseen-map (or train).
         #[arg(long)]
         split: String,
-        /// Number of routes (from route 0); capped at the split's size.
+        /// Number of routes (from --start); capped at the split's size.
         #[arg(long)]
         episodes: u32,
+        /// First route (e.g. held-out train routes for model selection).
+        #[arg(long, default_value_t = 0)]
+        start: u32,
         /// Side of one camera view in px (default: the model's config.toml, else 96).
         #[arg(long)]
         view_size: Option<u32>,
@@ -290,6 +320,20 @@ fn progress(n: u64, what: &str) -> indicatif::ProgressBar {
 fn plot_episode(ep: &aerodpo_sim::Episode, res: &aerodpo_sim::EpisodeResult, dir: &Path) -> Result<()> {
     aerodpo_sim::plot::plot_episode(ep.world(), ep.route(), ep.trajectory(), res, dir)?;
     Ok(())
+}
+
+/// FNV-1a over a model directory's two GGUF files: pins a learner recording to the
+/// exact learner it was made with.
+fn model_digest(dir: &Path) -> Result<u64> {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for f in [gguf::MODEL_FILE, gguf::MMPROJ_FILE] {
+        let p = dir.join(f);
+        let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+        for b in bytes {
+            h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    Ok(h)
 }
 
 fn file_size(p: &Path) -> u64 {
@@ -485,9 +529,27 @@ fn run(cli: Cli) -> Result<ExitCode> {
             perturb_z,
             perturb_yaw,
             seed,
+            flight,
+            learner,
+            learner_threads,
+            near_target,
+            near_target_max,
+            land_radius,
             json,
         } => {
             let split: Split = split.parse()?;
+            let mut pilot = match (&learner, flight) {
+                (Some(dir), demos::Flight::Learner) => {
+                    Some(aerodpo_trainer::eval::LlamaPilot::load(dir, view_size, learner_threads)?)
+                }
+                (None, demos::Flight::Learner) => anyhow::bail!("--flight learner needs --learner DIR"),
+                (Some(_), _) => anyhow::bail!("--learner is only used with --flight learner"),
+                (None, _) => None,
+            };
+            let learner_id = match &learner {
+                Some(dir) => Some(format!("{} {:016x}", dir.display(), model_digest(dir)?)),
+                None => None,
+            };
             let opts = DemoOptions {
                 split,
                 start,
@@ -499,19 +561,26 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 perturb_z_m: perturb_z,
                 perturb_yaw_rad: perturb_yaw,
                 seed,
+                flight,
+                learner: learner_id,
+                near_target,
+                near_target_max_m: near_target_max,
+                land_radius_m: land_radius,
             };
             let bar = progress(routes as u64, "demos");
-            let s = demos::record(&out, &opts, |d| bar.set_position(d as u64))?;
+            let l = pilot.as_mut().map(|p| p as &mut dyn Pilot);
+            let s = demos::record_with(&out, &opts, l, |d| bar.set_position(d as u64))?;
             bar.finish_and_clear();
             if json {
                 println!("{}", serde_json::to_string(&s)?);
             } else {
                 println!(
-                    "{} shards ({} written now), {} samples ({} perturbed recovery states) in {}",
+                    "{} shards ({} written now), {} samples ({} relabelled states, {} stops) in {}",
                     s.shards,
                     s.written,
                     s.samples,
                     s.perturbed,
+                    s.stops,
                     out.display()
                 );
             }
@@ -538,7 +607,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
             json,
         } => {
             let cfg = ModelConfig::from_file(&config)?;
-            let samples = demos::read_dir(&data)?;
+            let mut samples = Vec::new();
+            for d in &data {
+                samples.extend(demos::read_dir(d)?);
+            }
             let n_samples = samples.len();
             let n_perturbed = samples.iter().filter(|s| s.perturbed).count();
             let opts = SftOptions {
@@ -620,38 +692,59 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 );
             }
         }
-        Cmd::Eval { model, split, episodes, view_size, threads, plot, json } => {
+        Cmd::Eval { model, baseline, split, episodes, start, view_size, threads, plot, json } => {
             let split: Split = split.parse()?;
             if episodes == 0 {
                 anyhow::bail!("--episodes must be at least 1");
             }
-            let view = match view_size {
-                Some(v) => v,
-                None => {
-                    let c = model.join(CONFIG_FILE);
-                    if c.is_file() {
-                        ModelConfig::from_file(&c)?.mosaic.view_size as u32
-                    } else {
-                        96
-                    }
-                }
-            };
+            if start >= split.len() {
+                anyhow::bail!("--start {start} is beyond split {split} ({} routes)", split.len());
+            }
             if let Some(d) = &plot {
                 std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
             }
-            let mut pilot = aerodpo_trainer::eval::LlamaPilot::load(&model, view, threads)?;
-            let n = episodes.min(split.len());
+            let mut llama_pilot = None;
+            let (mut greedy, mut expert) = (aerodpo_sim::GreedyDirection, aerodpo_sim::Expert::new());
+            let pilot: &mut dyn Pilot = match (&model, baseline.as_deref()) {
+                (Some(model), _) => {
+                    let view = match view_size {
+                        Some(v) => v,
+                        None => {
+                            let c = model.join(CONFIG_FILE);
+                            if c.is_file() {
+                                ModelConfig::from_file(&c)?.mosaic.view_size as u32
+                            } else {
+                                96
+                            }
+                        }
+                    };
+                    llama_pilot.insert(aerodpo_trainer::eval::LlamaPilot::load(model, view, threads)?)
+                }
+                (None, Some("greedy-direction")) => &mut greedy,
+                (None, Some("expert")) => &mut expert,
+                (None, Some(b)) => anyhow::bail!("unknown --baseline {b:?}: expected greedy-direction or expert"),
+                (None, None) => anyhow::bail!("give --model DIR or --baseline NAME"),
+            };
+            let n = episodes.min(split.len() - start);
             let cat = aerodpo_sim::Catalog::new();
             let bar = progress(n as u64, "eval");
             let mut plot_err: Option<anyhow::Error> = None;
-            let (report, _results) = aerodpo_sim::evaluate(&cat, split, n, &mut pilot, |ep, r| {
+            let mut results = Vec::with_capacity(n as usize);
+            for i in start..start + n {
+                let route = cat.route(split, i)?;
+                let mut ep = aerodpo_sim::Episode::new(cat.world(route.map), route);
+                let r = aerodpo_sim::fly_episode(&mut ep, pilot)?;
                 bar.inc(1);
                 if let Some(d) = &plot {
-                    if let Err(e) = plot_episode(ep, r, d) {
+                    if let Err(e) = plot_episode(&ep, &r, d) {
                         plot_err.get_or_insert(e);
                     }
                 }
-            })?;
+                results.push(r);
+            }
+            let report = aerodpo_sim::EvalReport::from_results(split, &results);
+            let name = pilot.name().to_string();
+            let (decisions, decide_ms) = llama_pilot.as_ref().map_or((0, 0.0), |p| (p.decisions, p.decide_ms));
             bar.finish_and_clear();
             if let Some(e) = plot_err {
                 return Err(e.context("writing trajectory plots"));
@@ -660,9 +753,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
                 println!(
-                    "{} on {} ({} episodes): SR {:.3} OSR {:.3} SPL {:.3} NE {:.1} m CR {:.3} NCF {:.3} ({:.1} ms/decision)",
-                    pilot.name(),
+                    "{} on {} routes {start}..{} ({} episodes): SR {:.3} OSR {:.3} SPL {:.3} NE {:.1} m CR {:.3} NCF {:.3} ({:.1} ms/decision)",
+                    name,
                     split,
+                    start + n,
                     report.episodes,
                     report.sr,
                     report.osr,
@@ -670,7 +764,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     report.ne,
                     report.cr,
                     report.ncf,
-                    pilot.decide_ms / pilot.decisions.max(1) as f64
+                    decide_ms / decisions.max(1) as f64
                 );
                 println!("  easy: {:?}\n  hard: {:?}\n  ncf: {:?}", report.easy, report.hard, report.ncf_breakdown);
             }
