@@ -232,23 +232,18 @@ impl Dense {
         Ok((CpuStorage::F32(y), Shape::from(dims)))
     }
 
-    fn bwd(x: &Tensor, w: &Tensor, g: &Tensor, bias: bool) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    fn bwd(x: &Tensor, w: &Tensor, g: &Tensor, bias: bool) -> Result<(Option<Tensor>, Tensor, Option<Tensor>)> {
         let (out, inn) = w.dims2()?;
+        // No input gradient for an input outside the graph (the image patches).
+        let need_gx = x.track_op();
         let (gx, gw, gb) = with_data2(g, x, |g, xd| {
             with_data(w, |wd| {
                 let rows = rows_of(g.len(), out, "dense-bwd")?;
-                let mut gx = vec![0f32; rows * inn];
-                sgemm(
-                    (rows, inn, out),
-                    g,
-                    View { rs: out, cs: 1 },
-                    wd,
-                    View { rs: inn, cs: 1 },
-                    &mut gx,
-                    inn,
-                    1.0,
-                    false,
-                )?;
+                let mut gx = vec![0f32; if need_gx { rows * inn } else { 0 }];
+                if need_gx {
+                    let (gv, wv) = (View { rs: out, cs: 1 }, View { rs: inn, cs: 1 });
+                    sgemm((rows, inn, out), g, gv, wd, wv, &mut gx, inn, 1.0, false)?;
+                }
                 let mut gw = vec![0f32; out * inn];
                 sgemm(
                     (out, inn, rows),
@@ -277,7 +272,8 @@ impl Dense {
             Some(v) => Some(Tensor::from_vec(v, out, g.device())?),
             None => None,
         };
-        Ok((tensor(gx, x)?, tensor(gw, w)?, gb))
+        let gx = if need_gx { Some(tensor(gx, x)?) } else { None };
+        Ok((gx, tensor(gw, w)?, gb))
     }
 }
 
@@ -292,7 +288,7 @@ impl CustomOp2 for Dense {
 
     fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (gx, gw, _) = Dense::bwd(x, w, g, false)?;
-        Ok((Some(gx), Some(gw)))
+        Ok((gx, Some(gw)))
     }
 }
 
@@ -326,7 +322,7 @@ impl CustomOp3 for DenseBias {
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (gx, gw, gb) = Dense::bwd(x, w, g, true)?;
-        Ok((Some(gx), Some(gw), gb))
+        Ok((gx, Some(gw), gb))
     }
 }
 
@@ -919,6 +915,11 @@ mod tests {
         };
         check(&[&x, &w], || dense(&x, &w, None).unwrap(), || plain(false), 1e-6, "dense");
         check(&[&x, &w, &b], || dense(&x, &w, Some(&b)).unwrap(), || plain(true), 1e-6, "dense+bias");
+        // An input outside the graph (image patches) gets no gradient; the weight's is unchanged.
+        let xc = x.as_tensor().detach();
+        let plain_c =
+            || xc.reshape((6, 5)).unwrap().matmul(&w.as_tensor().t().unwrap()).unwrap().reshape((2, 3, 4)).unwrap();
+        check(&[&w], || dense(&xc, &w, None).unwrap(), plain_c, 1e-6, "dense, constant input");
     }
 
     #[test]
