@@ -184,6 +184,11 @@ pub struct BenchReport {
     pub ratio_plain: f64,
     /// Median fast total / median bare total.
     pub ratio_fast: f64,
+    /// Median of the fast path's image encode + prompt prefill / median bare
+    /// total: the ratio the fast path would reach if tokenizing and decoding the
+    /// action cost nothing (the evaluation of the image and the text after it
+    /// is the same work in every path).
+    pub ratio_fast_floor: f64,
     /// Fraction of observations where the fast path gave the plain path's decision.
     pub agreement: f64,
     /// Mean action tokens per decision.
@@ -273,6 +278,8 @@ pub fn run_bench(
         },
         ratio_plain: plain_q.total_ms.median / bare.total_ms.median,
         ratio_fast: fast_q.total_ms.median / bare.total_ms.median,
+        ratio_fast_floor: quantiles(&tf.iter().map(|t| t.encode_ms + t.prefill_ms).collect::<Vec<_>>()).median
+            / bare.total_ms.median,
         plain: plain_q,
         fast: fast_q,
         bare,

@@ -504,10 +504,18 @@ fn bench(model: ModelArgs, n: usize, warmup: usize, view: Option<u32>, seed: u64
             r.bare.eval_ms.median, r.bare.eval_ms.p90, r.bare.decode_ms.median, r.bare.decode_ms.p90
         );
         println!(
-            "runtime / bare: plain {:.3}, fast {:.3}; fast == plain on {:.1}%",
+            "runtime / bare: plain {:.3}, fast {:.3} (floor {:.3}: encode + prefill only); fast == plain on {:.1}%",
             r.ratio_plain,
             r.ratio_fast,
+            r.ratio_fast_floor,
             100.0 * r.agreement
+        );
+        println!(
+            "decoder calls per decision: plain {:.2}, fast {:.2}; {:.2} action tokens; bare greedy == runtime tokens on {:.1}%",
+            r.mean_decode_calls[0],
+            r.mean_decode_calls[1],
+            r.mean_tokens,
+            100.0 * r.bare_greedy_agreement
         );
     }
     Ok(ExitCode::SUCCESS)
