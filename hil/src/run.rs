@@ -234,6 +234,11 @@ fn toml_str(s: &str) -> String {
     serde_json::to_string(s).unwrap_or_else(|_| "\"\"".into())
 }
 
+/// The world's own wall-clock limit inside an episode's: 10 s (or a quarter) earlier.
+fn world_wall_limit(episode: Duration) -> Duration {
+    episode.saturating_sub(Duration::from_secs(10)).max(episode * 3 / 4)
+}
+
 /// The fly.toml for one episode.
 #[allow(clippy::too_many_arguments)]
 fn fly_toml(
@@ -417,7 +422,9 @@ fn run_one(
         .args(["--frame-delay-ms", &cfg.frame_delay_ms.to_string()])
         .args(["--mavlink-loss", &cfg.mavlink_loss.to_string()])
         .args(["--seed", &(cfg.seed ^ u64::from(route_id)).to_string()])
-        .args(["--wall-limit-s", &cfg.episode_timeout.as_secs().to_string()])
+        // The world stops (landing a vehicle still under external control) and writes its
+        // record before the harness's own limit kills what is left.
+        .args(["--wall-limit-s", &world_wall_limit(cfg.episode_timeout).as_secs().to_string()])
         .args(["--lockstep-timeout-s", &cfg.lockstep_timeout_s.to_string()])
         .arg("--result")
         .arg(dir.join("world.json"))

@@ -604,6 +604,8 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
     let start = Instant::now();
     let mut wall_anchor = (Instant::now(), 0u64);
     let mut last_tick_wall = Instant::now();
+    // Wall time and simulated time when the lockstep was last released or resumed (1× pacing).
+    let mut released_anchor = (Instant::now(), 0u64);
     loop {
         if stop.load(Ordering::Relaxed) || start.elapsed() > cfg.wall_limit {
             if start.elapsed() > cfg.wall_limit {
@@ -635,9 +637,12 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
         }
         let silent = s.any_rx && s.last_rx_wall.elapsed() > cfg.lockstep_timeout;
         let unanswered = s.await_since_wall.is_some_and(|t| t.elapsed() > cfg.lockstep_timeout);
-        let release = silent || unanswered;
+        // Released while waiting for a decision, it stays released until the decision comes
+        // (the runtime's heartbeats and setpoints resuming with time are not an answer).
+        let release = silent || unanswered || (s.released && s.phase == Phase::Await);
         if cfg.speed == Speed::Lockstep && release != s.released && s.phase != Phase::Ended {
             s.released = release;
+            released_anchor = (Instant::now(), s.now_ms);
             if release {
                 s.stats.lockstep_releases += 1;
                 let why = if unanswered { "no decision on the frame" } else { "nothing from the runtime" };
@@ -662,8 +667,13 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
                     // The runtime is gone or stuck: time runs at 1× while it is in control, so
                     // its timers and the link's act as on a vehicle; once the autopilot took
                     // over (hold, land) only the autopilot's timers are left: 10×.
-                    let period = if s.mode == Mode::External { SUBSTEP_MS } else { 2 };
-                    last_tick_wall.elapsed() >= Duration::from_millis(period)
+                    if s.mode == Mode::External {
+                        let (w0, t0) = released_anchor;
+                        s.now_ms + SUBSTEP_MS <= t0 + w0.elapsed().as_millis() as u64
+                    } else {
+                        released_anchor = (Instant::now(), s.now_ms);
+                        last_tick_wall.elapsed() >= Duration::from_millis(2)
+                    }
                 } else {
                     match s.phase {
                         Phase::Await => false,

@@ -180,6 +180,9 @@ pub enum EndReason {
     Cancelled,
     /// A decision ran `stall_land_timeout` past its deadline: the vehicle held, then landed.
     PolicyStalled,
+    /// The vehicle side failed or refused mid-flight (disarmed — a collision, a failsafe —,
+    /// left external control, link lost): see [`LoopReport::vehicle_error`].
+    VehicleEnded,
 }
 
 /// The loop's log.
@@ -195,12 +198,42 @@ pub struct LoopReport {
     pub frame_timeouts: u32,
     /// The clock every timeout ran on ([`Clock::name`]: `wall`, `fc`, `manual`).
     pub clock: &'static str,
+    /// What the vehicle side said when it ended the mission ([`EndReason::VehicleEnded`]).
+    pub vehicle_error: Option<String>,
+}
+
+/// Inside the loop: a vehicle failure (reported) or a loop failure (returned).
+enum SinkOrLoop {
+    Sink(SinkError),
+    Loop(LoopError),
+}
+
+impl From<SinkError> for SinkOrLoop {
+    fn from(e: SinkError) -> Self {
+        SinkOrLoop::Sink(e)
+    }
+}
+
+impl From<LoopError> for SinkOrLoop {
+    fn from(e: LoopError) -> Self {
+        match e {
+            LoopError::Sink(e) => SinkOrLoop::Sink(e),
+            e => SinkOrLoop::Loop(e),
+        }
+    }
+}
+
+impl From<aerodpo_core::PromptError> for SinkOrLoop {
+    fn from(e: aerodpo_core::PromptError) -> Self {
+        SinkOrLoop::Loop(LoopError::Mission(e))
+    }
 }
 
 /// Why the loop could not go on at all.
 #[derive(Debug, thiserror::Error)]
 pub enum LoopError {
-    /// The vehicle side failed.
+    /// The vehicle side failed before the first step (mid-flight failures end the loop
+    /// with [`EndReason::VehicleEnded`] instead, keeping the steps flown).
     #[error(transparent)]
     Sink(#[from] SinkError),
     /// The frame source failed (not a bad frame: the service itself).
@@ -382,165 +415,179 @@ fn episode_body<P: Policy, F: FrameSource, S: MotionSink, V: VehicleStateSource>
     let mut frame_timeouts = 0u32;
     let mut missed = 0u32;
     let start = vehicle.vehicle_state()?.pose.position;
-    let end = loop {
-        if cancel.load(Ordering::Relaxed) {
-            sink.hold()?;
-            break EndReason::Cancelled;
-        }
-        if steps.len() as u32 >= limits.max_steps {
-            sink.hold()?;
-            break EndReason::StepLimit;
-        }
-        let state = vehicle.vehicle_state()?;
-        let hint = DirectionHint::from_offset(mission.target - state.pose.position, state.pose.yaw_rad)
-            .unwrap_or(DirectionHint::StraightAhead);
-        let turn = UserTurn::new(hint, &mission.description)?;
-        let step = steps.len() as u32;
-        // Wait for a fresh frame on the loop's clock: short wall-clock waits on the frame
-        // source (it wakes at once when a frame comes), re-reading the clock between them.
-        let frame_deadline = clock.now() + limits.frame_timeout;
-        let got = loop {
-            let slice = frame_deadline.saturating_sub(clock.now()).min(FRAME_WAIT_SLICE);
-            let r = frames.latest(slice, |view| {
-                let obs = Observation::from_frame(view, &turn);
-                let (t0, c0) = (Instant::now(), clock.now());
-                let land_at = limits.stall_land_timeout.map(|l| c0 + limits.decision_timeout + l);
-                watchdog.arm(c0 + limits.decision_timeout, land_at);
-                let out = policy.decide(&obs);
-                let took = Decided {
-                    wall: t0.elapsed(),
-                    started: c0,
-                    clock: clock.now().saturating_sub(c0),
-                    fired: watchdog.disarm(),
-                };
-                (view.header().seq, out.map_err(|e| e.to_string()), took)
-            });
-            match r {
-                Ok(None) if clock.now() < frame_deadline && !cancel.load(Ordering::Relaxed) => continue,
-                r => break r,
-            }
-        };
-        let (seq, out, took) = match got {
-            Ok(Some(x)) => x,
-            // Cancelled while waiting: the top of the loop holds and ends.
-            Ok(None) if cancel.load(Ordering::Relaxed) => continue,
-            Ok(None) => {
-                frame_timeouts += 1;
-                missed += 1;
+    // Every step is kept when the vehicle side fails mid-flight: the log says what happened.
+    let mut fly = || -> Result<EndReason, SinkOrLoop> {
+        let end = loop {
+            if cancel.load(Ordering::Relaxed) {
                 sink.hold()?;
-                if missed >= limits.max_missed_frames.max(1) {
-                    break EndReason::CameraLost;
-                }
-                continue;
+                break EndReason::Cancelled;
             }
-            Err(FrameSourceError::Ipc { service, what }) => {
+            if steps.len() as u32 >= limits.max_steps {
                 sink.hold()?;
-                return Err(LoopError::Frames(FrameSourceError::Ipc { service, what }));
+                break EndReason::StepLimit;
             }
-            Err(e) => {
-                tracing::warn!("{e}");
-                sink.hold()?;
-                let seq = match e {
-                    FrameSourceError::Invalid { seq, .. } | FrameSourceError::Layout { seq, .. } => Some(seq),
-                    _ => None,
-                };
-                steps.push(StepRecord {
-                    step,
-                    frame_seq: seq,
-                    state,
-                    hint,
-                    decision: None,
-                    decision_ms: 0.0,
-                    decision_started_s: clock.now().as_secs_f64(),
-                    decision_clock_ms: 0.0,
-                    held_at_s: None,
-                    landed_at_s: None,
-                    timings: None,
-                    outcome: StepOutcome::FrameRejected,
+            let state = vehicle.vehicle_state()?;
+            let hint = DirectionHint::from_offset(mission.target - state.pose.position, state.pose.yaw_rad)
+                .unwrap_or(DirectionHint::StraightAhead);
+            let turn = UserTurn::new(hint, &mission.description)?;
+            let step = steps.len() as u32;
+            // Wait for a fresh frame on the loop's clock: short wall-clock waits on the frame
+            // source (it wakes at once when a frame comes), re-reading the clock between them.
+            let frame_deadline = clock.now() + limits.frame_timeout;
+            let got = loop {
+                let slice = frame_deadline.saturating_sub(clock.now()).min(FRAME_WAIT_SLICE);
+                let r = frames.latest(slice, |view| {
+                    let obs = Observation::from_frame(view, &turn);
+                    let (t0, c0) = (Instant::now(), clock.now());
+                    let land_at = limits.stall_land_timeout.map(|l| c0 + limits.decision_timeout + l);
+                    watchdog.arm(c0 + limits.decision_timeout, land_at);
+                    let out = policy.decide(&obs);
+                    let took = Decided {
+                        wall: t0.elapsed(),
+                        started: c0,
+                        clock: clock.now().saturating_sub(c0),
+                        fired: watchdog.disarm(),
+                    };
+                    (view.header().seq, out.map_err(|e| e.to_string()), took)
                 });
-                continue;
-            }
-        };
-        missed = 0;
-        let Decided { wall, started, clock: took_clock, fired } = took;
-        if let Some(e) = fired.sink_error {
-            return Err(LoopError::Sink(e));
-        }
-        // Late and stalled by the clock, whether or not the watchdog got to act first (a
-        // simulated clock can pass both deadlines while the policy runs).
-        let late = fired.held_at.is_some() || took_clock > limits.decision_timeout;
-        let stalled = fired.landed_at.is_some()
-            || limits.stall_land_timeout.is_some_and(|l| took_clock > limits.decision_timeout + l);
-        let mut rec = StepRecord {
-            step,
-            frame_seq: Some(seq),
-            state,
-            hint,
-            decision: None,
-            decision_ms: wall.as_secs_f64() * 1e3,
-            decision_started_s: started.as_secs_f64(),
-            decision_clock_ms: took_clock.as_secs_f64() * 1e3,
-            held_at_s: fired.held_at.map(|t| t.as_secs_f64()),
-            landed_at_s: fired.landed_at.map(|t| t.as_secs_f64()),
-            timings: None,
-            outcome: StepOutcome::PolicyFailed,
-        };
-        if stalled {
-            if let Ok(o) = &out {
-                rec.decision = Some(o.decision);
-                rec.timings = Some(o.timings);
-            }
-            if fired.landed_at.is_none() {
-                if fired.held_at.is_none() {
-                    sink.hold()?;
+                match r {
+                    Ok(None) if clock.now() < frame_deadline && !cancel.load(Ordering::Relaxed) => continue,
+                    r => break r,
                 }
-                sink.land()?;
-            }
-            tracing::warn!(step, clock_ms = rec.decision_clock_ms, "policy stalled: landed");
-            rec.outcome = StepOutcome::StalledLanded;
-            steps.push(rec);
-            break EndReason::PolicyStalled;
-        }
-        let fired = fired.held_at.is_some();
-        match out {
-            Err(e) => {
-                tracing::warn!(step, "policy failed: {e}");
-                if !fired {
+            };
+            let (seq, out, took) = match got {
+                Ok(Some(x)) => x,
+                // Cancelled while waiting: the top of the loop holds and ends.
+                Ok(None) if cancel.load(Ordering::Relaxed) => continue,
+                Ok(None) => {
+                    frame_timeouts += 1;
+                    missed += 1;
                     sink.hold()?;
+                    if missed >= limits.max_missed_frames.max(1) {
+                        break EndReason::CameraLost;
+                    }
+                    continue;
                 }
+                Err(FrameSourceError::Ipc { service, what }) => {
+                    sink.hold()?;
+                    return Err(SinkOrLoop::Loop(LoopError::Frames(FrameSourceError::Ipc { service, what })));
+                }
+                Err(e) => {
+                    tracing::warn!("{e}");
+                    sink.hold()?;
+                    let seq = match e {
+                        FrameSourceError::Invalid { seq, .. } | FrameSourceError::Layout { seq, .. } => Some(seq),
+                        _ => None,
+                    };
+                    steps.push(StepRecord {
+                        step,
+                        frame_seq: seq,
+                        state,
+                        hint,
+                        decision: None,
+                        decision_ms: 0.0,
+                        decision_started_s: clock.now().as_secs_f64(),
+                        decision_clock_ms: 0.0,
+                        held_at_s: None,
+                        landed_at_s: None,
+                        timings: None,
+                        outcome: StepOutcome::FrameRejected,
+                    });
+                    continue;
+                }
+            };
+            missed = 0;
+            let Decided { wall, started, clock: took_clock, fired } = took;
+            if let Some(e) = fired.sink_error {
+                return Err(SinkOrLoop::Sink(e));
             }
-            Ok(o) => {
-                rec.decision = Some(o.decision);
-                rec.timings = Some(o.timings);
-                if late {
+            // Late and stalled by the clock, whether or not the watchdog got to act first (a
+            // simulated clock can pass both deadlines while the policy runs).
+            let late = fired.held_at.is_some() || took_clock > limits.decision_timeout;
+            let stalled = fired.landed_at.is_some()
+                || limits.stall_land_timeout.is_some_and(|l| took_clock > limits.decision_timeout + l);
+            let mut rec = StepRecord {
+                step,
+                frame_seq: Some(seq),
+                state,
+                hint,
+                decision: None,
+                decision_ms: wall.as_secs_f64() * 1e3,
+                decision_started_s: started.as_secs_f64(),
+                decision_clock_ms: took_clock.as_secs_f64() * 1e3,
+                held_at_s: fired.held_at.map(|t| t.as_secs_f64()),
+                landed_at_s: fired.landed_at.map(|t| t.as_secs_f64()),
+                timings: None,
+                outcome: StepOutcome::PolicyFailed,
+            };
+            if stalled {
+                if let Ok(o) = &out {
+                    rec.decision = Some(o.decision);
+                    rec.timings = Some(o.timings);
+                }
+                if fired.landed_at.is_none() {
+                    if fired.held_at.is_none() {
+                        sink.hold()?;
+                    }
+                    sink.land()?;
+                }
+                tracing::warn!(step, clock_ms = rec.decision_clock_ms, "policy stalled: landed");
+                rec.outcome = StepOutcome::StalledLanded;
+                steps.push(rec);
+                break EndReason::PolicyStalled;
+            }
+            let fired = fired.held_at.is_some();
+            match out {
+                Err(e) => {
+                    tracing::warn!(step, "policy failed: {e}");
                     if !fired {
                         sink.hold()?;
                     }
-                    rec.outcome = StepOutcome::DeadlineMissed;
-                } else if o.decision.is_stop() {
-                    sink.land()?;
-                    rec.outcome = StepOutcome::Landed;
-                    steps.push(rec);
-                    break EndReason::Landed;
-                } else {
-                    let m = MotionPrimitive::new(state.pose, &o.decision.action());
-                    let off = m.target_position - start;
-                    if m.target_position.altitude() > limits.max_altitude_m
-                        || off.horizontal_norm() > limits.geofence_radius_m
-                    {
-                        sink.hold()?;
-                        rec.outcome = StepOutcome::LimitRejected;
+                }
+                Ok(o) => {
+                    rec.decision = Some(o.decision);
+                    rec.timings = Some(o.timings);
+                    if late {
+                        if !fired {
+                            sink.hold()?;
+                        }
+                        rec.outcome = StepOutcome::DeadlineMissed;
+                    } else if o.decision.is_stop() {
+                        sink.land()?;
+                        rec.outcome = StepOutcome::Landed;
+                        steps.push(rec);
+                        break EndReason::Landed;
                     } else {
-                        sink.submit(&m)?;
-                        let settled = sink.wait_settled(limits.settle_timeout)?;
-                        rec.outcome = StepOutcome::Moved { settled };
+                        let m = MotionPrimitive::new(state.pose, &o.decision.action());
+                        let off = m.target_position - start;
+                        if m.target_position.altitude() > limits.max_altitude_m
+                            || off.horizontal_norm() > limits.geofence_radius_m
+                        {
+                            sink.hold()?;
+                            rec.outcome = StepOutcome::LimitRejected;
+                        } else {
+                            sink.submit(&m)?;
+                            let settled = sink.wait_settled(limits.settle_timeout)?;
+                            rec.outcome = StepOutcome::Moved { settled };
+                        }
                     }
                 }
             }
-        }
-        steps.push(rec);
+            steps.push(rec);
+        };
+        Ok(end)
     };
-    Ok(LoopReport { steps, end, frames: frames.stats(), frame_timeouts, clock: clock.name() })
+    let (end, vehicle_error) = match fly() {
+        Ok(end) => (end, None),
+        Err(SinkOrLoop::Sink(e)) => {
+            // The vehicle ended the mission (disarmed, left external control, link lost):
+            // a flight outcome, reported with the steps flown.
+            tracing::warn!("the vehicle ended the mission: {e}");
+            (EndReason::VehicleEnded, Some(e.0))
+        }
+        Err(SinkOrLoop::Loop(e)) => return Err(e),
+    };
+    Ok(LoopReport { steps, end, frames: frames.stats(), frame_timeouts, clock: clock.name(), vehicle_error })
 }
 
 /// How one decision went: its wall and clock durations and what the watchdog did meanwhile.

@@ -467,3 +467,57 @@ fn frame_waits_run_on_the_loop_clock() {
     assert!(clock.now() >= Duration::from_secs(3), "{:?}", clock.now());
     assert_eq!(v.events(), vec![Event::Hold; 3]);
 }
+
+/// A vehicle that refuses the `ok`-th and later primitives (it disarmed: a collision, a failsafe).
+struct Disarms {
+    inner: RecordingVehicle,
+    ok: usize,
+    n: Mutex<usize>,
+}
+
+impl MotionSink for Disarms {
+    fn submit(&self, m: &MotionPrimitive) -> Result<(), SinkError> {
+        let mut n = self.n.lock().unwrap();
+        *n += 1;
+        if *n > self.ok {
+            return Err(SinkError("vehicle disarmed (vehicle says: Collision with ground: disarming)".into()));
+        }
+        self.inner.submit(m)
+    }
+    fn hold(&self) -> Result<(), SinkError> {
+        self.inner.hold()
+    }
+    fn land(&self) -> Result<(), SinkError> {
+        self.inner.land()
+    }
+    fn wait_settled(&self, t: Duration) -> Result<bool, SinkError> {
+        self.inner.wait_settled(t)
+    }
+}
+
+impl VehicleStateSource for Disarms {
+    fn vehicle_state(&self) -> Result<VehicleState, SinkError> {
+        self.inner.vehicle_state()
+    }
+}
+
+#[test]
+fn a_vehicle_that_ends_the_mission_ends_the_loop_with_every_step_kept() {
+    let svc = service("disarm");
+    let mut frames = IceoryxFrameSource::open(&svc, None).unwrap();
+    let _cam = Camera::start(&svc);
+    let mut p = policy();
+    bias_land(&mut p, -1000.0);
+    let v = Disarms {
+        inner: RecordingVehicle::new(Pose { position: Ned::new(0.0, 0.0, -20.0), yaw_rad: 0.0 }),
+        ok: 2,
+        n: Mutex::new(0),
+    };
+    let l = LoopLimits { max_steps: 20, max_altitude_m: 1e4, geofence_radius_m: 1e5, ..limits() };
+    let r =
+        run_episode(&mut p, &mut frames, &v, &v, &mission(), &l, &WallClock::new(), &AtomicBool::new(false)).unwrap();
+    assert_eq!(r.end, EndReason::VehicleEnded);
+    assert!(r.vehicle_error.as_deref().unwrap().contains("disarmed"), "{:?}", r.vehicle_error);
+    let moved = r.steps.iter().filter(|s| matches!(s.outcome, StepOutcome::Moved { .. })).count();
+    assert_eq!(moved, 2, "{:?}", r.steps.iter().map(|s| s.outcome).collect::<Vec<_>>());
+}

@@ -358,7 +358,11 @@ fn run(a: RunArgs) -> Result<()> {
             e.route,
             res.unwrap_or_else(|| "no result".into()),
             e.runtime_exit,
-            e.runtime_end.as_deref().or(e.runtime_vehicle_error.as_deref()).unwrap_or("no log"),
+            match (&e.runtime_end, &e.runtime_vehicle_error) {
+                (Some(end), Some(err)) => format!("{end}: {err}"),
+                (Some(x), None) | (None, Some(x)) => x.clone(),
+                (None, None) => "no log".into(),
+            },
             if e.notes.is_empty() { String::new() } else { format!("  [{}]", e.notes.join("; ")) }
         );
     }

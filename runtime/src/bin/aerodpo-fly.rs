@@ -16,7 +16,7 @@ use aerodpo_core::{DirectionHint, UserTurn};
 use aerodpo_runtime::bench::run_bench;
 use aerodpo_runtime::bridge_sink::{BridgeSink, SinkOptions};
 use aerodpo_runtime::config::{Autopilot, ClockKind, FlyConfig};
-use aerodpo_runtime::decision_loop::LoopError;
+use aerodpo_runtime::decision_loop::{EndReason, LoopError};
 use aerodpo_runtime::frames::{FrameSource, IceoryxFrameSource, PngFrameSource};
 use aerodpo_runtime::{run_episode, DecodeMode, LlamaConfig, LlamaPolicy, Observation, Policy, PolicyOutput};
 use anyhow::{anyhow, bail, Context, Result};
@@ -243,8 +243,14 @@ fn run(args: RunArgs) -> Result<ExitCode> {
     let stream_stats = sink.stream().stats();
     let send_times: Vec<f64> = sink.stream().send_times().iter().map(|t| t.as_secs_f64()).collect();
     let (code, log, error) = match result {
+        // The vehicle ended the mission (failsafe, collision, disarm): a flight outcome, not a
+        // crash; the log keeps every step flown.
+        Ok(r) if r.end == EndReason::VehicleEnded => {
+            let e = r.vehicle_error.clone().unwrap_or_default();
+            eprintln!("aerodpo-fly: the vehicle ended the mission: {e}");
+            (ExitCode::from(EXIT_VEHICLE_ENDED), Some(r), Some(e))
+        }
         Ok(r) => (ExitCode::SUCCESS, Some(r), None),
-        // The vehicle ended the mission (failsafe, collision, disarm): a flight outcome, not a crash.
         Err(LoopError::Sink(e)) => {
             eprintln!("aerodpo-fly: the vehicle ended the mission: {e}");
             (ExitCode::from(EXIT_VEHICLE_ENDED), None, Some(e.to_string()))
