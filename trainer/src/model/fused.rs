@@ -241,8 +241,16 @@ impl Dense {
                 let rows = rows_of(g.len(), out, "dense-bwd")?;
                 let mut gx = vec![0f32; if need_gx { rows * inn } else { 0 }];
                 if need_gx {
-                    let (gv, wv) = (View { rs: out, cs: 1 }, View { rs: inn, cs: 1 });
-                    sgemm((rows, inn, out), g, gv, wd, wv, &mut gx, inn, 1.0, false)?;
+                    // W read through a transposed copy: the gemm crate is markedly faster
+                    // when both operands run contiguously along the summed index (W is small).
+                    let mut wt = vec![0f32; out * inn];
+                    for (o, wr) in wd.chunks_exact(inn).enumerate() {
+                        for (i, &v) in wr.iter().enumerate() {
+                            wt[i * out + o] = v;
+                        }
+                    }
+                    let (gv, wv) = (View { rs: out, cs: 1 }, View { rs: 1, cs: out });
+                    sgemm((rows, inn, out), g, gv, &wt, wv, &mut gx, inn, 1.0, false)?;
                 }
                 let mut gw = vec![0f32; out * inn];
                 sgemm(
