@@ -10,9 +10,10 @@
 //!   until end of generation.
 //! * [`DecodeMode::Fast`] — the constant prompt head (everything before the image)
 //!   stays in the KV cache across steps; the action automaton of
-//!   [`crate::action_tokens`] takes forced tokens without looking at logits and
-//!   decodes them together with the chosen token in one batch; generation stops
-//!   as soon as the text is final.
+//!   [`crate::action_tokens`] chooses among the canonical action tokens, takes
+//!   forced tokens (separators, the end after ` LAND`) without looking at logits
+//!   (decoded with the chosen token in one batch where that is cheaper, see
+//!   [`LlamaConfig::batch_forced`]); generation stops as soon as the text is final.
 
 use crate::action_tokens::{ActionText, ActionVocab, Next};
 use crate::model_dir::{ModelDirError, ModelFiles, ModelSummary};
@@ -47,7 +48,8 @@ use std::time::Instant;
 pub enum DecodeMode {
     /// Whole prompt, grammar sampler, one token per call.
     Plain,
-    /// Prefix KV reuse, forced tokens batched, early stop.
+    /// Prefix KV reuse, forced tokens without logits (batched with the chosen
+    /// token where that is cheaper, see [`LlamaConfig::batch_forced`]), early stop.
     #[default]
     Fast,
 }
@@ -70,6 +72,14 @@ pub struct LlamaConfig {
     pub adapter_scales: BTreeMap<String, f32>,
     /// Decoding path.
     pub mode: DecodeMode,
+    /// Fast path: decode forced tokens in the same decoder call as the chosen
+    /// token before them (`true`) or one call per token (`false`). Default: on
+    /// with GPU offload, off on the CPU, where ggml's matrix kernels for two or
+    /// three rows cost more than as many one-row calls (measured: a 2-token call
+    /// is 1.2× a 1-token call on the tiny F16 model, 1.7× on a 12-layer F16 and
+    /// 2.8× on a 12-layer Q8_0 decoder). Either way forced tokens are taken
+    /// without looking at logits and the decision is the same.
+    pub batch_forced: Option<bool>,
 }
 
 impl Default for LlamaConfig {
@@ -82,6 +92,7 @@ impl Default for LlamaConfig {
             n_batch: 512,
             adapter_scales: BTreeMap::new(),
             mode: DecodeMode::Fast,
+            batch_forced: None,
         }
     }
 }
@@ -293,12 +304,15 @@ pub struct LlamaPolicy {
     n_threads: u32,
     n_threads_batch: u32,
     mode: DecodeMode,
+    batch_forced: bool,
     last_tokens: Vec<LlamaToken>,
     prompt: String,
     /// The plain path's candidate buffer (reused: no allocation per token).
     candidates: Vec<LlamaTokenData>,
     /// The tokenized prompt head and its text (constant across steps: tokenized once).
     head_chunks: Option<(String, MtmdInputChunks)>,
+    /// The chat template as text around the user turn (see `template_frame`).
+    frame: Option<(String, String)>,
 }
 
 // SAFETY: every llama.cpp object here is owned by the policy and used only
@@ -404,6 +418,10 @@ impl LlamaPolicy {
         let plain_sampler = build_plain_sampler(model_ref, &BTreeMap::new())
             .map_err(|reason| LoadError::Grammar { path: files.model.clone(), reason })?;
         let expect_size = files.card.as_ref().and_then(|c| c.mosaic).map(|[w, h]| (w, h));
+        let frame = template_frame(model_ref, &template, &marker);
+        if frame.is_none() {
+            tracing::info!("the chat template transforms the user turn; it is applied every step");
+        }
         Ok(LlamaPolicy {
             plain_sampler,
             mtmd,
@@ -425,10 +443,12 @@ impl LlamaPolicy {
             n_threads,
             n_threads_batch,
             mode: cfg.mode,
+            batch_forced: cfg.batch_forced.unwrap_or(cfg.n_gpu_layers > 0),
             last_tokens: Vec::with_capacity(MAX_ACTION_TOKENS),
             prompt: String::with_capacity(1024),
             candidates: Vec::new(),
             head_chunks: None,
+            frame,
         })
     }
 
@@ -448,6 +468,10 @@ impl LlamaPolicy {
     pub fn set_mode(&mut self, mode: DecodeMode) {
         self.mode = mode;
         self.prefix = None;
+    }
+    /// Whether the fast path decodes forced tokens in one call with the chosen token.
+    pub fn batch_forced(&self) -> bool {
+        self.batch_forced
     }
     /// Threads used (decoder, batch).
     pub fn threads(&self) -> (u32, u32) {
@@ -540,8 +564,25 @@ impl LlamaPolicy {
     /// The full prompt text of `obs` (chat template applied, image marker first).
     pub fn prompt_text(&self, obs: &Observation<'_>) -> Result<String, DecideError> {
         let content = obs.turn().with_image_marker(&self.marker)?;
-        let msg = LlamaChatMessage::new("user".into(), content).map_err(|e| DecideError::Template(e.to_string()))?;
-        self.model.apply_chat_template(&self.template, &[msg], true).map_err(|e| DecideError::Template(e.to_string()))
+        if let Some((before, after)) = &self.frame {
+            let mut s = String::with_capacity(before.len() + content.len() + after.len());
+            s.push_str(before);
+            s.push_str(&content);
+            s.push_str(after);
+            return Ok(s);
+        }
+        apply_template(&self.model, &self.template, content)
+    }
+
+    /// The prompt of `obs` through llama.cpp's chat template every time (what
+    /// [`LlamaPolicy::prompt_text`] gives; kept to check the template frame).
+    pub fn prompt_text_templated(&self, obs: &Observation<'_>) -> Result<String, DecideError> {
+        apply_template(&self.model, &self.template, obs.turn().with_image_marker(&self.marker)?)
+    }
+
+    /// Whether the prompt is assembled from the template's frame instead of calling the template each step.
+    pub fn uses_template_frame(&self) -> bool {
+        self.frame.is_some()
     }
 
     fn check_obs(&self, obs: &Observation<'_>) -> Result<(), DecideError> {
@@ -851,9 +892,16 @@ impl LlamaPolicy {
             if done {
                 break;
             }
-            self.decode_one(&pending[..n], n_past)?;
+            if self.batch_forced {
+                self.decode_one(&pending[..n], n_past)?;
+                calls += 1;
+            } else {
+                for (i, &t) in pending[..n].iter().enumerate() {
+                    self.decode_one(&[t], n_past + i as i32)?;
+                }
+                calls += n as u32;
+            }
             n_past += n as i32;
-            calls += 1;
         }
         let decision = self.finish(text.as_str())?;
         let decode_ms = t1.elapsed().as_secs_f64() * 1e3;
@@ -872,6 +920,33 @@ impl LlamaPolicy {
             decode_calls: calls,
         })
     }
+}
+
+fn apply_template(model: &LlamaModel, template: &LlamaChatTemplate, content: String) -> Result<String, DecideError> {
+    let msg = LlamaChatMessage::new("user".into(), content).map_err(|e| DecideError::Template(e.to_string()))?;
+    model.apply_chat_template(template, &[msg], true).map_err(|e| DecideError::Template(e.to_string()))
+}
+
+/// The chat template around the user turn, `(before, after)`, when it is a
+/// plain frame: applying it to any user turn gives `before + turn + after`
+/// (checked on every direction hint with several descriptions). The prompt is
+/// then assembled without calling the template each step. `None` for templates
+/// that transform the content.
+fn template_frame(model: &LlamaModel, template: &LlamaChatTemplate, marker: &str) -> Option<(String, String)> {
+    const PROBE: &str = "\u{1}aerodpo-user-turn\u{1}";
+    let whole = apply_template(model, template, PROBE.to_string()).ok()?;
+    let at = whole.find(PROBE)?;
+    let (before, after) = (whole[..at].to_string(), whole[at + PROBE.len()..].to_string());
+    for desc in ["a red water tower on a flat roof", "  padded, with <tags> & {braces}  ", "x"] {
+        for hint in aerodpo_core::DirectionHint::ALL {
+            let content = aerodpo_core::UserTurn::new(hint, desc).ok()?.with_image_marker(marker).ok()?;
+            let want = apply_template(model, template, content.clone()).ok()?;
+            if want != format!("{before}{content}{after}") {
+                return None;
+            }
+        }
+    }
+    Some((before, after))
 }
 
 fn build_plain_sampler(model: &'static LlamaModel, bias: &BTreeMap<i32, f32>) -> Result<LlamaSampler, String> {

@@ -57,6 +57,10 @@ fn loads_decides_and_the_output_always_parses() {
             );
             assert_eq!(p.prompt_text(&obs).unwrap(), want);
         }
+        // The ChatML template is a plain frame: the prompt is assembled without
+        // calling it, and is exactly what the template gives.
+        assert!(p.uses_template_frame());
+        assert_eq!(p.prompt_text(&obs).unwrap(), p.prompt_text_templated(&obs).unwrap());
         let out = p.decide(&obs).unwrap();
         // The tokens spell exactly the decision's text, which the strict parser accepts.
         let text: String = p.last_tokens().iter().map(|&t| String::from_utf8_lossy(&p.piece(t)).into_owned()).collect();
@@ -72,18 +76,22 @@ fn loads_decides_and_the_output_always_parses() {
 }
 
 /// The fast path decides exactly like the plain path (same tokens too) on 200
-/// observations: 100 as the model stands, 100 with random logit biases on the
-/// action tokens so that the random-init model produces varied actions.
+/// observations, with forced tokens batched and one per call: 100 as the model
+/// stands, 100 with random logit biases on the action tokens so that the
+/// random-init model produces varied actions.
 #[test]
 fn fast_path_equals_plain_path_on_200_observations() {
     let mut plain = load(DecodeMode::Plain);
-    let mut fast = load(DecodeMode::Fast);
+    let mut batched =
+        LlamaPolicy::load(&fixture_dir(), &LlamaConfig { batch_forced: Some(true), ..cfg(DecodeMode::Fast) }).unwrap();
+    let mut single = load(DecodeMode::Fast);
+    assert!(batched.batch_forced() && !single.batch_forced(), "CPU default: one call per token");
     let action_tokens: Vec<LlamaToken> = plain.action_token_ids();
-    assert!(action_tokens.len() >= 11, "digits, space and LAND pieces: {}", action_tokens.len());
+    assert!(action_tokens.len() >= 11, "digits, space and LAND: {}", action_tokens.len());
     let mut rng = ChaCha8Rng::seed_from_u64(2024);
     let obs = synthetic_observations(5, 200, 96);
     let mut seen = HashSet::new();
-    let (mut lands, mut forced_batches) = (0, 0);
+    let mut lands = 0;
     for (i, o) in obs.iter().enumerate() {
         let bias: Vec<(LlamaToken, f32)> = if i < 100 {
             Vec::new()
@@ -91,26 +99,29 @@ fn fast_path_equals_plain_path_on_200_observations() {
             action_tokens.iter().map(|&t| (t, rng.gen_range(-4.0..4.0f32))).collect()
         };
         plain.set_logit_bias(&bias).unwrap();
-        fast.set_logit_bias(&bias).unwrap();
+        batched.set_logit_bias(&bias).unwrap();
+        single.set_logit_bias(&bias).unwrap();
         let turn = UserTurn::new(o.hint, o.description).unwrap();
         let ob = Observation::new(&o.rgb, o.width, o.height, &turn).unwrap();
         let a = plain.decide(&ob).unwrap();
-        let b = fast.decide(&ob).unwrap();
+        let b = batched.decide(&ob).unwrap();
+        let c = single.decide(&ob).unwrap();
         assert_eq!(a.decision, b.decision, "observation {i}");
-        assert_eq!(plain.last_tokens(), fast.last_tokens(), "observation {i}");
-        assert!(b.decode_calls <= a.decode_calls, "observation {i}");
-        // One token per call on the plain path; the fast path batches both
-        // separators with the digit before them and stops without decoding the
-        // last token: six calls for every action.
+        assert_eq!(a.decision, c.decision, "observation {i}");
+        assert_eq!(plain.last_tokens(), batched.last_tokens(), "observation {i}");
+        assert_eq!(plain.last_tokens(), single.last_tokens(), "observation {i}");
+        // One token per call on the plain path. Batched, the fast path decodes
+        // both separators with the digit before them and stops without decoding
+        // the last token: six calls for every action; one per call, eight (the
+        // call after ` LAND` is skipped).
         assert_eq!(a.decode_calls, a.generated_tokens, "observation {i}");
         assert_eq!(b.decode_calls, 6, "observation {i}: {}", b.decision);
-        forced_batches += usize::from(b.decode_calls < a.decode_calls);
+        assert_eq!(c.decode_calls, 8, "observation {i}: {}", c.decision);
         lands += usize::from(a.decision.land);
         seen.insert(a.decision);
     }
     assert!(seen.len() >= 20, "only {} distinct decisions", seen.len());
     assert!(lands > 0 && lands < 200, "LAND in {lands} of 200");
-    assert!(forced_batches > 0, "the fast path never saved a decoder call");
 }
 
 #[test]

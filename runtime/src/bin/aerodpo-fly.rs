@@ -137,6 +137,11 @@ struct ModelArgs {
     /// Use the plain decoding path instead of the fast one (`once` only).
     #[arg(long)]
     plain: bool,
+    /// Fast path: decode forced tokens (the separators) in one call with the token before
+    /// them (true) or one call per token (false). Default: true with GPU layers, false on
+    /// the CPU, where ggml's kernels for 2-row batches cost more than two 1-row calls.
+    #[arg(long)]
+    batch_forced: Option<bool>,
 }
 
 fn parse_scale(s: &str) -> Result<(String, f32), String> {
@@ -156,6 +161,7 @@ impl ModelArgs {
             n_gpu_layers: self.gpu_layers,
             adapter_scales: self.adapter_scale.iter().cloned().collect::<BTreeMap<_, _>>(),
             mode: if self.plain { DecodeMode::Plain } else { DecodeMode::Fast },
+            batch_forced: self.batch_forced,
             ..LlamaConfig::default()
         }
     }
