@@ -1,10 +1,11 @@
 //! The latency benchmark behind `aerodpo-fly bench`, and the seeded synthetic
 //! observations it (and the tests) use.
 //!
-//! For each observation: the plain path, then the bare llama-cpp-2 `mtmd` loop on
-//! the same prompt and the same tokens, then the fast path (a second policy on
-//! the same files, so its KV prefix survives between observations). Reported:
-//! median and p90 per stage, and `runtime / bare` of the median totals.
+//! For each observation: the plain path, the bare llama-cpp-2 `mtmd` loop on the
+//! same prompt and the same tokens (on the plain path's context), and the fast
+//! path (a second policy on the same files, so its KV prefix survives between
+//! observations), in an order that rotates from one observation to the next.
+//! Reported: median and p90 per stage, and `runtime / bare` of the median totals.
 
 use crate::llama::{BareTimings, DecideError, DecodeMode, LlamaConfig, LlamaPolicy, LoadError};
 use crate::policy::{Observation, Policy, StageTimings};
@@ -240,11 +241,37 @@ pub fn run_bench(
     for (i, o) in obs.iter().enumerate() {
         let turn = UserTurn::new(o.hint, o.description).map_err(DecideError::from)?;
         let ob = Observation::new(&o.rgb, o.width, o.height, &turn).map_err(|e| BenchError::Args(e.to_string()))?;
-        let p = plain.decide(&ob)?;
-        let tokens = plain.last_tokens().to_vec();
+        // The order rotates so that no path always runs right after another
+        // one's caches were warmed (plain and bare share a context); the bare
+        // loop never runs first (it needs the action tokens), which if anything
+        // favours it.
         let prompt = plain.prompt_text(&ob)?;
-        let b = plain.bare_reference(&prompt, &ob, &tokens)?;
-        let f = fast.decide(&ob)?;
+        let (p, b, f) = match i % 4 {
+            0 => {
+                let p = plain.decide(&ob)?;
+                let tokens = plain.last_tokens().to_vec();
+                let b = plain.bare_reference(&prompt, &ob, &tokens)?;
+                (p, b, fast.decide(&ob)?)
+            }
+            1 => {
+                let f = fast.decide(&ob)?;
+                let tokens = fast.last_tokens().to_vec();
+                let b = plain.bare_reference(&prompt, &ob, &tokens)?;
+                (plain.decide(&ob)?, b, f)
+            }
+            2 => {
+                let p = plain.decide(&ob)?;
+                let tokens = plain.last_tokens().to_vec();
+                let f = fast.decide(&ob)?;
+                (p, plain.bare_reference(&prompt, &ob, &tokens)?, f)
+            }
+            _ => {
+                let f = fast.decide(&ob)?;
+                let p = plain.decide(&ob)?;
+                let tokens = plain.last_tokens().to_vec();
+                (p, plain.bare_reference(&prompt, &ob, &tokens)?, f)
+            }
+        };
         progress(i + 1, obs.len());
         if i < warmup {
             continue;
