@@ -54,6 +54,44 @@ impl LlamaPilot {
     }
 }
 
+impl LlamaPilot {
+    /// The policy's decision on a recorded sample (its mosaic and prompt).
+    pub fn decide_sample(&mut self, sample: &crate::demos::Sample) -> anyhow::Result<Decision> {
+        let (rgb, w, h) = sample.decode_rgb()?;
+        let turn = UserTurn::new(sample.hint, &sample.description).context("building the prompt")?;
+        let obs = Observation::new(&rgb, w as u32, h as u32, &turn)?;
+        self.policy.begin_episode();
+        Ok(self.policy.decide(&obs)?.decision)
+    }
+}
+
+/// Offline agreement of a policy with the labels of recorded samples, with the
+/// stop decision as a binary classification (stop = ` LAND` or bins `00 49 49`).
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct Agreement {
+    /// Samples scored.
+    pub samples: usize,
+    /// Identical action texts.
+    pub exact: usize,
+    /// Samples labelled stop.
+    pub label_stops: usize,
+    /// Samples the policy stops on.
+    pub policy_stops: usize,
+    /// Both stop.
+    pub both_stop: usize,
+}
+
+impl Agreement {
+    /// Adds one (label, policy) pair.
+    pub fn add(&mut self, label: &Decision, got: &Decision) {
+        self.samples += 1;
+        self.exact += usize::from(label == got);
+        self.label_stops += usize::from(label.is_stop());
+        self.policy_stops += usize::from(got.is_stop());
+        self.both_stop += usize::from(label.is_stop() && got.is_stop());
+    }
+}
+
 impl Pilot for LlamaPilot {
     fn name(&self) -> &str {
         &self.name

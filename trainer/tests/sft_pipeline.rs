@@ -252,6 +252,19 @@ fn sft_cli_learns_exports_and_eval_prints_the_fly_report_shape() {
     assert!(tail < 0.5 * head, "loss falls: first {head}, last {tail}");
     assert_eq!(m["steps"], 40);
     assert!(std::fs::metadata(run.join("loss.png")).unwrap().len() > 1000);
+    // Offline agreement with the recorded labels through the runtime.
+    let out = Command::new(bin)
+        .args(["score", "--max", "20", "--json", "--model"])
+        .arg(run.join("model"))
+        .arg("--data")
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let sc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(sc["agreement"]["samples"], 20);
+    let exact = sc["agreement"]["exact"].as_u64().unwrap();
+    assert!(exact <= 20 && (sc["exact_rate"].as_f64().unwrap() - exact as f64 / 20.0).abs() < 1e-12);
     // The exported model flies in the world through the runtime.
     let plots = t.path().join("plots");
     let out = Command::new(bin)

@@ -272,6 +272,26 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Offline agreement of an exported model with the labels of a demonstration
+    /// directory (every sample through the runtime's LlamaPolicy): exact actions and
+    /// the stop decision's precision and recall.
+    Score {
+        /// Model directory (model.gguf + mmproj.gguf).
+        #[arg(long)]
+        model: PathBuf,
+        /// Demonstration directory (from `demos`).
+        #[arg(long)]
+        data: PathBuf,
+        /// At most this many samples (in shard order).
+        #[arg(long, default_value_t = usize::MAX)]
+        max: usize,
+        /// llama.cpp threads.
+        #[arg(long, default_value_t = 1)]
+        threads: u32,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Closed-loop evaluation of an exported model (model.gguf + mmproj.gguf) in the
     /// world through the runtime's LlamaPolicy; prints TravelUAV metrics in the JSON
     /// shape of `aerodpo-sim fly`.
@@ -690,6 +710,34 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     report.samples_per_second,
                     mdir.display()
                 );
+            }
+        }
+        Cmd::Score { model, data, max, threads, json } => {
+            let samples = demos::read_dir(&data)?;
+            let n = samples.len().min(max);
+            let view = samples.first().map_or(96, |s| s.decode_rgb().map_or(96, |(_, w, _)| w as u32));
+            let mut pilot = aerodpo_trainer::eval::LlamaPilot::load(&model, view, threads)?;
+            let mut agg = aerodpo_trainer::eval::Agreement::default();
+            let bar = progress(n as u64, "score");
+            for s in &samples[..n] {
+                let label: aerodpo_core::Decision = s.action.parse().context("label")?;
+                let got = pilot.decide_sample(s)?;
+                agg.add(&label, &got);
+                tracing::debug!(route = s.route, step = s.step, label = %label, policy = %got, "score");
+                bar.inc(1);
+            }
+            bar.finish_and_clear();
+            let ratio = |a: usize, b: usize| if b == 0 { f64::NAN } else { a as f64 / b as f64 };
+            let out = serde_json::json!({
+                "model": model, "data": data, "agreement": agg,
+                "exact_rate": ratio(agg.exact, agg.samples),
+                "stop_precision": ratio(agg.both_stop, agg.policy_stops),
+                "stop_recall": ratio(agg.both_stop, agg.label_stops),
+            });
+            if json {
+                println!("{out}");
+            } else {
+                println!("{out:#}");
             }
         }
         Cmd::Eval { model, baseline, split, episodes, start, view_size, threads, plot, json } => {
