@@ -619,13 +619,15 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
             break;
         }
         s.receive();
-        // Done: the episode ended, a landing is over (touched down and disarmed) and the
-        // runtime has gone quiet (or never came).
+        // Done: the episode ended, the autopilot's own flight is over (a failsafe hold has
+        // landed, the landing touched down and disarmed) and the runtime has gone quiet.
         if s.phase == Phase::Ended {
             let quiet = s.last_rx_wall.elapsed() > Duration::from_millis(1500);
-            let landing = s.armed && s.mode == Mode::Land;
+            // The autopilot still flying on its own: a landing, or a failsafe hold that lands.
+            let autopilot_busy =
+                s.armed && (s.mode == Mode::Land || (s.mode == Mode::Hold && s.loss_hold_since.is_some()));
             let since = s.ended_at_wall.get_or_insert_with(Instant::now).elapsed();
-            if (!landing && quiet && since > Duration::from_millis(300)) || since > Duration::from_secs(300) {
+            if (!autopilot_busy && quiet && since > Duration::from_millis(300)) || since > Duration::from_secs(300) {
                 break;
             }
         }
@@ -1180,8 +1182,12 @@ impl Sitl<'_> {
                     self.status_text(mav::MavSeverity::MAV_SEVERITY_WARNING, "Failsafe: offboard lost, holding");
                     self.set_mode(Mode::Hold, "offboard loss");
                     self.loss_hold_since = Some(self.now_ms);
-                    if self.phase == Phase::Acting {
-                        self.finish_action("offboard loss");
+                    match self.phase {
+                        Phase::Acting => self.finish_action("offboard loss"),
+                        // The failsafe took over while a decision was pending: the episode
+                        // cannot go on under the policy.
+                        Phase::Await => self.end_episode(),
+                        _ => {}
                     }
                 }
                 (_, Mode::Hold) => {

@@ -120,6 +120,12 @@ impl MotionSink for BridgeSink {
             // Nothing flies: nothing to hold.
             return Ok(());
         }
+        if let Some(mode) = s.mode.filter(|m| *m != FlightMode::External) {
+            // The autopilot has taken over (a failsafe's hold or landing, an operator): a hold
+            // from here must not override it — a LOITER would abort a failsafe landing.
+            tracing::warn!(mode = %mode.label(self.bridge.autopilot()), "not holding: the vehicle is not under external control");
+            return Ok(());
+        }
         self.bridge.hold().map_err(|e| SinkError(e.to_string()))
     }
 
