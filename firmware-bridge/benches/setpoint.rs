@@ -4,12 +4,19 @@
 //! with signing off and on, so `signed / unsigned` is a ratio measured in the same run.
 //!
 //! Groups (ids as the suite reads them): `setpoint_encode/{unsigned,signed}` and
-//! `setpoint_udp/{unsigned,signed}` (send → received by the socket).
+//! `setpoint_udp/{unsigned,signed}` (send → received by the socket), in wall-clock
+//! time, and the same in CPU time of the process (`setpoint_encode_cpu/…`,
+//! `setpoint_udp_cpu/…`, see `common/`) — the source of the suite's signed / unsigned
+//! ratios, since on a busy machine the wall clock also counts waiting for a core.
 
 use aerodpo_bridge::dialect::MavMessage;
 use aerodpo_bridge::{BodyVelocity, Setpoint};
 use aerodpo_core::Ned;
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+mod common;
+
+use common::CpuTime;
+use criterion::measurement::Measurement;
+use criterion::{BenchmarkId, Criterion, Throughput};
 use mavlink::{MavConnection, MavHeader, SigningConfig, SigningData};
 use std::hint::black_box;
 use std::net::UdpSocket;
@@ -29,10 +36,10 @@ fn header(sequence: u8) -> MavHeader {
     MavHeader { system_id: 245, component_id: 191, sequence }
 }
 
-fn encode(c: &mut Criterion) {
+fn encode<M: Measurement>(c: &mut Criterion<M>, group: &str) {
     let sps = setpoints();
     let signing = SigningData::from_config(SigningConfig::new(KEY, 1, true, false));
-    let mut g = c.benchmark_group("setpoint_encode");
+    let mut g = c.benchmark_group(group);
     g.throughput(Throughput::Elements(1));
     for signed in [false, true] {
         let id = BenchmarkId::from_parameter(if signed { "signed" } else { "unsigned" });
@@ -56,12 +63,12 @@ fn encode(c: &mut Criterion) {
     g.finish();
 }
 
-fn udp(c: &mut Criterion) {
+fn udp<M: Measurement>(c: &mut Criterion<M>, group: &str) {
     let sps = setpoints();
     let rx = UdpSocket::bind("127.0.0.1:0").expect("bind a loopback receiver");
     rx.set_read_timeout(Some(Duration::from_secs(2))).expect("read timeout");
     let port = rx.local_addr().expect("receiver address").port();
-    let mut g = c.benchmark_group("setpoint_udp");
+    let mut g = c.benchmark_group(group);
     g.throughput(Throughput::Elements(1));
     for signed in [false, true] {
         let mut conn =
@@ -87,9 +94,16 @@ fn udp(c: &mut Criterion) {
     g.finish();
 }
 
-fn config() -> Criterion {
-    Criterion::default().warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2))
+fn config<M: Measurement>(c: Criterion<M>) -> Criterion<M> {
+    c.warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2)).configure_from_args()
 }
 
-criterion_group! { name = benches; config = config(); targets = encode, udp }
-criterion_main!(benches);
+fn main() {
+    let mut wall = config(Criterion::default());
+    encode(&mut wall, "setpoint_encode");
+    udp(&mut wall, "setpoint_udp");
+    let mut cpu = config(Criterion::default().with_measurement(CpuTime));
+    encode(&mut cpu, "setpoint_encode_cpu");
+    udp(&mut cpu, "setpoint_udp_cpu");
+    wall.final_summary();
+}

@@ -6,7 +6,7 @@
 //! so the fast path's prompt-prefix reuse is what it is in flight.
 //!
 //! Each is measured twice: group `decision` in wall-clock time (the latency), and
-//! group `decision_cpu` in CPU time of the process ([`CpuTime`]) — on a shared
+//! group `decision_cpu` in CPU time of the process ([`common::CpuTime`]) — on a shared
 //! machine the wall clock also counts the time spent waiting for a core, the CPU
 //! time does not, so the same-run ratios the suite reports (fast / plain per form,
 //! Q8_0 / F16 and Q4_K_M / F16 per path) are taken from `decision_cpu`.
@@ -22,8 +22,11 @@
 
 use aerodpo_core::{DirectionHint, UserTurn};
 use aerodpo_runtime::{DecodeMode, LlamaConfig, LlamaPolicy, Observation, Policy};
-use criterion::measurement::{Measurement, ValueFormatter};
-use criterion::{BenchmarkId, Criterion, Throughput};
+mod common;
+
+use common::CpuTime;
+use criterion::measurement::Measurement;
+use criterion::{BenchmarkId, Criterion};
 use std::hint::black_box;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -77,77 +80,6 @@ fn observations() -> Vec<Recorded> {
 fn env_u32(name: &str) -> Option<u32> {
     let v = std::env::var(name).ok()?;
     Some(v.parse().unwrap_or_else(|_| panic!("{name}={v:?} is not a number")))
-}
-
-/// CPU time of every thread of this process, ns (Linux `/proc/self/task/*/schedstat`,
-/// whose first field is the time the thread ran).
-fn process_cpu_ns() -> u64 {
-    let tasks = std::fs::read_dir("/proc/self/task").expect("/proc/self/task (CPU time needs Linux)");
-    tasks
-        .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("schedstat")).ok())
-        .filter_map(|s| s.split_whitespace().next()?.parse::<u64>().ok())
-        .sum()
-}
-
-/// A criterion measurement of process CPU time (all threads), in ns.
-struct CpuTime;
-
-impl Measurement for CpuTime {
-    type Intermediate = u64;
-    type Value = u64;
-    fn start(&self) -> u64 {
-        process_cpu_ns()
-    }
-    fn end(&self, i: u64) -> u64 {
-        process_cpu_ns().saturating_sub(i)
-    }
-    fn add(&self, a: &u64, b: &u64) -> u64 {
-        a + b
-    }
-    fn zero(&self) -> u64 {
-        0
-    }
-    fn to_f64(&self, v: &u64) -> f64 {
-        *v as f64
-    }
-    fn formatter(&self) -> &dyn ValueFormatter {
-        &CpuFormatter
-    }
-}
-
-/// Formats CPU nanoseconds like criterion's wall-time formatter, marked "cpu".
-struct CpuFormatter;
-
-impl CpuFormatter {
-    fn unit(typical_ns: f64) -> (f64, &'static str) {
-        if typical_ns < 1e3 {
-            (1.0, "ns cpu")
-        } else if typical_ns < 1e6 {
-            (1e3, "µs cpu")
-        } else if typical_ns < 1e9 {
-            (1e6, "ms cpu")
-        } else {
-            (1e9, "s cpu")
-        }
-    }
-}
-
-impl ValueFormatter for CpuFormatter {
-    fn scale_values(&self, typical: f64, values: &mut [f64]) -> &'static str {
-        let (d, unit) = Self::unit(typical);
-        values.iter_mut().for_each(|v| *v /= d);
-        unit
-    }
-    fn scale_throughputs(&self, _typical: f64, t: &Throughput, values: &mut [f64]) -> &'static str {
-        let n = match *t {
-            Throughput::Bytes(n) | Throughput::BytesDecimal(n) | Throughput::Elements(n) => n as f64,
-        };
-        values.iter_mut().for_each(|v| *v = n * 1e9 / *v);
-        "/s cpu"
-    }
-    fn scale_for_machines(&self, _values: &mut [f64]) -> &'static str {
-        "ns"
-    }
 }
 
 fn decision<M: Measurement>(c: &mut Criterion<M>, group: &str) {
