@@ -167,6 +167,10 @@ impl VehicleStateSource for BridgeSink {
         let pose: Pose = s.pose().ok_or_else(|| SinkError("no position from the vehicle yet".into()))?;
         Ok(VehicleState { pose, time_s: self.bridge.clock().now().as_secs_f64() })
     }
+
+    fn link_lost(&self) -> Option<String> {
+        self.bridge.fc_lost().then(|| "flight controller heartbeat lost".to_string())
+    }
 }
 
 #[cfg(test)]

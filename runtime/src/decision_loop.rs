@@ -65,6 +65,13 @@ pub trait MotionSink: Sync {
 pub trait VehicleStateSource {
     /// The latest state.
     fn vehicle_state(&self) -> Result<VehicleState, SinkError>;
+
+    /// Why the link to the vehicle is lost, if it is (the default: never). The loop checks
+    /// it while it waits for a frame: a simulated clock whose simulator died stands still,
+    /// and only a wall-clock bound (the bridge's link-silence timeout) can tell.
+    fn link_lost(&self) -> Option<String> {
+        None
+    }
 }
 
 /// The mission: a target and its description.
@@ -451,7 +458,12 @@ fn episode_body<P: Policy, F: FrameSource, S: MotionSink, V: VehicleStateSource>
                     (view.header().seq, out.map_err(|e| e.to_string()), took)
                 });
                 match r {
-                    Ok(None) if clock.now() < frame_deadline && !cancel.load(Ordering::Relaxed) => continue,
+                    Ok(None) if clock.now() < frame_deadline && !cancel.load(Ordering::Relaxed) => {
+                        if let Some(why) = vehicle.link_lost() {
+                            return Err(SinkOrLoop::Sink(SinkError(format!("while waiting for a frame: {why}"))));
+                        }
+                        continue;
+                    }
                     r => break r,
                 }
             };

@@ -521,3 +521,43 @@ fn a_vehicle_that_ends_the_mission_ends_the_loop_with_every_step_kept() {
     let moved = r.steps.iter().filter(|s| matches!(s.outcome, StepOutcome::Moved { .. })).count();
     assert_eq!(moved, 2, "{:?}", r.steps.iter().map(|s| s.outcome).collect::<Vec<_>>());
 }
+
+/// A vehicle whose link is lost (its simulator died: the simulated clock stands still).
+struct Lost(RecordingVehicle);
+
+impl MotionSink for Lost {
+    fn submit(&self, m: &MotionPrimitive) -> Result<(), SinkError> {
+        self.0.submit(m)
+    }
+    fn hold(&self) -> Result<(), SinkError> {
+        self.0.hold()
+    }
+    fn land(&self) -> Result<(), SinkError> {
+        self.0.land()
+    }
+    fn wait_settled(&self, t: Duration) -> Result<bool, SinkError> {
+        self.0.wait_settled(t)
+    }
+}
+
+impl VehicleStateSource for Lost {
+    fn vehicle_state(&self) -> Result<VehicleState, SinkError> {
+        self.0.vehicle_state()
+    }
+    fn link_lost(&self) -> Option<String> {
+        Some("flight controller heartbeat lost".into())
+    }
+}
+
+#[test]
+fn a_lost_link_ends_a_frame_wait_on_a_frozen_clock() {
+    let mut frames = IceoryxFrameSource::open(&service("lost"), None).unwrap();
+    let mut p = policy();
+    let v = Lost(RecordingVehicle::new(Pose::default()));
+    // The clock never moves: without the link check this wait would never end.
+    let clock = ManualClock::new();
+    let r = run_episode(&mut p, &mut frames, &v, &v, &mission(), &limits(), &clock, &AtomicBool::new(false)).unwrap();
+    assert_eq!(r.end, EndReason::VehicleEnded);
+    assert!(r.vehicle_error.as_deref().unwrap().contains("heartbeat lost"), "{:?}", r.vehicle_error);
+    assert_eq!(r.frame_timeouts, 0);
+}
