@@ -18,6 +18,7 @@ import argparse
 import json
 import math
 import os
+import resource
 import subprocess
 import sys
 import time
@@ -32,19 +33,33 @@ def main():
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (and RAYON_NUM_THREADS for candle)")
     ap.add_argument("--candle", help="path of the aerodpo-train binary to time first")
     ap.add_argument("--unfused", action="store_true", help="also time candle's plain op path (step-bench --unfused)")
+    ap.add_argument("--cpu-time", action="store_true",
+                    help="also report CPU seconds per step (robust on a shared, loaded machine): torch's from "
+                         "process_time around each step, candle's from the child's rusage of a run with --steps "
+                         "minus a run with 0 timed steps (setup and warm-up cancel out)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args()
 
     layout = {"prefix_len": 3, "suffix_len": 35, "action_rows": 9 * a.batch_size}
     candle = candle_unfused = None
 
-    def run_candle(extra):
+    def candle_once(extra, steps):
         env = dict(os.environ, RAYON_NUM_THREADS=str(a.threads))
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         out = subprocess.run(
             [a.candle, "step-bench", "--config", a.config, "--batch-size", str(a.batch_size),
-             "--steps", str(a.steps), "--json"] + extra,
+             "--steps", str(steps), "--json"] + extra,
             env=env, check=True, capture_output=True, text=True)
-        return json.loads(out.stdout.strip().splitlines()[-1])
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+        return json.loads(out.stdout.strip().splitlines()[-1]), cpu
+
+    def run_candle(extra):
+        res, cpu = candle_once(extra, a.steps)
+        if a.cpu_time and a.steps > 0:
+            _, base = candle_once(extra, 0)
+            res["step_cpu_s_mean"] = (cpu - base) / a.steps
+        return res
 
     if a.candle:
         candle = run_candle([])
@@ -164,8 +179,10 @@ def main():
     rows = torch.tensor([b * L + L - per - 1 + i for b in range(B) for i in range(per)])
     targets = torch.randint(0, vocab, (rows.numel(),), generator=g)
     times = []
+    cpu_times = []
     for i in range(a.steps + 2):
         t0 = time.perf_counter()
+        c0 = time.process_time()
         opt.zero_grad(set_to_none=True)
         loss = m(px, pre, suf, rows, targets)
         loss.backward()
@@ -173,12 +190,17 @@ def main():
         opt.step()
         if i >= 2:
             times.append(time.perf_counter() - t0)
+            cpu_times.append(time.process_time() - c0)
     times.sort()
     med = times[len(times) // 2]
     res = {"impl": "torch", "torch": torch.__version__, "config": a.config, "params": params,
            "batch_size": B, "steps": a.steps, "threads": a.threads, "step_s_median": med,
            "step_s_min": times[0], "samples_per_s": B / med}
+    if a.cpu_time:
+        res["step_cpu_s_mean"] = sum(cpu_times) / len(cpu_times)
     report = {"torch": res, "candle": candle, "candle_unfused": candle_unfused}
+    if a.cpu_time and candle:
+        report["candle_over_torch_cpu"] = candle["step_cpu_s_mean"] / res["step_cpu_s_mean"]
     if candle:
         report["candle_over_torch"] = candle["step_s_median"] / med
     if candle_unfused:
@@ -193,6 +215,8 @@ def main():
                       f"{r['samples_per_s']:.1f} samples/s")
         if candle:
             print(f"candle / torch = {report['candle_over_torch']:.2f}")
+        if a.cpu_time and candle:
+            print(f"candle / torch (CPU seconds per step) = {report['candle_over_torch_cpu']:.2f}")
         if candle_unfused:
             print(f"candle (unfused) / torch = {report['candle_unfused_over_torch']:.2f}")
 
