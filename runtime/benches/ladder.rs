@@ -26,9 +26,10 @@ use std::time::Instant;
 /// Decision latency of one model directory on seeded observations (JSON on stdout).
 #[derive(Parser)]
 struct Args {
-    /// Model directory (model.gguf, mmproj.gguf).
+    /// Model directory (model.gguf, mmproj.gguf). Required, except when run by `cargo test
+    /// --benches` (no arguments), which only checks that the target starts.
     #[arg(long)]
-    model: PathBuf,
+    model: Option<PathBuf>,
     /// View size, px (the mosaic is VIEW × 2·VIEW).
     #[arg(long, default_value_t = 384)]
     view: u32,
@@ -107,6 +108,13 @@ fn sched_ns() -> Option<(u64, u64)> {
 
 fn main() -> Result<()> {
     let a = Args::parse();
+    let Some(model) = a.model.clone() else {
+        if a.bench {
+            bail!("--model is required");
+        }
+        eprintln!("ladder: nothing to measure without --model (see scripts/ladder)");
+        return Ok(());
+    };
     if a.n == 0 {
         bail!("--n must be at least 1");
     }
@@ -122,7 +130,7 @@ fn main() -> Result<()> {
         ..LlamaConfig::default()
     };
     let t = Instant::now();
-    let mut policy = LlamaPolicy::load(&a.model, &cfg).with_context(|| format!("loading {}", a.model.display()))?;
+    let mut policy = LlamaPolicy::load(&model, &cfg).with_context(|| format!("loading {}", model.display()))?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
     policy.set_expected_size(None);
     let obs = synthetic_observations(a.seed, a.warmup + a.n, a.view);
@@ -133,7 +141,7 @@ fn main() -> Result<()> {
         let turn = UserTurn::new(o.hint, o.description)?;
         let ob = Observation::new(&o.rgb, o.width, o.height, &turn)?;
         let s0 = sched_ns();
-        let out = policy.decide(&ob).with_context(|| format!("decision {i} of {}", a.model.display()))?;
+        let out = policy.decide(&ob).with_context(|| format!("decision {i} of {}", model.display()))?;
         let s1 = sched_ns();
         eprintln!("decision {}/{}: {:.1} ms", i + 1, obs.len(), out.timings.total_ms);
         prompt_tokens = out.prompt_tokens;
@@ -148,7 +156,7 @@ fn main() -> Result<()> {
     let q = |f: fn(&StageTimings) -> f64| quantiles(&timings.iter().map(f).collect::<Vec<_>>());
     let (tn, tb) = policy.threads();
     let r = Report {
-        model: a.model.display().to_string(),
+        model: model.display().to_string(),
         view: a.view,
         mosaic: [a.view, 2 * a.view],
         path: a.path,
