@@ -1,6 +1,7 @@
 //! candle speed of the tiny VLA: one inference forward (logits at the action
 //! positions of one observation) and one training step (forward + backward +
-//! AdamW) on a batch of 8, for `configs/fixture.toml` and `configs/tiny.toml`.
+//! AdamW) on a batch of 8, with the fused training ops and with candle's plain
+//! op compositions, for `configs/fixture.toml` and `configs/tiny.toml`.
 
 use aerodpo_trainer::llama::Tokenizer;
 use aerodpo_trainer::train::{action_loss, ActionBatch};
@@ -27,12 +28,18 @@ fn bench(c: &mut Criterion) {
             b.iter(|| aerodpo_trainer::train::action_logits(&vm.model, &one).unwrap());
         });
         let mut opt = AdamW::new(vm.varmap.all_vars(), ParamsAdamW { lr: 1e-4, ..Default::default() }).unwrap();
-        g.bench_function("train_step_8", |b| {
-            b.iter(|| {
-                let loss = action_loss(&vm.model, &batch).unwrap();
-                opt.backward_step(&loss).unwrap();
+        // The fused one-node ops (default) and candle's plain compositions they
+        // replace (same values and gradients), measured side by side.
+        for (label, fused) in [("train_step_8", true), ("train_step_8_plain_ops", false)] {
+            aerodpo_trainer::model::ops::set_fused(fused);
+            g.bench_function(label, |b| {
+                b.iter(|| {
+                    let loss = action_loss(&vm.model, &batch).unwrap();
+                    opt.backward_step(&loss).unwrap();
+                });
             });
-        });
+        }
+        aerodpo_trainer::model::ops::set_fused(true);
         g.finish();
     }
 }
