@@ -247,7 +247,13 @@ fn a_policy_stall_past_the_simulated_deadline_at_4x_holds_then_lands() {
     let (held, landed) = (s["held_at_s"].as_f64().unwrap(), s["landed_at_s"].as_f64().unwrap());
     // The hold at the deadline, the landing a stall-landing later, on the simulated clock
     // (each noticed at the first telemetry past it)...
-    assert!(held >= t0 + 1.0 && landed >= t0 + 3.0 && landed > held, "from {t0} s: held {held} s, landed {landed} s");
+    // (Times are whole milliseconds of the flight controller's clock written as seconds: compare
+    // with a tolerance far below that resolution, so 3.64 + 3.0 vs 6.64 is not a float artefact.)
+    let eps = 1e-6;
+    assert!(
+        held >= t0 + 1.0 - eps && landed >= t0 + 3.0 - eps && landed > held,
+        "from {t0} s: held {held} s, landed {landed} s"
+    );
     assert!(s["decision_clock_ms"].as_f64().unwrap() >= 3000.0, "{s}");
     // ...which ran ahead of the wall clock: the whole decision took less wall time than the
     // deadline plus the stall landing.
