@@ -22,6 +22,9 @@
 
 use aerodpo_core::{DirectionHint, UserTurn};
 use aerodpo_runtime::{DecodeMode, LlamaConfig, LlamaPolicy, Observation, Policy};
+// The CPU-time measurement lives with the firmware bridge's benches (below the runtime in
+// the crate arrows); one file serves both crates.
+#[path = "../../firmware-bridge/benches/common/mod.rs"]
 mod common;
 
 use common::CpuTime;

@@ -1,7 +1,7 @@
 //! Process CPU time as a criterion measurement, for benches on a shared machine:
 //! the wall clock also counts the time a thread waits for a busy core, the CPU
-//! time does not. (The same file is in `runtime/benches/common/`; a bench's
-//! support code stays inside its own crate.)
+//! time does not. (The runtime's decision bench includes this same file by path, so the
+//! measurement is written once.)
 
 use criterion::measurement::{Measurement, ValueFormatter};
 use criterion::Throughput;
