@@ -60,6 +60,21 @@ fn once_prints_a_decision_with_stage_timings() {
         .unwrap();
     assert_eq!(bad.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("/nonexistent/m.png"));
+    // A context too small for the prompt (144 image tokens + text) is an error saying so;
+    // one below llama.cpp's minimum is refused before loading.
+    for (ctx, says) in [("100", "context holds 100"), ("32", "n_ctx 32")] {
+        let small = fly()
+            .args(["once", "--model"])
+            .arg(fixture_dir())
+            .arg("--image")
+            .arg(&png)
+            .args(["--object", "x", "--bearing-deg", "0", "--threads", "1", "--context", ctx])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&small.stderr);
+        assert_eq!(small.status.code(), Some(1), "{err}");
+        assert!(err.contains(says), "--context {ctx}: {err}");
+    }
 }
 
 #[test]

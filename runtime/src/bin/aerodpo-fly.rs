@@ -131,6 +131,10 @@ struct ModelArgs {
     /// Layers offloaded to the GPU (needs a `cuda` build).
     #[arg(long, default_value_t = 0)]
     gpu_layers: u32,
+    /// Context size in tokens (capped at the model's trained context). The prompt at
+    /// 384 px views (2304 image tokens) needs more than the default.
+    #[arg(long, default_value_t = LlamaConfig::default().n_ctx)]
+    context: u32,
     /// LoRA scale for one adapter file, NAME=SCALE (repeatable; default 1.0).
     #[arg(long, value_parser = parse_scale)]
     adapter_scale: Vec<(String, f32)>,
@@ -159,6 +163,7 @@ impl ModelArgs {
             n_threads: self.threads,
             n_threads_batch: self.threads_batch,
             n_gpu_layers: self.gpu_layers,
+            n_ctx: self.context,
             adapter_scales: self.adapter_scale.iter().cloned().collect::<BTreeMap<_, _>>(),
             mode: if self.plain { DecodeMode::Plain } else { DecodeMode::Fast },
             batch_forced: self.batch_forced,
