@@ -136,6 +136,14 @@ pub struct EvalReport {
 }
 
 impl EvalReport {
+    /// The one-line summary the CLIs print: `SR … OSR … SPL … NE … m CR … NCF …`.
+    pub fn summary_line(&self) -> String {
+        format!(
+            "SR {:.3} OSR {:.3} SPL {:.3} NE {:.1} m CR {:.3} NCF {:.3}",
+            self.sr, self.osr, self.spl, self.ne, self.cr, self.ncf
+        )
+    }
+
     /// Aggregates the results of one split.
     pub fn from_results(split: Split, results: &[EpisodeResult]) -> EvalReport {
         let all = Rates::of(results);

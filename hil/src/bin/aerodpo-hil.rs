@@ -339,17 +339,12 @@ fn run(a: RunArgs) -> Result<()> {
     }
     let r = &rep.report;
     println!(
-        "{} on {} through HIL ({} episodes, speed {:?}): SR {:.3} OSR {:.3} SPL {:.3} NE {:.1} m CR {:.3} NCF {:.3}",
+        "{} on {} through HIL ({} episodes, speed {:?}): {}",
         rep.model.display(),
         split,
         r.episodes,
         rep.speed,
-        r.sr,
-        r.osr,
-        r.spl,
-        r.ne,
-        r.cr,
-        r.ncf
+        r.summary_line()
     );
     for e in &rep.episodes {
         let res = e.result.map(|r| format!("{:?} after {} steps, NE {:.1} m", r.end, r.steps, r.ne_m));

@@ -334,16 +334,11 @@ fn fly(policy: PolicyName, split: Split, episodes: u32, json: bool, plot: Option
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "{} on {} ({} episodes): SR {:.3} OSR {:.3} SPL {:.3} NE {:.1} m CR {:.3} NCF {:.3}",
+            "{} on {} ({} episodes): {}",
             make_pilot(policy).name(),
             split,
             report.episodes,
-            report.sr,
-            report.osr,
-            report.spl,
-            report.ne,
-            report.cr,
-            report.ncf
+            report.summary_line()
         );
         println!("  easy: {:?}\n  hard: {:?}\n  ncf: {:?}", report.easy, report.hard, report.ncf_breakdown);
     }

@@ -801,17 +801,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
                 println!(
-                    "{} on {} routes {start}..{} ({} episodes): SR {:.3} OSR {:.3} SPL {:.3} NE {:.1} m CR {:.3} NCF {:.3} ({:.1} ms/decision)",
+                    "{} on {} routes {start}..{} ({} episodes): {} ({:.1} ms/decision)",
                     name,
                     split,
                     start + n,
                     report.episodes,
-                    report.sr,
-                    report.osr,
-                    report.spl,
-                    report.ne,
-                    report.cr,
-                    report.ncf,
+                    report.summary_line(),
                     decide_ms / decisions.max(1) as f64
                 );
                 println!("  easy: {:?}\n  hard: {:?}\n  ncf: {:?}", report.easy, report.hard, report.ncf_breakdown);
