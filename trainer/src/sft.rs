@@ -67,6 +67,11 @@ pub struct SftOptions {
     /// a policy that never stops cannot succeed.
     #[serde(default = "one")]
     pub land_repeat: usize,
+    /// Probability that a training sample is shown without its direction hint
+    /// (modality dropout, see [`hint_dropped`]); 0 keeps every hint. Validation
+    /// samples always keep theirs.
+    #[serde(default)]
+    pub hint_dropout: f64,
 }
 
 fn one() -> usize {
@@ -91,6 +96,7 @@ impl Default for SftOptions {
             val_every_route: 10,
             val_max: 64,
             land_repeat: 1,
+            hint_dropout: 0.0,
         }
     }
 }
@@ -116,6 +122,9 @@ impl SftOptions {
         }
         if self.grad_clip.is_nan() || self.grad_clip <= 0.0 || self.checkpoint_every == 0 {
             return bad("--grad-clip must be > 0 and --checkpoint-every ≥ 1");
+        }
+        if !(0.0..1.0).contains(&self.hint_dropout) {
+            return bad("--hint-dropout must be in [0, 1)");
         }
         Ok(())
     }
@@ -332,9 +341,27 @@ pub fn batch_indices(n: usize, batch: usize, seed: u64, step: u64) -> Vec<usize>
     out
 }
 
-fn observation(s: &Sample) -> Result<Observation, DataError> {
+fn observation(s: &Sample, drop_hint: bool) -> Result<Observation, DataError> {
     let (rgb, width, height) = s.decode_rgb()?;
-    Ok(Observation { rgb, width, height, hint: s.hint, description: s.description.clone() })
+    let hint = if drop_hint { aerodpo_core::DirectionHint::Here } else { s.hint };
+    Ok(Observation { rgb, width, height, hint, description: s.description.clone() })
+}
+
+/// Which samples of step `step` lose their direction hint: position `j` of the
+/// batch does when the `j`-th uniform draw of `ChaCha8(seed, step)` is below
+/// `p`. A pure function of (seed, step), so a resumed run drops exactly the
+/// hints an uninterrupted one would. The prompt then reads `Fly and find the
+/// target. …` (the hint text of [`aerodpo_core::DirectionHint::Here`] is empty)
+/// and the label stays the expert's: the model has to find the target in the
+/// image instead of reading the direction off the text, which is what its stop
+/// and its bearing need when the hint alone does not decide the action.
+pub fn hint_dropped(batch: usize, seed: u64, step: u64, p: f64) -> Vec<bool> {
+    use rand::Rng;
+    if p <= 0.0 {
+        return vec![false; batch];
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step.rotate_left(17) ^ 0x68_69_6e_74);
+    (0..batch).map(|_| rng.gen::<f64>() < p).collect()
 }
 
 /// Builds the batch of `idx`.
@@ -345,11 +372,24 @@ pub fn make_batch(
     idx: &[usize],
     dev: &Device,
 ) -> Result<ActionBatch, SftError> {
+    make_batch_dropping(model, tok, samples, idx, &[], dev)
+}
+
+/// [`make_batch`] where `drop_hint[j]` (missing: false) removes the direction
+/// hint of the `j`-th sample.
+pub fn make_batch_dropping(
+    model: &crate::TinyVla,
+    tok: &Tokenizer,
+    samples: &[Sample],
+    idx: &[usize],
+    drop_hint: &[bool],
+    dev: &Device,
+) -> Result<ActionBatch, SftError> {
     let mut obs = Vec::with_capacity(idx.len());
     let mut acts = Vec::with_capacity(idx.len());
-    for &i in idx {
+    for (j, &i) in idx.iter().enumerate() {
         let s = &samples[i];
-        let o = observation(s).map_err(|e| SftError::Sample {
+        let o = observation(s, drop_hint.get(j).copied().unwrap_or(false)).map_err(|e| SftError::Sample {
             index: i,
             route: s.route,
             step: s.step,
@@ -552,7 +592,8 @@ pub fn run(
     while state.step < o.steps {
         let t0 = std::time::Instant::now();
         let idx = batch_indices(train.len(), o.batch_size, o.seed, state.step);
-        let batch = make_batch(&vm.model, &tok, &train, &idx, dev)?;
+        let drop = hint_dropped(idx.len(), o.seed, state.step, o.hint_dropout);
+        let batch = make_batch_dropping(&vm.model, &tok, &train, &idx, &drop, dev)?;
         let loss = action_loss(&vm.model, &batch)?;
         let lv = loss.to_scalar::<f32>()?;
         if !lv.is_finite() {
@@ -712,5 +753,20 @@ mod tests {
         assert!(seen.iter().all(|&c| c == 2), "{seen:?}");
         assert_eq!(batch_indices(n, 4, 5, 3), batch_indices(n, 4, 5, 3));
         assert_ne!(batch_indices(n, 4, 5, 0), batch_indices(n, 4, 6, 0));
+    }
+
+    #[test]
+    fn hint_dropout_is_seeded_and_near_its_rate() {
+        assert_eq!(hint_dropped(8, 3, 10, 0.0), vec![false; 8]);
+        assert_eq!(hint_dropped(8, 3, 10, 0.3), hint_dropped(8, 3, 10, 0.3));
+        assert_ne!(
+            (0..20).map(|s| hint_dropped(8, 3, s, 0.3)).collect::<Vec<_>>(),
+            (0..20).map(|s| hint_dropped(8, 4, s, 0.3)).collect::<Vec<_>>()
+        );
+        let dropped: usize = (0..500).map(|s| hint_dropped(8, 1, s, 0.25).iter().filter(|&&d| d).count()).sum();
+        let rate = dropped as f64 / 4000.0;
+        assert!((0.22..0.28).contains(&rate), "rate {rate}");
+        let bad = SftOptions { hint_dropout: 1.0, ..Default::default() };
+        assert!(bad.validate().is_err());
     }
 }

@@ -265,6 +265,11 @@ enum Cmd {
         /// Use every training sample whose action is a stop (LAND) this many times per epoch.
         #[arg(long, default_value_t = 1)]
         land_repeat: usize,
+        /// Show each training sample without its direction hint with this
+        /// probability (modality dropout; seeded, resumable). The label stays the
+        /// expert's, so the model must find the target in the image.
+        #[arg(long, default_value_t = 0.0)]
+        hint_dropout: f64,
         /// Storage of the exported GGUF matrices: f32 or f16.
         #[arg(long, default_value = "f16")]
         dtype: ExportDType,
@@ -623,6 +628,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             val_every_route,
             val_max,
             land_repeat,
+            hint_dropout,
             dtype,
             json,
         } => {
@@ -646,6 +652,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 val_every_route,
                 val_max,
                 land_repeat: land_repeat.max(1),
+                hint_dropout,
                 ..Default::default()
             };
             let bar = progress(steps, "sft");
