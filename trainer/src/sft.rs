@@ -360,7 +360,8 @@ pub fn hint_dropped(batch: usize, seed: u64, step: u64, p: f64) -> Vec<bool> {
     if p <= 0.0 {
         return vec![false; batch];
     }
-    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step.rotate_left(17) ^ 0x68_69_6e_74);
+    let mut rng =
+        ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step.rotate_left(17) ^ 0x68_69_6e_74);
     (0..batch).map(|_| rng.gen::<f64>() < p).collect()
 }
 

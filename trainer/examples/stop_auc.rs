@@ -1,0 +1,77 @@
+//! How well a checkpoint ranks stops: for every sample of a demonstration
+//! directory, the log-probability of the stop `00 49 49 LAND` with the sample's
+//! hint and without it, and the ROC AUC of that score against the label
+//! (threshold-free: 0.5 = the stop is not seen at all).
+//!
+//! `cargo run -p aerodpo-trainer --example stop_auc -- CKPT DATA_DIR [MAX]`
+use aerodpo_trainer::{checkpoint, demos, llama::Tokenizer, obs::Observation, train};
+use candle_core::Device;
+
+fn auc(scores: &[(f32, bool)]) -> f64 {
+    let mut v = scores.to_vec();
+    v.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut rank_sum, mut n_pos) = (0f64, 0f64);
+    for (i, (_, y)) in v.iter().enumerate() {
+        if *y {
+            rank_sum += (i + 1) as f64;
+            n_pos += 1.0;
+        }
+    }
+    let n_neg = v.len() as f64 - n_pos;
+    if n_pos == 0.0 || n_neg == 0.0 {
+        return f64::NAN;
+    }
+    (rank_sum - n_pos * (n_pos + 1.0) / 2.0) / (n_pos * n_neg)
+}
+
+fn main() -> anyhow::Result<()> {
+    let a: Vec<String> = std::env::args().collect();
+    if a.len() < 3 {
+        anyhow::bail!("usage: stop_auc CHECKPOINT DEMOS_DIR [MAX_SAMPLES]");
+    }
+    let dev = Device::Cpu;
+    let (cfg, vm) = checkpoint::load(std::path::Path::new(&a[1]), &dev)?;
+    let tok = Tokenizer::for_config(&cfg)?;
+    let mut samples = demos::read_dir(std::path::Path::new(&a[2]))?;
+    if let Some(m) = a.get(3) {
+        samples.truncate(m.parse()?);
+    }
+    let (mut with, mut without) = (Vec::new(), Vec::new());
+    for chunk in samples.chunks(16) {
+        for drop in [false, true] {
+            let obs = chunk
+                .iter()
+                .map(|s| {
+                    let (rgb, width, height) = s.decode_rgb()?;
+                    let hint = if drop { aerodpo_core::DirectionHint::Here } else { s.hint };
+                    Ok(Observation { rgb, width, height, hint, description: s.description.clone() })
+                })
+                .collect::<anyhow::Result<Vec<Observation>>>()?;
+            let acts = vec!["00 49 49 LAND".to_string(); chunk.len()];
+            let b = train::ActionBatch::new(&vm.model, &tok, &obs, &acts, &dev)?;
+            let lp = train::action_logps(&vm.model, &b)?.to_vec1::<f32>()?;
+            for (s, l) in chunk.iter().zip(lp) {
+                let y = s.action.ends_with("LAND");
+                if drop {
+                    without.push((l, y))
+                } else {
+                    with.push((l, y))
+                }
+            }
+        }
+    }
+    let mean = |v: &[(f32, bool)], y: bool| {
+        let f: Vec<f32> = v.iter().filter(|p| p.1 == y).map(|p| p.0).collect();
+        f.iter().sum::<f32>() / f.len().max(1) as f32
+    };
+    println!(
+        "samples {} stops {} | AUC with hint {:.3} without {:.3} | mean logp stop|stop {:.2} stop|move {:.2}",
+        with.len(),
+        with.iter().filter(|p| p.1).count(),
+        auc(&with),
+        auc(&without),
+        mean(&with, true),
+        mean(&with, false)
+    );
+    Ok(())
+}
