@@ -4,7 +4,7 @@
 //! (threshold-free: 0.5 = the stop is not seen at all).
 //!
 //! `cargo run -p aerodpo-trainer --example stop_auc -- CKPT DATA_DIR [MAX]`
-use aerodpo_trainer::{checkpoint, demos, llama::Tokenizer, obs::Observation, train};
+use aerodpo_trainer::{checkpoint, demos, infer, llama::Tokenizer, obs::Observation, sft, train, MAX_ACTION_TOKENS};
 use candle_core::Device;
 
 fn auc(scores: &[(f32, bool)]) -> f64 {
@@ -72,6 +72,50 @@ fn main() -> anyhow::Result<()> {
         auc(&without),
         mean(&with, true),
         mean(&with, false)
+    );
+    aux_errors(&vm.model, &tok, &samples, &dev)?;
+    Ok(())
+}
+
+/// Mean |Δ| of the distance and bearing bins of the auxiliary answer.
+fn aux_errors(
+    model: &aerodpo_trainer::TinyVla,
+    tok: &Tokenizer,
+    samples: &[demos::Sample],
+    dev: &Device,
+) -> anyhow::Result<()> {
+    let with: Vec<&demos::Sample> = samples.iter().filter(|s| s.target_frd_m.is_some()).take(100).collect();
+    if with.is_empty() {
+        return Ok(());
+    }
+    let bins = |t: &str| -> Vec<f64> { t.split(' ').take(3).filter_map(|x| x.parse().ok()).collect() };
+    let truth: Vec<Vec<f64>> =
+        with.iter().map(|s| bins(&sft::aux_answer(s.target_frd_m.unwrap_or_default()))).collect();
+    let mean: Vec<f64> = (0..3).map(|k| truth.iter().map(|t| t[k]).sum::<f64>() / truth.len() as f64).collect();
+    let (mut err, mut base) = ([0f64; 3], [0f64; 3]);
+    for (s, t) in with.iter().zip(&truth) {
+        let (rgb, width, height) = s.decode_rgb()?;
+        let description = format!("{} {}", s.description, sft::AUX_QUESTION);
+        let o = Observation { rgb, width, height, hint: aerodpo_core::DirectionHint::Here, description };
+        let got = bins(&infer::greedy(model, tok, &o, MAX_ACTION_TOKENS, dev)?.text);
+        for k in 0..3 {
+            // Bearing bins wrap around (00 and 98 are both behind).
+            let d = (got.get(k).copied().unwrap_or(mean[k]) - t[k]).abs();
+            let m = (mean[k] - t[k]).abs();
+            let (d, m) = if k == 2 { (d.min(98.0 - d), m.min(98.0 - m)) } else { (d, m) };
+            err[k] += d / with.len() as f64;
+            base[k] += m / with.len() as f64;
+        }
+    }
+    println!(
+        "aux ({} samples): mean |error| distance {:.1} m (mean answer {:.1}), height {:.1} (mean {:.1}), bearing {:.1} bins (mean {:.1})",
+        with.len(),
+        err[0],
+        base[0],
+        err[1],
+        base[1],
+        err[2],
+        base[2]
     );
     Ok(())
 }

@@ -41,7 +41,8 @@ use aerodpo_core::{Decision, DirectionHint, Ned, UserTurn};
 use aerodpo_sim::pilot::EXPERT_LAND_RADIUS_M;
 use aerodpo_sim::{Catalog, EndReason, Episode, Expert, Pilot, Split, Status, LAND};
 use arrow_array::{
-    Array, ArrayRef, BinaryArray, BooleanArray, RecordBatch, StringArray, StructArray, UInt32Array, UInt8Array,
+    Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, RecordBatch, StringArray, StructArray, UInt32Array,
+    UInt8Array,
 };
 use arrow_schema::{DataType, Field, Fields, Schema};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -78,6 +79,10 @@ pub struct Sample {
     pub step: u32,
     /// Whether the state is a perturbed (recovery) state.
     pub perturbed: bool,
+    /// Where the target is seen from the vehicle, body frame: metres forward,
+    /// right and down (privileged; for auxiliary training tasks). `None` in
+    /// shards recorded before these columns existed.
+    pub target_frd_m: Option<[f32; 3]>,
 }
 
 impl Sample {
@@ -256,6 +261,9 @@ pub fn schema() -> Schema {
         Field::new("route", DataType::UInt32, false),
         Field::new("step", DataType::UInt32, false),
         Field::new("perturbed", DataType::Boolean, false),
+        Field::new("target_forward_m", DataType::Float32, true),
+        Field::new("target_right_m", DataType::Float32, true),
+        Field::new("target_down_m", DataType::Float32, true),
     ])
 }
 
@@ -282,6 +290,9 @@ pub fn write_shard(path: &Path, samples: &[Sample]) -> Result<(), DataError> {
         Arc::new(UInt32Array::from_iter_values(samples.iter().map(|s| s.route))),
         Arc::new(UInt32Array::from_iter_values(samples.iter().map(|s| s.step))),
         Arc::new(BooleanArray::from(samples.iter().map(|s| s.perturbed).collect::<Vec<_>>())),
+        Arc::new(Float32Array::from(samples.iter().map(|s| s.target_frd_m.map(|t| t[0])).collect::<Vec<_>>())),
+        Arc::new(Float32Array::from(samples.iter().map(|s| s.target_frd_m.map(|t| t[1])).collect::<Vec<_>>())),
+        Arc::new(Float32Array::from(samples.iter().map(|s| s.target_frd_m.map(|t| t[2])).collect::<Vec<_>>())),
     ];
     let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| io(path, e))?;
     let mut buf = Vec::new();
@@ -323,6 +334,14 @@ pub fn read_shard(path: &Path) -> Result<Vec<Sample>, DataError> {
         let route: &UInt32Array = column(&b, "route", path)?;
         let step: &UInt32Array = column(&b, "step", path)?;
         let pert: &BooleanArray = column(&b, "perturbed", path)?;
+        // Optional (absent in older shards); when present, all three or none.
+        let tgt: Vec<Option<&Float32Array>> = ["target_forward_m", "target_right_m", "target_down_m"]
+            .iter()
+            .map(|n| b.column_by_name(n).map(|_| column::<Float32Array>(&b, n, path)).transpose())
+            .collect::<Result<_, _>>()?;
+        if tgt.iter().any(Option::is_some) && tgt.iter().any(Option::is_none) {
+            return Err(corrupt("only some of the target_*_m columns are present".into()));
+        }
         for i in 0..b.num_rows() {
             if bytes.is_null(i) {
                 return Err(corrupt(format!("row {i} has no image bytes")));
@@ -341,10 +360,38 @@ pub fn read_shard(path: &Path) -> Result<Vec<Sample>, DataError> {
                 route: route.value(i),
                 step: step.value(i),
                 perturbed: pert.value(i),
+                target_frd_m: target_of(&tgt, i).map_err(|m| corrupt(format!("row {i}: {m}")))?,
             });
         }
     }
     Ok(out)
+}
+
+/// The target as seen from the episode's vehicle: body-frame forward, right
+/// and down offsets, m (the inverse of `Pose::body_to_ned`).
+pub fn target_frd(ep: &Episode) -> [f32; 3] {
+    let p = ep.pose();
+    let d = ep.route().target - p.position;
+    let (s, c) = p.yaw_rad.sin_cos();
+    [d.north * c + d.east * s, -d.north * s + d.east * c, d.down]
+}
+
+fn target_of(cols: &[Option<&Float32Array>], i: usize) -> Result<Option<[f32; 3]>, String> {
+    let mut v = [0f32; 3];
+    let mut nulls = 0;
+    for (k, c) in cols.iter().enumerate() {
+        match c {
+            None => return Ok(None),
+            Some(a) if a.is_null(i) => nulls += 1,
+            Some(a) => v[k] = a.value(i),
+        }
+    }
+    match nulls {
+        0 if v.iter().all(|x| x.is_finite()) => Ok(Some(v)),
+        0 => Err(format!("target offset {v:?} is not finite")),
+        3 => Ok(None),
+        _ => Err("target offset is partly null".into()),
+    }
 }
 
 /// The shard files of a directory, sorted by name.
@@ -430,6 +477,7 @@ pub fn record_route_with<'p>(
             route: index,
             step: ep.steps(),
             perturbed,
+            target_frd_m: Some(target_frd(ep)),
         });
         Ok(())
     };
@@ -625,4 +673,58 @@ pub fn record_with<'p>(
     let m = serde_json::json!({"options": opts, "shards": n_shards, "samples": samples, "perturbed": perturbed, "stops": stops});
     crate::fsutil::write_atomic(&mpath, m.to_string().as_bytes()).map_err(|e| io(&mpath, e))?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(i: u32, target: Option<[f32; 3]>) -> Sample {
+        Sample {
+            png: png_of(&[i as u8; 2 * 4 * 3], 2, 4).unwrap(),
+            hint: DirectionHint::ALL[i as usize % 8],
+            description: format!("object {i}"),
+            action: "12 49 60".into(),
+            split: "train".into(),
+            route: i,
+            step: i + 1,
+            perturbed: i.is_multiple_of(2),
+            target_frd_m: target,
+        }
+    }
+
+    #[test]
+    fn target_offsets_round_trip_and_older_shards_read_without_them() {
+        let t = tempfile::tempdir().unwrap();
+        let p = t.path().join(shard_name(0));
+        let v = vec![sample(0, Some([1.5, -2.0, 7.25])), sample(1, None)];
+        write_shard(&p, &v).unwrap();
+        assert_eq!(read_shard(&p).unwrap(), v);
+        // A shard from before the offset columns: the same samples, no offsets.
+        let full = read_parquet_batch(&p);
+        let old_schema = Arc::new(Schema::new(schema().fields()[..9].to_vec()));
+        let old = RecordBatch::try_new(old_schema, full.columns()[..9].to_vec()).unwrap();
+        write_batch(&p, &old);
+        let back = read_shard(&p).unwrap();
+        assert!(back.iter().all(|s| s.target_frd_m.is_none()));
+        assert_eq!(back[0].action, v[0].action);
+        // Only some of the offset columns: a clear error naming the shard.
+        let some = Arc::new(Schema::new(schema().fields()[..10].to_vec()));
+        write_batch(&p, &RecordBatch::try_new(some, full.columns()[..10].to_vec()).unwrap());
+        let e = read_shard(&p).unwrap_err();
+        assert!(e.to_string().contains("target_") && e.to_string().contains("demos-00000"), "{e}");
+    }
+
+    fn read_parquet_batch(p: &Path) -> RecordBatch {
+        let f = std::fs::File::open(p).unwrap();
+        ParquetRecordBatchReaderBuilder::try_new(f).unwrap().build().unwrap().next().unwrap().unwrap()
+    }
+
+    fn write_batch(p: &Path, b: &RecordBatch) {
+        let mut buf = Vec::new();
+        let mut w = ArrowWriter::try_new(&mut buf, b.schema(), None).unwrap();
+        w.write(b).unwrap();
+        w.close().unwrap();
+        std::fs::write(p, buf).unwrap();
+    }
 }

@@ -72,6 +72,11 @@ pub struct SftOptions {
     /// samples always keep theirs.
     #[serde(default)]
     pub hint_dropout: f64,
+    /// Probability that a training sample with a recorded target offset is
+    /// turned into an auxiliary target-location question (see [`Shown::AuxTarget`]);
+    /// 0: never.
+    #[serde(default)]
+    pub aux_target: f64,
 }
 
 fn one() -> usize {
@@ -97,6 +102,7 @@ impl Default for SftOptions {
             val_max: 64,
             land_repeat: 1,
             hint_dropout: 0.0,
+            aux_target: 0.0,
         }
     }
 }
@@ -125,6 +131,9 @@ impl SftOptions {
         }
         if !(0.0..1.0).contains(&self.hint_dropout) {
             return bad("--hint-dropout must be in [0, 1)");
+        }
+        if !(0.0..1.0).contains(&self.aux_target) {
+            return bad("--aux-target must be in [0, 1)");
         }
         Ok(())
     }
@@ -341,10 +350,74 @@ pub fn batch_indices(n: usize, batch: usize, seed: u64, step: u64) -> Vec<usize>
     out
 }
 
-fn observation(s: &Sample, drop_hint: bool) -> Result<Observation, DataError> {
+/// How a training sample is shown to the model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Shown {
+    /// Prompt and label as recorded.
+    #[default]
+    AsRecorded,
+    /// Without the direction hint (see [`hint_dropped`]); the label as recorded.
+    WithoutHint,
+    /// An auxiliary target-location question (co-training through the same text
+    /// interface): no hint, the object description followed by
+    /// [`AUX_QUESTION`], and as label the target's offset in the action format
+    /// (see [`aux_answer`]). Only samples with a recorded offset can be shown so;
+    /// others fall back to [`Shown::WithoutHint`].
+    AuxTarget,
+}
+
+/// Appended to the object description of an auxiliary target-location sample.
+pub const AUX_QUESTION: &str = "Where is it?";
+
+/// The answer of an auxiliary target-location question for a body-frame
+/// target offset (forward, right, down; m), in the action text's three bins:
+/// horizontal distance in m (`00..=98`, saturating), height difference
+/// `49 + down` m (target below the vehicle > 49, saturating), and the bearing
+/// `(bearing + π) / 2π · 98` rounded (49 = straight ahead, 00/98 = behind).
+pub fn aux_answer(frd: [f32; 3]) -> String {
+    let bin = |v: f32| v.round().clamp(0.0, 98.0) as u32;
+    let dist = (frd[0] * frd[0] + frd[1] * frd[1]).sqrt();
+    let bearing = frd[1].atan2(frd[0]);
+    let b = (bearing + std::f32::consts::PI) / std::f32::consts::TAU * 98.0;
+    format!("{:02} {:02} {:02}", bin(dist), bin(49.0 + frd[2]), bin(b))
+}
+
+fn observation(s: &Sample, shown: Shown) -> Result<(Observation, String), DataError> {
     let (rgb, width, height) = s.decode_rgb()?;
-    let hint = if drop_hint { aerodpo_core::DirectionHint::Here } else { s.hint };
-    Ok(Observation { rgb, width, height, hint, description: s.description.clone() })
+    let here = aerodpo_core::DirectionHint::Here;
+    Ok(match (shown, s.target_frd_m) {
+        (Shown::AsRecorded, _) => {
+            (Observation { rgb, width, height, hint: s.hint, description: s.description.clone() }, s.action.clone())
+        }
+        (Shown::AuxTarget, Some(t)) => (
+            Observation { rgb, width, height, hint: here, description: format!("{} {AUX_QUESTION}", s.description) },
+            aux_answer(t),
+        ),
+        (Shown::WithoutHint | Shown::AuxTarget, _) => {
+            (Observation { rgb, width, height, hint: here, description: s.description.clone() }, s.action.clone())
+        }
+    })
+}
+
+/// How each sample of step `step` is shown: [`hint_dropped`] decides the hint;
+/// an independent stream `ChaCha8(seed, step)` then turns a sample into an
+/// auxiliary question with probability `aux` (a pure function of seed and
+/// step, so resuming shows the same).
+pub fn shown_at(batch: usize, seed: u64, step: u64, hint_dropout: f64, aux: f64) -> Vec<Shown> {
+    use rand::Rng;
+    let drop = hint_dropped(batch, seed, step, hint_dropout);
+    let mut rng =
+        ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0xD1B5_4A32_D192_ED03) ^ step.rotate_left(29) ^ 0x61_75_78);
+    drop.into_iter()
+        .map(|d| {
+            let a = aux > 0.0 && rng.gen::<f64>() < aux;
+            match (a, d) {
+                (true, _) => Shown::AuxTarget,
+                (false, true) => Shown::WithoutHint,
+                (false, false) => Shown::AsRecorded,
+            }
+        })
+        .collect()
 }
 
 /// Which samples of step `step` lose their direction hint: position `j` of the
@@ -373,31 +446,31 @@ pub fn make_batch(
     idx: &[usize],
     dev: &Device,
 ) -> Result<ActionBatch, SftError> {
-    make_batch_dropping(model, tok, samples, idx, &[], dev)
+    make_batch_shown(model, tok, samples, idx, &[], dev)
 }
 
-/// [`make_batch`] where `drop_hint[j]` (missing: false) removes the direction
-/// hint of the `j`-th sample.
-pub fn make_batch_dropping(
+/// [`make_batch`] where `shown[j]` (missing: as recorded) says how the `j`-th
+/// sample is shown.
+pub fn make_batch_shown(
     model: &crate::TinyVla,
     tok: &Tokenizer,
     samples: &[Sample],
     idx: &[usize],
-    drop_hint: &[bool],
+    shown: &[Shown],
     dev: &Device,
 ) -> Result<ActionBatch, SftError> {
     let mut obs = Vec::with_capacity(idx.len());
     let mut acts = Vec::with_capacity(idx.len());
     for (j, &i) in idx.iter().enumerate() {
         let s = &samples[i];
-        let o = observation(s, drop_hint.get(j).copied().unwrap_or(false)).map_err(|e| SftError::Sample {
+        let (o, a) = observation(s, shown.get(j).copied().unwrap_or_default()).map_err(|e| SftError::Sample {
             index: i,
             route: s.route,
             step: s.step,
             message: e.to_string(),
         })?;
         obs.push(o);
-        acts.push(s.action.clone());
+        acts.push(a);
     }
     ActionBatch::new(model, tok, &obs, &acts, dev).map_err(|e| match e {
         crate::infer::InferError::Mosaic(m) => SftError::Sample {
@@ -593,8 +666,8 @@ pub fn run(
     while state.step < o.steps {
         let t0 = std::time::Instant::now();
         let idx = batch_indices(train.len(), o.batch_size, o.seed, state.step);
-        let drop = hint_dropped(idx.len(), o.seed, state.step, o.hint_dropout);
-        let batch = make_batch_dropping(&vm.model, &tok, &train, &idx, &drop, dev)?;
+        let shown = shown_at(idx.len(), o.seed, state.step, o.hint_dropout, o.aux_target);
+        let batch = make_batch_shown(&vm.model, &tok, &train, &idx, &shown, dev)?;
         let loss = action_loss(&vm.model, &batch)?;
         let lv = loss.to_scalar::<f32>()?;
         if !lv.is_finite() {
@@ -729,6 +802,7 @@ mod tests {
             route,
             step: 0,
             perturbed: false,
+            target_frd_m: None,
         };
         let data = vec![mk(0, "10 49 49"), mk(0, "00 49 49 LAND"), mk(1, "10 49 49"), mk(1, "00 49 49 LAND")];
         let o = SftOptions { val_every_route: 2, land_repeat: 3, ..Default::default() };
@@ -769,5 +843,25 @@ mod tests {
         assert!((0.22..0.28).contains(&rate), "rate {rate}");
         let bad = SftOptions { hint_dropout: 1.0, ..Default::default() };
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn aux_answers_encode_the_offset_and_draws_are_seeded() {
+        assert_eq!(aux_answer([10.0, 0.0, 5.0]), "10 54 49");
+        assert_eq!(aux_answer([0.0, 3.0, -2.0]), "03 47 74");
+        assert_eq!(aux_answer([-200.0, 0.0, 80.0]), "98 98 98");
+        assert!(aux_answer([-5.0, -0.001, 0.0]).ends_with(" 00"));
+        for t in [[1.0f32, 2.0, 3.0], [-40.0, 7.0, -60.0], [0.0, 0.0, 0.0]] {
+            assert!(aux_answer(t).parse::<aerodpo_core::Decision>().is_ok(), "{t:?}");
+        }
+        assert_eq!(shown_at(8, 2, 5, 0.3, 0.0).iter().filter(|s| **s == Shown::AuxTarget).count(), 0);
+        assert_eq!(shown_at(8, 2, 5, 0.3, 0.5), shown_at(8, 2, 5, 0.3, 0.5));
+        // The hint draws do not depend on the auxiliary rate.
+        let no_aux: Vec<bool> = shown_at(8, 2, 5, 0.3, 0.0).iter().map(|s| *s == Shown::WithoutHint).collect();
+        assert_eq!(no_aux, hint_dropped(8, 2, 5, 0.3));
+        let n: usize =
+            (0..500).map(|st| shown_at(8, 1, st, 0.0, 0.4).iter().filter(|s| **s == Shown::AuxTarget).count()).sum();
+        assert!((0.37..0.43).contains(&(n as f64 / 4000.0)), "{n}");
+        assert!(SftOptions { aux_target: 1.0, ..Default::default() }.validate().is_err());
     }
 }

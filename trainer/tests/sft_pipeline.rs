@@ -79,6 +79,14 @@ fn near_target_states_are_seeded_resumable_and_leave_the_flight_unchanged() {
     assert_eq!(s.perturbed, s.samples);
     assert!(s.samples > 9 && s.samples <= 18, "{s:?}");
     assert!(s.stops > 0 && s.stops < s.samples, "{s:?}");
+    // Every state carries the target's body-frame offset, consistent with the
+    // prompt's hint and with the LAND label (within 12 m, 3-D).
+    for x in demos::read_dir(&a).unwrap() {
+        let [f, r, d] = x.target_frd_m.expect("target offset recorded");
+        let hint = aerodpo_core::DirectionHint::from_bearing_rad(r.atan2(f) as f64).unwrap();
+        assert!(f.hypot(r) < 0.02 || hint == x.hint, "{:?} vs offset {f} {r}", x.hint);
+        assert_eq!(x.action.ends_with("LAND"), (f * f + r * r + d * d).sqrt() <= 12.0, "{} at {f} {r} {d}", x.action);
+    }
     let full = files(&a);
     demos::record(&b, &near(3, Flight::None), |_| {}).unwrap();
     std::fs::remove_file(b.join(demos::shard_name(2))).unwrap();

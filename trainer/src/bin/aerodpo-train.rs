@@ -270,6 +270,12 @@ enum Cmd {
         /// expert's, so the model must find the target in the image.
         #[arg(long, default_value_t = 0.0)]
         hint_dropout: f64,
+        /// Turn each training sample that has a recorded target offset into an
+        /// auxiliary target-location question with this probability (co-training:
+        /// no hint, "<object> Where is it?", answered with distance, height and
+        /// bearing bins; seeded, resumable).
+        #[arg(long, default_value_t = 0.0)]
+        aux_target: f64,
         /// Storage of the exported GGUF matrices: f32 or f16.
         #[arg(long, default_value = "f16")]
         dtype: ExportDType,
@@ -629,6 +635,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             val_max,
             land_repeat,
             hint_dropout,
+            aux_target,
             dtype,
             json,
         } => {
@@ -653,6 +660,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 val_max,
                 land_repeat: land_repeat.max(1),
                 hint_dropout,
+                aux_target,
                 ..Default::default()
             };
             let bar = progress(steps, "sft");
