@@ -101,6 +101,13 @@ impl Pose {
         let (s, c) = self.yaw_rad.sin_cos();
         (forward * c - right * s, forward * s + right * c)
     }
+
+    /// Rotates a horizontal NED vector (north, east) into the body frame
+    /// (forward, right): the inverse of [`Pose::body_to_ned`].
+    pub fn ned_to_body(&self, north: f32, east: f32) -> (f32, f32) {
+        let (s, c) = self.yaw_rad.sin_cos();
+        (north * c + east * s, -north * s + east * c)
+    }
 }
 
 /// Wraps an angle in radians into (−π, π].
@@ -144,6 +151,9 @@ mod tests {
         assert!((pose.bearing_to(Ned::new(-10.0, 0.0, 0.0)) - FRAC_PI_2).abs() < 1e-5);
         let (n, e) = pose.body_to_ned(1.0, 0.0);
         assert!(n.abs() < 1e-6 && (e - 1.0).abs() < 1e-6);
+        let tilted = Pose { position: Ned::ZERO, yaw_rad: -2.3 };
+        let (f, r) = tilted.ned_to_body(tilted.body_to_ned(3.0, -4.0).0, tilted.body_to_ned(3.0, -4.0).1);
+        assert!((f - 3.0).abs() < 1e-5 && (r + 4.0).abs() < 1e-5);
         assert_eq!(Ned::new(0.0, 0.0, -12.0).altitude(), 12.0);
     }
 }

@@ -4,7 +4,9 @@
 //! (threshold-free: 0.5 = the stop is not seen at all).
 //!
 //! `cargo run -p aerodpo-trainer --example stop_auc -- CKPT DATA_DIR [MAX]`
-use aerodpo_trainer::{checkpoint, demos, infer, llama::Tokenizer, obs::Observation, sft, train, MAX_ACTION_TOKENS};
+use aerodpo_trainer::{
+    checkpoint, demos, infer, llama::Tokenizer, obs::Observation, sft, sft::Shown, train, MAX_ACTION_TOKENS,
+};
 use candle_core::Device;
 
 fn auc(scores: &[(f32, bool)]) -> f64 {
@@ -39,13 +41,10 @@ fn main() -> anyhow::Result<()> {
     let (mut with, mut without) = (Vec::new(), Vec::new());
     for chunk in samples.chunks(16) {
         for drop in [false, true] {
+            let shown = if drop { Shown::WithoutHint } else { Shown::AsRecorded };
             let obs = chunk
                 .iter()
-                .map(|s| {
-                    let (rgb, width, height) = s.decode_rgb()?;
-                    let hint = if drop { aerodpo_core::DirectionHint::Here } else { s.hint };
-                    Ok(Observation { rgb, width, height, hint, description: s.description.clone() })
-                })
+                .map(|s| Ok(sft::shown_sample(s, shown)?.0))
                 .collect::<anyhow::Result<Vec<Observation>>>()?;
             let acts = vec!["00 49 49 LAND".to_string(); chunk.len()];
             let b = train::ActionBatch::new(&vm.model, &tok, &obs, &acts, &dev)?;
@@ -94,9 +93,7 @@ fn aux_errors(
     let mean: Vec<f64> = (0..3).map(|k| truth.iter().map(|t| t[k]).sum::<f64>() / truth.len() as f64).collect();
     let (mut err, mut base) = ([0f64; 3], [0f64; 3]);
     for (s, t) in with.iter().zip(&truth) {
-        let (rgb, width, height) = s.decode_rgb()?;
-        let description = format!("{} {}", s.description, sft::AUX_QUESTION);
-        let o = Observation { rgb, width, height, hint: aerodpo_core::DirectionHint::Here, description };
+        let (o, _) = sft::shown_sample(s, Shown::AuxTarget)?;
         let got = bins(&infer::greedy(model, tok, &o, MAX_ACTION_TOKENS, dev)?.text);
         for k in 0..3 {
             // Bearing bins wrap around (00 and 98 are both behind).

@@ -368,12 +368,12 @@ pub fn read_shard(path: &Path) -> Result<Vec<Sample>, DataError> {
 }
 
 /// The target as seen from the episode's vehicle: body-frame forward, right
-/// and down offsets, m (the inverse of `Pose::body_to_ned`).
+/// and down offsets, m.
 pub fn target_frd(ep: &Episode) -> [f32; 3] {
     let p = ep.pose();
     let d = ep.route().target - p.position;
-    let (s, c) = p.yaw_rad.sin_cos();
-    [d.north * c + d.east * s, -d.north * s + d.east * c, d.down]
+    let (forward, right) = p.ned_to_body(d.north, d.east);
+    [forward, right, d.down]
 }
 
 fn target_of(cols: &[Option<&Float32Array>], i: usize) -> Result<Option<[f32; 3]>, String> {

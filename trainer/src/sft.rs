@@ -382,7 +382,8 @@ pub fn aux_answer(frd: [f32; 3]) -> String {
     format!("{:02} {:02} {:02}", bin(dist), bin(49.0 + frd[2]), bin(b))
 }
 
-fn observation(s: &Sample, shown: Shown) -> Result<(Observation, String), DataError> {
+/// The observation and label of `s` shown as `shown` (what training sees).
+pub fn shown_sample(s: &Sample, shown: Shown) -> Result<(Observation, String), DataError> {
     let (rgb, width, height) = s.decode_rgb()?;
     let here = aerodpo_core::DirectionHint::Here;
     Ok(match (shown, s.target_frd_m) {
@@ -463,7 +464,7 @@ pub fn make_batch_shown(
     let mut acts = Vec::with_capacity(idx.len());
     for (j, &i) in idx.iter().enumerate() {
         let s = &samples[i];
-        let (o, a) = observation(s, shown.get(j).copied().unwrap_or_default()).map_err(|e| SftError::Sample {
+        let (o, a) = shown_sample(s, shown.get(j).copied().unwrap_or_default()).map_err(|e| SftError::Sample {
             index: i,
             route: s.route,
             step: s.step,
