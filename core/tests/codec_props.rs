@@ -41,9 +41,16 @@ proptest! {
             let (lo, hi) = axis.range();
             let b = axis.bin_of(v).unwrap();
             let c = v.clamp(lo, hi);
-            prop_assert!(axis.value_of(b).unwrap() <= c + 1e-5);
+            // `bin_of` nudges by 1e-4 of a bin before truncating (so decoded
+            // values encode back to their bin): a value that close below a
+            // bin edge belongs to the bin above it. Twice that nudge also
+            // covers the f32 round-off of the decoded value.
+            let tol = 2e-4 * axis.span() / 98.0;
+            let at = axis.value_of(b).unwrap();
+            prop_assert!(at <= c + tol, "{axis}: bin {b} starts at {at}, above {c}");
             if b < 98 {
-                prop_assert!(axis.value_of(b + 1).unwrap() > c - 1e-5);
+                let next = axis.value_of(b + 1).unwrap();
+                prop_assert!(next > c - tol, "{axis}: bin {} starts at {next}, not above {c}", b + 1);
             }
         }
     }
