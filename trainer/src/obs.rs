@@ -103,6 +103,82 @@ pub fn world_observations(
         .collect())
 }
 
+/// Which camera view of the mosaic a [`SquareTask`] draws its square in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MosaicView {
+    /// The upper half (front camera).
+    Front,
+    /// The lower half (down camera).
+    Down,
+}
+
+/// A synthetic check of the image pathway alone: plain grey mosaics with one
+/// coloured square in one of the 3 × 3 cells of a view, answered by the cell
+/// as an action text `FF DD YY` (column and row as the bins 00 / 49 / 98, and
+/// the view: 49 when the task fixes it, else 00 front / 98 down). The prompt is
+/// the same for every sample (no hint, one description), so only the image
+/// tells the answer: chance is one over [`SquareTask::answers`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SquareTask {
+    /// Side of one camera view, px.
+    pub view: usize,
+    /// Smallest side of the square, px.
+    pub min_square: usize,
+    /// Largest side of the square, px (at most a third of the view is drawn).
+    pub max_square: usize,
+    /// The view the square is in; `None`: either, drawn per sample.
+    pub in_view: Option<MosaicView>,
+    /// Draw the square's colour per sample from a palette (else always red).
+    pub any_colour: bool,
+}
+
+const SQUARE_PALETTE: [[u8; 3]; 6] =
+    [[220, 30, 30], [30, 200, 40], [40, 60, 230], [235, 220, 30], [220, 40, 220], [245, 245, 245]];
+const BINS3: [&str; 3] = ["00", "49", "98"];
+
+impl SquareTask {
+    /// The description every sample carries.
+    pub const DESCRIPTION: &'static str = "a coloured square";
+
+    /// A red square of side `square` px, always in `in_view`.
+    pub fn fixed(view: usize, square: usize, in_view: MosaicView) -> Self {
+        SquareTask { view, min_square: square, max_square: square, in_view: Some(in_view), any_colour: false }
+    }
+
+    /// Every answer of the task, indexed as [`SquareTask::sample`] returns them.
+    pub fn answers(&self) -> Vec<String> {
+        let views: &[&str] = if self.in_view.is_some() { &["49"] } else { &["00", "98"] };
+        views
+            .iter()
+            .flat_map(|v| (0..9).map(move |cell| format!("{} {} {v}", BINS3[cell % 3], BINS3[cell / 3])))
+            .collect()
+    }
+
+    /// One sample and the index of its answer: grey level, view, cell, size,
+    /// colour and the square's place in the cell all drawn from `rng`.
+    pub fn sample(&self, rng: &mut ChaCha8Rng) -> (Observation, usize) {
+        let (w, h) = (self.view, 2 * self.view);
+        let grey: u8 = rng.gen_range(90..150);
+        let mut rgb = vec![grey; w * h * 3];
+        let view = self.in_view.unwrap_or(if rng.gen::<bool>() { MosaicView::Down } else { MosaicView::Front });
+        let cell = rng.gen_range(0..9usize);
+        let (row, col) = (cell / 3, cell % 3);
+        let span = self.view / 3;
+        let side = rng.gen_range(self.min_square.min(self.max_square)..=self.max_square).clamp(1, span.max(1));
+        let colour =
+            if self.any_colour { SQUARE_PALETTE[rng.gen_range(0..SQUARE_PALETTE.len())] } else { SQUARE_PALETTE[0] };
+        let x0 = col * span + rng.gen_range(0..=span.saturating_sub(side));
+        let y0 = row * span
+            + rng.gen_range(0..=span.saturating_sub(side))
+            + if view == MosaicView::Down { self.view } else { 0 };
+        fill_rect(&mut rgb, w, x0, y0, (x0 + side).min(w), (y0 + side).min(h), colour);
+        let obs =
+            Observation { rgb, width: w, height: h, hint: DirectionHint::Here, description: Self::DESCRIPTION.into() };
+        let index = if self.in_view.is_none() && view == MosaicView::Down { 9 + cell } else { cell };
+        (obs, index)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -118,5 +194,41 @@ mod tests {
             let o = observations(1, 5, v);
             assert_eq!(o[4].rgb.len(), v * 2 * v * 3);
         }
+    }
+
+    #[test]
+    fn square_task_draws_one_square_in_the_answered_cell() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let both = SquareTask { view: 96, min_square: 4, max_square: 16, in_view: None, any_colour: true };
+        for t in [SquareTask::fixed(96, 6, MosaicView::Front), SquareTask::fixed(96, 6, MosaicView::Down), both] {
+            let answers = t.answers();
+            assert_eq!(answers.len(), if t.in_view.is_some() { 9 } else { 18 });
+            for _ in 0..60 {
+                let (o, i) = t.sample(&mut rng);
+                let grey = o
+                    .rgb
+                    .chunks(3)
+                    .find(|c| c[0] == c[1] && c[1] == c[2] && (90..150).contains(&c[0]))
+                    .unwrap()
+                    .to_vec();
+                let px: Vec<(usize, usize)> = (0..o.width * o.height)
+                    .filter(|p| o.rgb[p * 3..p * 3 + 3] != grey[..])
+                    .map(|p| (p % o.width, p / o.width))
+                    .collect();
+                let side = (px.len() as f64).sqrt() as usize;
+                assert_eq!(side * side, px.len(), "one square");
+                assert!((t.min_square..=t.max_square).contains(&side));
+                let (x, y) = px[0];
+                let down = y >= 96;
+                assert_eq!(t.in_view.map(|v| v == MosaicView::Down).unwrap_or(down), down);
+                let cell = ((y % 96) / 32) * 3 + x / 32;
+                let want = if t.in_view.is_none() && down { 9 + cell } else { cell };
+                assert_eq!(i, want);
+                let d: aerodpo_core::Decision = answers[i].parse().unwrap();
+                assert!(!d.land);
+            }
+        }
+        assert_eq!(SquareTask::fixed(96, 6, MosaicView::Front).answers()[5], "98 49 49");
+        assert_eq!(both.answers()[9 + 7], "49 98 98");
     }
 }

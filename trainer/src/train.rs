@@ -129,3 +129,23 @@ pub fn action_logps(model: &TinyVla, batch: &ActionBatch) -> candle_core::Result
     let m = Tensor::from_vec(m, (batch.lengths.len(), r), picked.device())?;
     m.matmul(&picked)?.squeeze(1)
 }
+
+/// The share of `samples` (observation, index of its answer) whose answer
+/// scores highest among all of `task`'s answers ([`crate::obs::SquareTask`]).
+pub fn cell_accuracy(
+    model: &TinyVla,
+    tok: &Tokenizer,
+    task: &crate::obs::SquareTask,
+    samples: &[(Observation, usize)],
+    dev: &Device,
+) -> Result<f64, InferError> {
+    let answers = task.answers();
+    let mut right = 0usize;
+    for (o, want) in samples {
+        let b = ActionBatch::new(model, tok, &vec![o.clone(); answers.len()], &answers, dev)?;
+        let lp = action_logps(model, &b)?.to_vec1::<f32>()?;
+        let best = (0..lp.len()).max_by(|&i, &j| lp[i].total_cmp(&lp[j]));
+        right += usize::from(best == Some(*want));
+    }
+    Ok(right as f64 / samples.len().max(1) as f64)
+}

@@ -189,3 +189,44 @@ fn checkpoints_round_trip_and_reject_wrong_files() {
     assert!(e.to_string().contains("config.toml"), "{e}");
     let _ = Tensor::zeros(1, candle_core::DType::F32, &dev).unwrap();
 }
+
+#[test]
+fn the_image_pathway_alone_learns_where_a_square_is() {
+    // Every sample has the same prompt; only the image tells which of the nine
+    // cells the square is in (chance: 1/9). Scored on held-out mosaics, so a
+    // decoder that ignores the image tokens, or a tower whose gradient does not
+    // reach them, stays at chance.
+    use aerodpo_trainer::obs::{MosaicView, SquareTask};
+    use aerodpo_trainer::sft;
+    use aerodpo_trainer::train::cell_accuracy;
+    use rand::SeedableRng;
+    // The fixture model is too small for this in a few hundred steps; the small
+    // one (configs/small.toml, the shipped architecture) takes ~300.
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::from_file(&common::repo().join("configs").join("small.toml")).unwrap();
+    let task = SquareTask::fixed(cfg.mosaic.view_size, 16, MosaicView::Front);
+    let vm = init::init(&cfg, 0, &dev).unwrap();
+    let tok = Tokenizer::for_config(&cfg).unwrap();
+    let mut held = rand_chacha::ChaCha8Rng::seed_from_u64(99);
+    let test: Vec<_> = (0..45).map(|_| task.sample(&mut held)).collect();
+    let before = cell_accuracy(&vm.model, &tok, &task, &test, &dev).unwrap();
+    let o = sft::SftOptions { steps: STEPS, lr: 1e-3, warmup_steps: 20, ..Default::default() };
+    const STEPS: u64 = 450;
+    let mut opt = sft::AdamW::new(&vm.varmap).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let answers = task.answers();
+    let mut losses = Vec::new();
+    for step in 0..STEPS {
+        let (x, a): (Vec<_>, Vec<_>) =
+            (0..o.batch_size).map(|_| task.sample(&mut rng)).map(|(x, c)| (x, answers[c].clone())).unzip();
+        let b = ActionBatch::new(&vm.model, &tok, &x, &a, &dev).unwrap();
+        let loss = action_loss(&vm.model, &b).unwrap();
+        losses.push(loss.to_scalar::<f32>().unwrap());
+        opt.step(&loss.backward().unwrap(), &o, o.lr_at(step), step + 1).unwrap();
+    }
+    let after = cell_accuracy(&vm.model, &tok, &task, &test, &dev).unwrap();
+    let tail = losses[losses.len() - 20..].iter().sum::<f32>() / 20.0;
+    eprintln!("square task: held-out accuracy {before:.3} -> {after:.3}, loss (last 20 steps) {tail:.4}");
+    assert!(before < 0.4, "an untrained model already places the square ({before})");
+    assert!(after >= 0.8, "held-out accuracy {after} after {STEPS} steps (chance 0.11)");
+}
