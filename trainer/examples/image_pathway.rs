@@ -36,6 +36,9 @@ struct Args {
     /// Squares of six colours instead of red only.
     #[arg(long)]
     any_colour: bool,
+    /// Squares of other colours beside the one the description names.
+    #[arg(long, default_value_t = 0)]
+    distractors: usize,
     /// Peak learning rate.
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
@@ -70,6 +73,7 @@ fn main() -> anyhow::Result<()> {
         max_square: a.max_square,
         in_view,
         any_colour: a.any_colour,
+        distractors: a.distractors,
     };
     let tok = Tokenizer::for_config(&cfg)?;
     let o = sft::SftOptions { steps: a.steps, lr: a.lr, warmup_steps: 20, seed: a.seed, ..Default::default() };

@@ -130,10 +130,19 @@ pub struct SquareTask {
     pub in_view: Option<MosaicView>,
     /// Draw the square's colour per sample from a palette (else always red).
     pub any_colour: bool,
+    /// Squares of other colours in other cells; the description then names
+    /// the colour of the one asked about (grounding the text in the image).
+    pub distractors: usize,
 }
 
-const SQUARE_PALETTE: [[u8; 3]; 6] =
-    [[220, 30, 30], [30, 200, 40], [40, 60, 230], [235, 220, 30], [220, 40, 220], [245, 245, 245]];
+const SQUARE_PALETTE: [([u8; 3], &str); 6] = [
+    ([220, 30, 30], "red"),
+    ([30, 200, 40], "green"),
+    ([40, 60, 230], "blue"),
+    ([235, 220, 30], "yellow"),
+    ([220, 40, 220], "magenta"),
+    ([245, 245, 245], "white"),
+];
 const BINS3: [&str; 3] = ["00", "49", "98"];
 
 impl SquareTask {
@@ -142,7 +151,14 @@ impl SquareTask {
 
     /// A red square of side `square` px, always in `in_view`.
     pub fn fixed(view: usize, square: usize, in_view: MosaicView) -> Self {
-        SquareTask { view, min_square: square, max_square: square, in_view: Some(in_view), any_colour: false }
+        SquareTask {
+            view,
+            min_square: square,
+            max_square: square,
+            in_view: Some(in_view),
+            any_colour: false,
+            distractors: 0,
+        }
     }
 
     /// Every answer of the task, indexed as [`SquareTask::sample`] returns them.
@@ -155,26 +171,47 @@ impl SquareTask {
     }
 
     /// One sample and the index of its answer: grey level, view, cell, size,
-    /// colour and the square's place in the cell all drawn from `rng`.
+    /// colour and the square's place in the cell all drawn from `rng`; with
+    /// distractors, the description names the colour of the square asked
+    /// about and the others have other colours and other cells.
     pub fn sample(&self, rng: &mut ChaCha8Rng) -> (Observation, usize) {
         let (w, h) = (self.view, 2 * self.view);
         let grey: u8 = rng.gen_range(90..150);
         let mut rgb = vec![grey; w * h * 3];
-        let view = self.in_view.unwrap_or(if rng.gen::<bool>() { MosaicView::Down } else { MosaicView::Front });
-        let cell = rng.gen_range(0..9usize);
-        let (row, col) = (cell / 3, cell % 3);
         let span = self.view / 3;
-        let side = rng.gen_range(self.min_square.min(self.max_square)..=self.max_square).clamp(1, span.max(1));
-        let colour =
-            if self.any_colour { SQUARE_PALETTE[rng.gen_range(0..SQUARE_PALETTE.len())] } else { SQUARE_PALETTE[0] };
-        let x0 = col * span + rng.gen_range(0..=span.saturating_sub(side));
-        let y0 = row * span
-            + rng.gen_range(0..=span.saturating_sub(side))
-            + if view == MosaicView::Down { self.view } else { 0 };
-        fill_rect(&mut rgb, w, x0, y0, (x0 + side).min(w), (y0 + side).min(h), colour);
-        let obs =
-            Observation { rgb, width: w, height: h, hint: DirectionHint::Here, description: Self::DESCRIPTION.into() };
-        let index = if self.in_view.is_none() && view == MosaicView::Down { 9 + cell } else { cell };
+        let draw = |rgb: &mut [u8], slot: usize, colour: [u8; 3], rng: &mut ChaCha8Rng| {
+            let (down, cell) = (slot >= 9, slot % 9);
+            let (row, col) = (cell / 3, cell % 3);
+            let side = rng.gen_range(self.min_square.min(self.max_square)..=self.max_square).clamp(1, span.max(1));
+            let x0 = col * span + rng.gen_range(0..=span.saturating_sub(side));
+            let y0 = row * span + rng.gen_range(0..=span.saturating_sub(side)) + if down { self.view } else { 0 };
+            fill_rect(rgb, w, x0, y0, (x0 + side).min(w), (y0 + side).min(h), colour);
+        };
+        let slots: Vec<usize> = match self.in_view {
+            Some(MosaicView::Front) => (0..9).collect(),
+            Some(MosaicView::Down) => (9..18).collect(),
+            None => (0..18).collect(),
+        };
+        let slot = slots[rng.gen_range(0..slots.len())];
+        let pick = if self.any_colour || self.distractors > 0 { rng.gen_range(0..SQUARE_PALETTE.len()) } else { 0 };
+        draw(&mut rgb, slot, SQUARE_PALETTE[pick].0, rng);
+        let others = self.distractors.min(SQUARE_PALETTE.len() - 1).min(slots.len() - 1);
+        let (mut free_slots, mut free_colours): (Vec<usize>, Vec<usize>) = (
+            slots.iter().copied().filter(|&s| s != slot).collect(),
+            (0..SQUARE_PALETTE.len()).filter(|&c| c != pick).collect(),
+        );
+        for _ in 0..others {
+            let s = free_slots.swap_remove(rng.gen_range(0..free_slots.len()));
+            let c = free_colours.swap_remove(rng.gen_range(0..free_colours.len()));
+            draw(&mut rgb, s, SQUARE_PALETTE[c].0, rng);
+        }
+        let description = if self.distractors > 0 {
+            format!("a {} square", SQUARE_PALETTE[pick].1)
+        } else {
+            Self::DESCRIPTION.into()
+        };
+        let obs = Observation { rgb, width: w, height: h, hint: DirectionHint::Here, description };
+        let index = if self.in_view.is_none() { slot } else { slot % 9 };
         (obs, index)
     }
 }
@@ -199,7 +236,8 @@ mod tests {
     #[test]
     fn square_task_draws_one_square_in_the_answered_cell() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let both = SquareTask { view: 96, min_square: 4, max_square: 16, in_view: None, any_colour: true };
+        let both =
+            SquareTask { view: 96, min_square: 4, max_square: 16, in_view: None, any_colour: true, distractors: 0 };
         for t in [SquareTask::fixed(96, 6, MosaicView::Front), SquareTask::fixed(96, 6, MosaicView::Down), both] {
             let answers = t.answers();
             assert_eq!(answers.len(), if t.in_view.is_some() { 9 } else { 18 });
@@ -227,6 +265,24 @@ mod tests {
                 let d: aerodpo_core::Decision = answers[i].parse().unwrap();
                 assert!(!d.land);
             }
+        }
+        // With distractors: three squares of three colours in three slots; the
+        // one the description names is at the answered slot.
+        let ground = SquareTask { distractors: 2, ..both };
+        for _ in 0..60 {
+            let (o, i) = ground.sample(&mut rng);
+            let name = o.description.strip_prefix("a ").and_then(|d| d.strip_suffix(" square")).unwrap();
+            let colour = SQUARE_PALETTE.iter().find(|c| c.1 == name).unwrap().0;
+            let coloured: std::collections::BTreeSet<[u8; 3]> = o
+                .rgb
+                .chunks(3)
+                .filter(|c| SQUARE_PALETTE.iter().any(|p| p.0 == **c))
+                .map(|c| [c[0], c[1], c[2]])
+                .collect();
+            assert_eq!(coloured.len(), 3);
+            let p = (0..o.width * o.height).find(|p| o.rgb[p * 3..p * 3 + 3] == colour).unwrap();
+            let (x, y) = (p % o.width, p / o.width);
+            assert_eq!(usize::from(y >= 96) * 9 + ((y % 96) / 32) * 3 + x / 32, i);
         }
         assert_eq!(SquareTask::fixed(96, 6, MosaicView::Front).answers()[5], "98 49 49");
         assert_eq!(both.answers()[9 + 7], "49 98 98");
