@@ -152,7 +152,8 @@ mod tests {
         let (n, e) = pose.body_to_ned(1.0, 0.0);
         assert!(n.abs() < 1e-6 && (e - 1.0).abs() < 1e-6);
         let tilted = Pose { position: Ned::ZERO, yaw_rad: -2.3 };
-        let (f, r) = tilted.ned_to_body(tilted.body_to_ned(3.0, -4.0).0, tilted.body_to_ned(3.0, -4.0).1);
+        let (n, e) = tilted.body_to_ned(3.0, -4.0);
+        let (f, r) = tilted.ned_to_body(n, e);
         assert!((f - 3.0).abs() < 1e-5 && (r + 4.0).abs() < 1e-5);
         assert_eq!(Ned::new(0.0, 0.0, -12.0).altitude(), 12.0);
     }

@@ -5,7 +5,7 @@
 //! `aerodpo-train sft --init` can start from.
 //!
 //! `cargo run -p aerodpo-trainer --example image_pathway -- --config configs/small.toml --steps 400`
-use aerodpo_trainer::obs::{self, MosaicView, SquareTask};
+use aerodpo_trainer::obs::{MosaicView, SquareTask};
 use aerodpo_trainer::{checkpoint, config::ModelConfig, init, llama::Tokenizer, sft, train};
 use candle_core::Device;
 use clap::Parser;
@@ -84,11 +84,9 @@ fn main() -> anyhow::Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(a.seed + 1);
     println!("step\tloss\theld_out_accuracy (chance {:.3})", 1.0 / task.answers().len() as f64);
     println!("0\t-\t{:.3}", accuracy()?);
-    let answers = task.answers();
     let mut window = Vec::new();
     for step in 0..a.steps {
-        let (x, acts): (Vec<obs::Observation>, Vec<String>) =
-            (0..o.batch_size).map(|_| task.sample(&mut rng)).map(|(x, i)| (x, answers[i].clone())).unzip();
+        let (x, acts) = task.batch(&mut rng, o.batch_size);
         let b = train::ActionBatch::new(&vm.model, &tok, &x, &acts, &dev)?;
         let loss = train::action_loss(&vm.model, &b)?;
         window.push(loss.to_scalar::<f32>()?);

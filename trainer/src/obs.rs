@@ -214,6 +214,12 @@ impl SquareTask {
         let index = if self.in_view.is_none() { slot } else { slot % 9 };
         (obs, index)
     }
+
+    /// `n` samples with their answer texts (a training batch).
+    pub fn batch(&self, rng: &mut ChaCha8Rng, n: usize) -> (Vec<Observation>, Vec<String>) {
+        let answers = self.answers();
+        (0..n).map(|_| self.sample(rng)).map(|(o, i)| (o, answers[i].clone())).unzip()
+    }
 }
 
 #[cfg(test)]

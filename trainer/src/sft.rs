@@ -386,18 +386,12 @@ pub fn aux_answer(frd: [f32; 3]) -> String {
 pub fn shown_sample(s: &Sample, shown: Shown) -> Result<(Observation, String), DataError> {
     let (rgb, width, height) = s.decode_rgb()?;
     let here = aerodpo_core::DirectionHint::Here;
-    Ok(match (shown, s.target_frd_m) {
-        (Shown::AsRecorded, _) => {
-            (Observation { rgb, width, height, hint: s.hint, description: s.description.clone() }, s.action.clone())
-        }
-        (Shown::AuxTarget, Some(t)) => (
-            Observation { rgb, width, height, hint: here, description: format!("{} {AUX_QUESTION}", s.description) },
-            aux_answer(t),
-        ),
-        (Shown::WithoutHint | Shown::AuxTarget, _) => {
-            (Observation { rgb, width, height, hint: here, description: s.description.clone() }, s.action.clone())
-        }
-    })
+    let (hint, description, label) = match (shown, s.target_frd_m) {
+        (Shown::AsRecorded, _) => (s.hint, s.description.clone(), s.action.clone()),
+        (Shown::AuxTarget, Some(t)) => (here, format!("{} {AUX_QUESTION}", s.description), aux_answer(t)),
+        (Shown::WithoutHint | Shown::AuxTarget, _) => (here, s.description.clone(), s.action.clone()),
+    };
+    Ok((Observation { rgb, width, height, hint, description }, label))
 }
 
 /// How each sample of step `step` is shown: [`hint_dropped`] decides the hint;

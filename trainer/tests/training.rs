@@ -210,15 +210,13 @@ fn the_image_pathway_alone_learns_where_a_square_is() {
     let mut held = rand_chacha::ChaCha8Rng::seed_from_u64(99);
     let test: Vec<_> = (0..45).map(|_| task.sample(&mut held)).collect();
     let before = cell_accuracy(&vm.model, &tok, &task, &test, &dev).unwrap();
-    let o = sft::SftOptions { steps: STEPS, lr: 1e-3, warmup_steps: 20, ..Default::default() };
     const STEPS: u64 = 450;
+    let o = sft::SftOptions { steps: STEPS, lr: 1e-3, warmup_steps: 20, ..Default::default() };
     let mut opt = sft::AdamW::new(&vm.varmap).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-    let answers = task.answers();
     let mut losses = Vec::new();
     for step in 0..STEPS {
-        let (x, a): (Vec<_>, Vec<_>) =
-            (0..o.batch_size).map(|_| task.sample(&mut rng)).map(|(x, c)| (x, answers[c].clone())).unzip();
+        let (x, a) = task.batch(&mut rng, o.batch_size);
         let b = ActionBatch::new(&vm.model, &tok, &x, &a, &dev).unwrap();
         let loss = action_loss(&vm.model, &b).unwrap();
         losses.push(loss.to_scalar::<f32>().unwrap());
