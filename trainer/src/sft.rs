@@ -77,6 +77,10 @@ pub struct SftOptions {
     /// 0: never.
     #[serde(default)]
     pub aux_target: f64,
+    /// Keep the vision encoder (every `v.*` weight) at its initial values and
+    /// train only the projector and the decoder.
+    #[serde(default)]
+    pub freeze_vision: bool,
 }
 
 fn one() -> usize {
@@ -103,6 +107,7 @@ impl Default for SftOptions {
             land_repeat: 1,
             hint_dropout: 0.0,
             aux_target: 0.0,
+            freeze_vision: false,
         }
     }
 }
@@ -595,7 +600,7 @@ pub fn run(
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let (train, val) = split_samples(samples, o);
     let tok = Tokenizer::for_config(cfg)?;
-    let (vm, mut opt, mut state) = match (resume, latest_checkpoint(out)) {
+    let (mut vm, mut opt, mut state) = match (resume, latest_checkpoint(out)) {
         (true, Some(ck)) => {
             let rerr = |m: String| SftError::Resume { path: ck.clone(), message: m };
             let ccfg = ModelConfig::from_file(&ck.join(checkpoint::CONFIG_FILE)).map_err(|e| rerr(e.to_string()))?;
@@ -654,6 +659,7 @@ pub fn run(
             (vm, opt, st)
         }
     };
+    vm.model.vision.set_frozen(o.freeze_vision);
     // Fail early on a sample that does not fit the model rather than mid-run.
     make_batch(&vm.model, &tok, &train, &[0], dev)?;
     let resumed_from = state.step;

@@ -227,6 +227,44 @@ fn resumed_training_equals_an_uninterrupted_run_and_mismatches_are_refused() {
 }
 
 #[test]
+fn a_frozen_vision_encoder_keeps_its_weights_while_the_rest_trains() {
+    let t = tempfile::tempdir().unwrap();
+    let data = t.path().join("data");
+    demos::record(&data, &opts(1, 5), |_| {}).unwrap();
+    let samples = demos::read_dir(&data).unwrap();
+    let cfg = fixture_cfg();
+    let dev = Device::Cpu;
+    let o = SftOptions { freeze_vision: true, ..small_opts(4) };
+    let init = aerodpo_trainer::init::init(&cfg, o.seed, &dev).unwrap();
+    let before = named(&init.varmap);
+    let (_, vm) = sft::run(&cfg, samples, &t.path().join("frozen"), &o, None, false, &dev, |_| true).unwrap();
+    assert!(vm.model.vision.is_frozen());
+    let after = named(&vm.varmap);
+    assert_eq!(before.keys().collect::<Vec<_>>(), after.keys().collect::<Vec<_>>());
+    let (mut encoder, mut projector, mut text) = (0, 0, 0);
+    for (name, w0) in &before {
+        let same = after[name] == *w0;
+        if name.starts_with("v.") {
+            assert!(same, "{name} changed although the encoder is frozen");
+            encoder += 1;
+        } else if name.starts_with("mm.") {
+            projector += usize::from(!same);
+        } else {
+            text += usize::from(!same);
+        }
+    }
+    assert!(
+        encoder > 0 && projector > 0 && text > 0,
+        "encoder {encoder} kept, {projector} projector and {text} text weights moved"
+    );
+}
+
+fn named(vm: &candle_nn::VarMap) -> std::collections::BTreeMap<String, Vec<f32>> {
+    let data = vm.data().lock().unwrap();
+    data.iter().map(|(k, v)| (k.clone(), v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect()
+}
+
+#[test]
 fn sft_cli_learns_exports_and_eval_prints_the_fly_report_shape() {
     let t = tempfile::tempdir().unwrap();
     let data = t.path().join("data");

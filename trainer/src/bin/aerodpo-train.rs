@@ -276,6 +276,10 @@ enum Cmd {
         /// bearing bins; seeded, resumable).
         #[arg(long, default_value_t = 0.0)]
         aux_target: f64,
+        /// Keep the vision encoder at its initial weights (the seeded init or
+        /// --init's); only the projector and the decoder train.
+        #[arg(long)]
+        freeze_vision: bool,
         /// Storage of the exported GGUF matrices: f32 or f16.
         #[arg(long, default_value = "f16")]
         dtype: ExportDType,
@@ -636,6 +640,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             land_repeat,
             hint_dropout,
             aux_target,
+            freeze_vision,
             dtype,
             json,
         } => {
@@ -661,6 +666,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 land_repeat: land_repeat.max(1),
                 hint_dropout,
                 aux_target,
+                freeze_vision,
                 ..Default::default()
             };
             let bar = progress(steps, "sft");

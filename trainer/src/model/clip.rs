@@ -87,6 +87,7 @@ pub struct VisionTower {
     mm2: Linear,
     patch: usize,
     hidden: usize,
+    frozen: bool,
 }
 
 impl VisionTower {
@@ -110,7 +111,19 @@ impl VisionTower {
             mm2: Linear::new(cfg.projector_hidden, text_hidden, true, vb.pp("mm").pp(2))?,
             patch: p,
             hidden: e,
+            frozen: false,
         })
+    }
+
+    /// Freezes the encoder (patch embedding, blocks, norms: every `v.*` weight)
+    /// or thaws it; the projector (`mm.*`) always trains.
+    pub fn set_frozen(&mut self, frozen: bool) {
+        self.frozen = frozen;
+    }
+
+    /// Whether the encoder is frozen (see [`VisionTower::set_frozen`]).
+    pub fn is_frozen(&self) -> bool {
+        self.frozen
     }
 
     /// Image embeddings of normalised pixels `(B, 3, S, S)`.
@@ -144,6 +157,9 @@ impl VisionTower {
             x = blk.forward(&x)?;
         }
         let x = self.post_ln.forward(&x)?;
+        // A frozen encoder passes no gradient back: its weights keep their values
+        // and the backward pass stops at the projector.
+        let x = if self.frozen { x.detach() } else { x };
         // 3. Projector mm.0 → GELU → mm.2.
         self.mm2.forward(&gelu_tanh(&self.mm0.forward(&x)?)?)
     }
