@@ -185,6 +185,12 @@ pub struct BenchReport {
     pub ratio_plain: f64,
     /// Median fast total / median bare total.
     pub ratio_fast: f64,
+    /// 95 % interval of `ratio_plain` over the observations (paired percentile
+    /// bootstrap, see [`ratio_interval`]): how far this run's ratio could move on
+    /// other observations of the same machine state.
+    pub ratio_plain_ci95: [f64; 2],
+    /// 95 % interval of `ratio_fast` (as `ratio_plain_ci95`).
+    pub ratio_fast_ci95: [f64; 2],
     /// Median of the fast path's image encode + prompt prefill / median bare
     /// total: the ratio the fast path would reach if tokenizing and decoding the
     /// action cost nothing (the evaluation of the image and the text after it
@@ -201,6 +207,36 @@ pub struct BenchReport {
     /// Fraction of observations where the bare loop's unconstrained greedy picks
     /// were exactly the runtime's tokens (then end of generation).
     pub bare_greedy_agreement: f64,
+}
+
+/// Resamples of [`ratio_interval`].
+pub const BOOTSTRAP_RESAMPLES: usize = 1000;
+
+/// The 95 % percentile-bootstrap interval of `median(num) / median(den)`,
+/// resampling observations with their pair (`num[i]` and `den[i]` were measured
+/// on the same observation, back to back): `BOOTSTRAP_RESAMPLES` resamples
+/// drawn from a generator seeded with `seed`. `[NaN, NaN]` for empty or
+/// unequal inputs.
+pub fn ratio_interval(num: &[f64], den: &[f64], seed: u64) -> [f64; 2] {
+    if num.is_empty() || num.len() != den.len() {
+        return [f64::NAN, f64::NAN];
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n = num.len();
+    let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
+    let mut ratios: Vec<f64> = (0..BOOTSTRAP_RESAMPLES)
+        .map(|_| {
+            for k in 0..n {
+                let i = rng.gen_range(0..n);
+                a[k] = num[i];
+                b[k] = den[i];
+            }
+            quantiles(&a).median / quantiles(&b).median
+        })
+        .collect();
+    ratios.sort_by(f64::total_cmp);
+    let at = |q: f64| ratios[((q * ratios.len() as f64) as usize).min(ratios.len() - 1)];
+    [at(0.025), at(0.975)]
 }
 
 /// Why the benchmark failed.
@@ -294,6 +330,8 @@ pub fn run_bench(
         total_ms: bq(|t| t.total_ms),
     };
     let (plain_q, fast_q) = (stage_quantiles(&tp), stage_quantiles(&tf));
+    let totals = |t: &[StageTimings]| t.iter().map(|t| t.total_ms).collect::<Vec<_>>();
+    let bare_totals: Vec<f64> = tb.iter().map(|t| t.total_ms).collect();
     let m = n as f64;
     Ok(BenchReport {
         model: dir.display().to_string(),
@@ -305,6 +343,8 @@ pub fn run_bench(
         },
         ratio_plain: plain_q.total_ms.median / bare.total_ms.median,
         ratio_fast: fast_q.total_ms.median / bare.total_ms.median,
+        ratio_plain_ci95: ratio_interval(&totals(&tp), &bare_totals, seed),
+        ratio_fast_ci95: ratio_interval(&totals(&tf), &bare_totals, seed.wrapping_add(1)),
         ratio_fast_floor: quantiles(&tf.iter().map(|t| t.encode_ms + t.prefill_ms).collect::<Vec<_>>()).median
             / bare.total_ms.median,
         plain: plain_q,
@@ -328,6 +368,33 @@ mod tests {
         assert_eq!(quantiles(&v), Quantiles { median: 5.0, p90: 9.0 });
         assert_eq!(quantiles(&[3.0]), Quantiles { median: 3.0, p90: 3.0 });
         assert_eq!(quantiles(&[]), Quantiles::default());
+    }
+
+    #[test]
+    fn ratio_interval_brackets_the_ratio_and_narrows_with_more_observations() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        // Paired totals: the numerator 0.9 × the denominator, with noise.
+        let draw = |rng: &mut ChaCha8Rng, n: usize| -> (Vec<f64>, Vec<f64>) {
+            (0..n)
+                .map(|_| {
+                    let d = 9.0 + rng.gen_range(-1.0..1.0);
+                    (0.9 * d + rng.gen_range(-0.3..0.3), d)
+                })
+                .unzip()
+        };
+        let (n20, d20) = draw(&mut rng, 20);
+        let (n400, d400) = draw(&mut rng, 400);
+        let point = |n: &[f64], d: &[f64]| quantiles(n).median / quantiles(d).median;
+        let small = ratio_interval(&n20, &d20, 1);
+        let large = ratio_interval(&n400, &d400, 1);
+        for (ci, p) in [(small, point(&n20, &d20)), (large, point(&n400, &d400))] {
+            assert!(ci[0] <= p && p <= ci[1], "{ci:?} does not hold the ratio {p}");
+        }
+        assert!(large[0] < 0.9 && 0.9 < large[1], "{large:?} misses the true ratio 0.9");
+        assert!(large[1] - large[0] < small[1] - small[0], "{large:?} is not narrower than {small:?}");
+        assert_eq!(ratio_interval(&n20, &d20, 1), small, "seeded");
+        assert!(ratio_interval(&[], &[], 1)[0].is_nan());
+        assert!(ratio_interval(&[1.0], &[1.0, 2.0], 1)[1].is_nan());
     }
 
     #[test]

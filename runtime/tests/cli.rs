@@ -124,7 +124,12 @@ fn bench_reports_both_paths_and_the_bare_loop() {
     assert_eq!(v["observations"], 4);
     assert_eq!(v["agreement"], 1.0);
     for k in ["ratio_plain", "ratio_fast"] {
-        assert!(v[k].as_f64().unwrap() > 0.0, "{k}");
+        let r = v[k].as_f64().unwrap();
+        assert!(r > 0.0, "{k}");
+        let ci = &v[format!("{k}_ci95")];
+        let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+        // (A percentile interval of 4 observations need not hold the point estimate.)
+        assert!(lo > 0.0 && lo <= hi && hi.is_finite(), "{k} interval [{lo}, {hi}]");
     }
     for path in ["plain", "fast"] {
         for s in ["tokenize_ms", "encode_ms", "prefill_ms", "decode_ms", "total_ms"] {

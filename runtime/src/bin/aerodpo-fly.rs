@@ -521,9 +521,13 @@ fn bench(model: ModelArgs, n: usize, warmup: usize, view: Option<u32>, seed: u64
             r.bare.eval_ms.median, r.bare.eval_ms.p90, r.bare.decode_ms.median, r.bare.decode_ms.p90
         );
         println!(
-            "runtime / bare: plain {:.3}, fast {:.3} (floor {:.3}: encode + prefill only); fast == plain on {:.1}%",
+            "runtime / bare: plain {:.3} [{:.3}, {:.3}], fast {:.3} [{:.3}, {:.3}] (95 % bootstrap; floor {:.3}: encode + prefill only); fast == plain on {:.1}%",
             r.ratio_plain,
+            r.ratio_plain_ci95[0],
+            r.ratio_plain_ci95[1],
             r.ratio_fast,
+            r.ratio_fast_ci95[0],
+            r.ratio_fast_ci95[1],
             r.ratio_fast_floor,
             100.0 * r.agreement
         );
