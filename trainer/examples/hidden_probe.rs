@@ -1,0 +1,197 @@
+//! Where the stop is lost: linear probes of a checkpoint's features against the
+//! stop label. For every sample: the image embeddings (projector output)
+//! averaged over the image tokens, the same averaged per view (front, down),
+//! and the decoder's final hidden state at the position that predicts the first
+//! action token (what the answer is read from). A ridge regression on each
+//! feature set is fitted on `TRAIN_DIR`'s samples (its strength chosen on the
+//! last fifth of them) and scored by ROC AUC on `EVAL_DIR`, beside the model's
+//! own score (the log-probability of the stop `00 49 49 LAND`).
+//!
+//! `cargo run -p aerodpo-trainer --example hidden_probe -- CKPT TRAIN_DIR EVAL_DIR [MAX_TRAIN]`
+use aerodpo_trainer::{checkpoint, demos, llama::Tokenizer, obs::Observation, sft, sft::Shown, train, TinyVla};
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, IndexOp, Tensor};
+
+/// ROC AUC of `score` against `label` (0.5: no information).
+fn auc(score: &[f64], label: &[bool]) -> f64 {
+    let mut v: Vec<(f64, bool)> = score.iter().copied().zip(label.iter().copied()).collect();
+    v.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut rank_sum, mut n_pos) = (0f64, 0f64);
+    for (i, (_, y)) in v.iter().enumerate() {
+        if *y {
+            rank_sum += (i + 1) as f64;
+            n_pos += 1.0;
+        }
+    }
+    let n_neg = v.len() as f64 - n_pos;
+    if n_pos == 0.0 || n_neg == 0.0 {
+        return f64::NAN;
+    }
+    (rank_sum - n_pos * (n_pos + 1.0) / 2.0) / (n_pos * n_neg)
+}
+
+/// Features of one batch: (mean image embedding, front mean ‖ down mean, answer-position hidden), and the model's stop log-probability.
+type Feats = (Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<f64>);
+
+fn features(model: &TinyVla, tok: &Tokenizer, samples: &[demos::Sample], dev: &Device) -> Result<Feats> {
+    let (mut img, mut views, mut hid, mut own) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let cfg = model.config().clone();
+    let grid = cfg.vision.image_size / cfg.vision.patch_size;
+    for chunk in samples.chunks(16) {
+        let obs = chunk
+            .iter()
+            .map(|s| Ok(sft::shown_sample(s, Shown::AsRecorded)?.0))
+            .collect::<Result<Vec<Observation>>>()?;
+        let acts = vec!["00 49 49 LAND".to_string(); chunk.len()];
+        let b = train::ActionBatch::new(model, tok, &obs, &acts, dev)?;
+        own.extend(train::action_logps(model, &b)?.to_vec1::<f32>()?.into_iter().map(f64::from));
+        // Image embeddings (B, N, D): the 96 × 192 mosaic padded to a square is
+        // the middle half of the columns; the front view is the top half of the rows.
+        let e = model.vision.forward(&b.pixels)?;
+        let (bsz, _, d) = e.dims3()?;
+        let e4 = e.reshape((bsz, grid, grid, d))?;
+        let (c0, c1) = (grid / 4, grid - grid / 4);
+        let front = e4.i((.., ..grid / 2, c0..c1, ..))?.mean((1, 2))?;
+        let down = e4.i((.., grid / 2.., c0..c1, ..))?.mean((1, 2))?;
+        let mean = e.mean(1)?;
+        let h = model.hidden(&b.pixels, &b.prefix, &b.suffix)?;
+        let (_, l, dh) = h.dims3()?;
+        let flat = h.reshape((bsz * l, dh))?;
+        let rows = b.rows.to_vec1::<u32>()?;
+        let mut first = Vec::with_capacity(bsz);
+        let mut off = 0;
+        for &len in &b.lengths {
+            first.push(rows[off]);
+            off += len;
+        }
+        let at = flat.index_select(&Tensor::new(first.as_slice(), dev)?, 0)?;
+        let rows2 = |t: &Tensor| -> Result<Vec<Vec<f64>>> {
+            Ok(t.to_vec2::<f32>()?.into_iter().map(|r| r.into_iter().map(f64::from).collect()).collect())
+        };
+        img.extend(rows2(&mean)?);
+        views.extend(rows2(&Tensor::cat(&[front, down], 1)?)?);
+        hid.extend(rows2(&at)?);
+    }
+    Ok((img, views, hid, own))
+}
+
+/// Solves `a x = b` (a: n × n, row-major) by Gaussian elimination with partial pivoting.
+fn solve(mut a: Vec<f64>, mut b: Vec<f64>, n: usize) -> Result<Vec<f64>> {
+    for c in 0..n {
+        let p = (c..n).max_by(|&i, &j| a[i * n + c].abs().total_cmp(&a[j * n + c].abs())).unwrap_or(c);
+        if a[p * n + c].abs() < 1e-12 {
+            bail!("singular system");
+        }
+        for k in 0..n {
+            a.swap(c * n + k, p * n + k);
+        }
+        b.swap(c, p);
+        for r in c + 1..n {
+            let f = a[r * n + c] / a[c * n + c];
+            for k in c..n {
+                a[r * n + k] -= f * a[c * n + k];
+            }
+            b[r] -= f * b[c];
+        }
+    }
+    let mut x = vec![0.0; n];
+    for r in (0..n).rev() {
+        let s: f64 = (r + 1..n).map(|k| a[r * n + k] * x[k]).sum();
+        x[r] = (b[r] - s) / a[r * n + r];
+    }
+    Ok(x)
+}
+
+/// Ridge regression of `y` (±1) on standardised `x` with an intercept: the weights and the standardisation.
+struct Ridge {
+    mean: Vec<f64>,
+    scale: Vec<f64>,
+    w: Vec<f64>,
+}
+
+impl Ridge {
+    fn fit(x: &[Vec<f64>], y: &[bool], lambda: f64) -> Result<Self> {
+        let d = x[0].len();
+        let n = x.len() as f64;
+        let mean: Vec<f64> = (0..d).map(|k| x.iter().map(|r| r[k]).sum::<f64>() / n).collect();
+        let scale: Vec<f64> =
+            (0..d).map(|k| (x.iter().map(|r| (r[k] - mean[k]).powi(2)).sum::<f64>() / n).sqrt().max(1e-9)).collect();
+        let z: Vec<Vec<f64>> =
+            x.iter().map(|r| (0..d).map(|k| (r[k] - mean[k]) / scale[k]).chain([1.0]).collect()).collect();
+        let m = d + 1;
+        let mut a = vec![0.0; m * m];
+        let mut b = vec![0.0; m];
+        for (r, &yy) in z.iter().zip(y) {
+            let t = if yy { 1.0 } else { -1.0 };
+            for i in 0..m {
+                b[i] += r[i] * t;
+                for j in 0..m {
+                    a[i * m + j] += r[i] * r[j];
+                }
+            }
+        }
+        for i in 0..d {
+            a[i * m + i] += lambda * n;
+        }
+        Ok(Ridge { w: solve(a, b, m)?, mean, scale })
+    }
+
+    fn score(&self, x: &[f64]) -> f64 {
+        let d = self.mean.len();
+        (0..d).map(|k| (x[k] - self.mean[k]) / self.scale[k] * self.w[k]).sum::<f64>() + self.w[d]
+    }
+}
+
+/// Fits on the first four fifths of `train` for each λ, keeps the best on the last fifth, refits on all and scores `eval`.
+fn probe(train: &[Vec<f64>], ytr: &[bool], eval: &[Vec<f64>], yev: &[bool]) -> Result<(f64, f64, f64)> {
+    let cut = train.len() * 4 / 5;
+    let mut best = (f64::NEG_INFINITY, 1.0);
+    for lambda in [1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0] {
+        let r = Ridge::fit(&train[..cut], &ytr[..cut], lambda)?;
+        let s: Vec<f64> = train[cut..].iter().map(|x| r.score(x)).collect();
+        let a = auc(&s, &ytr[cut..]);
+        if a > best.0 {
+            best = (a, lambda);
+        }
+    }
+    let r = Ridge::fit(train, ytr, best.1)?;
+    let s: Vec<f64> = eval.iter().map(|x| r.score(x)).collect();
+    Ok((auc(&s, yev), best.1, best.0))
+}
+
+fn main() -> Result<()> {
+    let a: Vec<String> = std::env::args().collect();
+    if a.len() < 4 {
+        bail!("usage: hidden_probe CHECKPOINT TRAIN_DIR EVAL_DIR [MAX_TRAIN]");
+    }
+    let dev = Device::Cpu;
+    let (cfg, vm) = checkpoint::load(std::path::Path::new(&a[1]), &dev)?;
+    let tok = Tokenizer::for_config(&cfg)?;
+    let mut tr = demos::read_dir(std::path::Path::new(&a[2]))?;
+    let max: usize = a.get(4).map(|m| m.parse()).transpose().context("MAX_TRAIN")?.unwrap_or(3000);
+    // Every k-th sample, so that the training set spans all routes of the directory.
+    let step = (tr.len() / max.max(1)).max(1);
+    tr = tr.into_iter().step_by(step).take(max).collect();
+    let ev = demos::read_dir(std::path::Path::new(&a[3]))?;
+    let ytr: Vec<bool> = tr.iter().map(|s| s.action.ends_with("LAND")).collect();
+    let yev: Vec<bool> = ev.iter().map(|s| s.action.ends_with("LAND")).collect();
+    let (ti, tv, th, _) = features(&vm.model, &tok, &tr, &dev)?;
+    let (ei, evw, eh, own) = features(&vm.model, &tok, &ev, &dev)?;
+    println!(
+        "train {} ({} stops), eval {} ({} stops); model's own stop score AUC {:.3}",
+        tr.len(),
+        ytr.iter().filter(|y| **y).count(),
+        ev.len(),
+        yev.iter().filter(|y| **y).count(),
+        auc(&own, &yev)
+    );
+    for (name, t, e) in [
+        ("image embeddings, mean", &ti, &ei),
+        ("image embeddings, front | down means", &tv, &evw),
+        ("decoder hidden at the answer", &th, &eh),
+    ] {
+        let (a_ev, lambda, a_val) = probe(t, &ytr, e, &yev)?;
+        println!("{name:<38} probe AUC {a_ev:.3} (λ {lambda:e}, validation {a_val:.3})");
+    }
+    Ok(())
+}
