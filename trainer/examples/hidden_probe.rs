@@ -7,6 +7,8 @@
 //! last fifth of them) and scored by ROC AUC on `EVAL_DIR`, beside the model's
 //! own score (the log-probability of the stop `00 49 49 LAND`).
 //!
+//! A checkpoint trained with `sft --stop-probe` also gets its own probe scored.
+//!
 //! `cargo run -p aerodpo-trainer --example hidden_probe -- CKPT TRAIN_DIR EVAL_DIR [MAX_TRAIN]`
 use aerodpo_trainer::{checkpoint, demos, llama::Tokenizer, obs::Observation, sft, sft::Shown, train, TinyVla};
 use anyhow::{bail, Context, Result};
@@ -56,15 +58,7 @@ fn features(model: &TinyVla, tok: &Tokenizer, samples: &[demos::Sample], dev: &D
         let mean = e.mean(1)?;
         let h = model.hidden(&b.pixels, &b.prefix, &b.suffix)?;
         let (_, l, dh) = h.dims3()?;
-        let flat = h.reshape((bsz * l, dh))?;
-        let rows = b.rows.to_vec1::<u32>()?;
-        let mut first = Vec::with_capacity(bsz);
-        let mut off = 0;
-        for &len in &b.lengths {
-            first.push(rows[off]);
-            off += len;
-        }
-        let at = flat.index_select(&Tensor::new(first.as_slice(), dev)?, 0)?;
+        let at = h.reshape((bsz * l, dh))?.index_select(&b.answer_rows, 0)?;
         let rows2 = |t: &Tensor| -> Result<Vec<Vec<f64>>> {
             Ok(t.to_vec2::<f32>()?.into_iter().map(|r| r.into_iter().map(f64::from).collect()).collect())
         };
@@ -185,6 +179,14 @@ fn main() -> Result<()> {
         yev.iter().filter(|y| **y).count(),
         auc(&own, &yev)
     );
+    let probe_file = std::path::Path::new(&a[1]).join(sft::STOP_PROBE_FILE);
+    if probe_file.is_file() {
+        let p = sft::StopProbe::from_file(&probe_file, cfg.text.hidden_size, &dev).map_err(anyhow::Error::msg)?;
+        let rows: Vec<f32> = eh.iter().flatten().map(|&x| x as f32).collect();
+        let h = Tensor::from_vec(rows, (eh.len(), cfg.text.hidden_size), &dev)?;
+        let s: Vec<f64> = p.logits(&h)?.to_vec1::<f32>()?.into_iter().map(f64::from).collect();
+        println!("the checkpoint's own stop probe          AUC {:.3}", auc(&s, &yev));
+    }
     for (name, t, e) in [
         ("image embeddings, mean", &ti, &ei),
         ("image embeddings, front | down means", &tv, &evw),

@@ -24,7 +24,7 @@ use crate::config::ModelConfig;
 use crate::demos::{DataError, Sample};
 use crate::llama::{Observation, Tokenizer};
 use crate::train::{action_loss, ActionBatch};
-use candle_core::{Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -81,6 +81,9 @@ pub struct SftOptions {
     /// train only the projector and the decoder.
     #[serde(default)]
     pub freeze_vision: bool,
+    /// Weight of the stop probe's loss (see [`StopProbe`]); 0: no probe.
+    #[serde(default)]
+    pub stop_probe: f64,
 }
 
 fn one() -> usize {
@@ -108,6 +111,7 @@ impl Default for SftOptions {
             hint_dropout: 0.0,
             aux_target: 0.0,
             freeze_vision: false,
+            stop_probe: 0.0,
         }
     }
 }
@@ -139,6 +143,9 @@ impl SftOptions {
         }
         if !(0.0..1.0).contains(&self.aux_target) {
             return bad("--aux-target must be in [0, 1)");
+        }
+        if !(self.stop_probe >= 0.0 && self.stop_probe.is_finite()) {
+            return bad("--stop-probe must be a finite weight ≥ 0");
         }
         Ok(())
     }
@@ -309,6 +316,86 @@ impl AdamW {
             }
         }
         Ok(())
+    }
+}
+
+/// File of the stop probe (weights and their AdamW moments) inside a checkpoint.
+pub const STOP_PROBE_FILE: &str = "stop_probe.safetensors";
+
+/// A training-only linear probe on the decoder's final hidden state at the
+/// answer position (the row that predicts the first action token): `σ(h·w + b)`
+/// is trained, by binary cross-entropy weighted with
+/// [`SftOptions::stop_probe`], to say whether the sample's action is a stop.
+/// Its gradient asks the decoder to carry the stop to the position the answer
+/// is read from; the probe itself is not part of the model or its export
+/// (it is saved in the checkpoint, [`STOP_PROBE_FILE`], for `--resume`).
+pub struct StopProbe {
+    varmap: candle_nn::VarMap,
+    w: Tensor,
+    b: Tensor,
+    opt: AdamW,
+}
+
+impl StopProbe {
+    /// A zero probe over `hidden`-wide states.
+    pub fn new(hidden: usize, dev: &Device) -> candle_core::Result<Self> {
+        let varmap = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, dev);
+        let w = vb.get_with_hints((hidden, 1), "stop_probe.weight", candle_nn::Init::Const(0.0))?;
+        let b = vb.get_with_hints(1, "stop_probe.bias", candle_nn::Init::Const(0.0))?;
+        let opt = AdamW::new(&varmap)?;
+        Ok(StopProbe { varmap, w, b, opt })
+    }
+
+    /// Mean binary cross-entropy of the probe on `answer` `(B, D)` against
+    /// `stop` (1/0), over the samples whose `mask` is 1.
+    pub fn loss(&self, answer: &Tensor, stop: &[f32], mask: &[f32]) -> candle_core::Result<Tensor> {
+        let dev = answer.device();
+        let z = answer.matmul(&self.w)?.squeeze(1)?.broadcast_add(&self.b)?;
+        let y = Tensor::new(stop, dev)?;
+        let m = Tensor::new(mask, dev)?;
+        // log(1 + e^z) − y·z, computed stably.
+        let softplus = (z.relu()? + ((z.abs()?.neg()?.exp()? + 1.0)?.log()?))?;
+        let l = (softplus - (&y * &z)?)?;
+        let n = mask.iter().sum::<f32>().max(1.0) as f64;
+        (l * m)?.sum_all()? / n
+    }
+
+    /// Probe logits `(B,)` of `answer` `(B, D)`.
+    pub fn logits(&self, answer: &Tensor) -> candle_core::Result<Tensor> {
+        answer.matmul(&self.w)?.squeeze(1)?.broadcast_add(&self.b)
+    }
+
+    fn step(
+        &mut self,
+        grads: &candle_core::backprop::GradStore,
+        o: &SftOptions,
+        lr: f64,
+        t: u64,
+    ) -> candle_core::Result<f32> {
+        self.opt.step(grads, o, lr, t)
+    }
+
+    fn save(&self, path: &Path) -> Result<(), SftError> {
+        let data = self.varmap.data().lock().expect("varmap lock");
+        let mut named: Vec<(String, Tensor)> = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+        drop(data);
+        named.extend(self.opt.state());
+        let bytes =
+            safetensors::serialize(named.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| io(path, e))?;
+        crate::fsutil::write_atomic(path, &bytes).map_err(|e| io(path, e))
+    }
+
+    /// The probe saved in a checkpoint's [`STOP_PROBE_FILE`] (weights and moments).
+    pub fn from_file(path: &Path, hidden: usize, dev: &Device) -> Result<Self, String> {
+        let mut p = StopProbe::new(hidden, dev).map_err(|e| e.to_string())?;
+        p.load(path, dev)?;
+        Ok(p)
+    }
+
+    fn load(&mut self, path: &Path, dev: &Device) -> Result<(), String> {
+        self.varmap.load(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        self.opt.load_state(path, dev)
     }
 }
 
@@ -520,11 +607,15 @@ fn save_checkpoint(
     cfg: &ModelConfig,
     varmap: &candle_nn::VarMap,
     opt: &AdamW,
+    probe: Option<&StopProbe>,
     state: &RunState,
 ) -> Result<(), SftError> {
     let tmp = out.join(CKPT_TMP);
     let _ = std::fs::remove_dir_all(&tmp);
     checkpoint::save(&tmp, cfg, varmap)?;
+    if let Some(p) = probe {
+        p.save(&tmp.join(STOP_PROBE_FILE))?;
+    }
     let st = opt.state();
     let opath = tmp.join(OPTIM_FILE);
     let bytes = safetensors::serialize(st.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| io(&opath, e))?;
@@ -660,6 +751,18 @@ pub fn run(
         }
     };
     vm.model.vision.set_frozen(o.freeze_vision);
+    let mut probe = if o.stop_probe > 0.0 {
+        let mut p = StopProbe::new(cfg.text.hidden_size, dev)?;
+        if state.step > 0 {
+            if let Some(ck) = latest_checkpoint(out) {
+                p.load(&ck.join(STOP_PROBE_FILE), dev)
+                    .map_err(|message| SftError::Resume { path: ck.clone(), message })?;
+            }
+        }
+        Some(p)
+    } else {
+        None
+    };
     // Fail early on a sample that does not fit the model rather than mid-run.
     make_batch(&vm.model, &tok, &train, &[0], dev)?;
     let resumed_from = state.step;
@@ -669,7 +772,17 @@ pub fn run(
         let idx = batch_indices(train.len(), o.batch_size, o.seed, state.step);
         let shown = shown_at(idx.len(), o.seed, state.step, o.hint_dropout, o.aux_target);
         let batch = make_batch_shown(&vm.model, &tok, &train, &idx, &shown, dev)?;
-        let loss = action_loss(&vm.model, &batch)?;
+        let loss = match &probe {
+            None => action_loss(&vm.model, &batch)?,
+            Some(p) => {
+                let (lm, answer) = crate::train::action_loss_and_answer(&vm.model, &batch)?;
+                // The probe sees the samples shown as actions (not the auxiliary question).
+                let mask: Vec<f32> = shown.iter().map(|s| f32::from(u8::from(*s != Shown::AuxTarget))).collect();
+                let stop: Vec<f32> =
+                    idx.iter().map(|&i| f32::from(u8::from(train[i].action.ends_with("LAND")))).collect();
+                (lm + (p.loss(&answer, &stop, &mask)? * o.stop_probe)?)?
+            }
+        };
         let lv = loss.to_scalar::<f32>()?;
         if !lv.is_finite() {
             return Err(SftError::Diverged(state.step));
@@ -677,6 +790,9 @@ pub fn run(
         let grads = loss.backward()?;
         let lr = o.lr_at(state.step);
         let grad_norm = opt.step(&grads, o, lr, state.step + 1)?;
+        if let Some(p) = probe.as_mut() {
+            p.step(&grads, o, lr, state.step + 1)?;
+        }
         state.step += 1;
         state.losses.push(lv);
         let dt = t0.elapsed().as_secs_f64();
@@ -687,7 +803,7 @@ pub fn run(
                 let vl = mean_loss(&vm.model, &tok, &val, o.batch_size, dev)?;
                 state.val_losses.push((state.step, vl));
             }
-            save_checkpoint(out, cfg, &vm.varmap, &opt, &state)?;
+            save_checkpoint(out, cfg, &vm.varmap, &opt, probe.as_ref(), &state)?;
         }
         if !go_on {
             break;

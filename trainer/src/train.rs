@@ -23,6 +23,9 @@ pub struct ActionBatch {
     pub targets: Tensor,
     /// Action tokens per sample (to split `rows` per sample for DPO).
     pub lengths: Vec<usize>,
+    /// `(B,)` flat row index of each sample's answer position: the row that
+    /// predicts its first action token (the end of the prompt).
+    pub answer_rows: Tensor,
 }
 
 impl ActionBatch {
@@ -67,8 +70,10 @@ impl ActionBatch {
         let mut rows = Vec::new();
         let mut targets = Vec::new();
         let mut lengths = Vec::new();
+        let mut answer_rows = Vec::with_capacity(spans.len());
         for (b, (start, act)) in spans.iter().enumerate() {
             let base = b * total + prefix.len() + n_img + start;
+            answer_rows.push((base - 1) as u32);
             for (k, &t) in act.iter().enumerate() {
                 rows.push((base + k - 1) as u32);
                 targets.push(t);
@@ -90,6 +95,7 @@ impl ActionBatch {
             rows: Tensor::new(rows.as_slice(), dev)?,
             targets: Tensor::new(targets.as_slice(), dev)?,
             lengths,
+            answer_rows: Tensor::new(answer_rows.as_slice(), dev)?,
         })
     }
 }
@@ -104,10 +110,22 @@ pub fn action_logits(model: &TinyVla, batch: &ActionBatch) -> candle_core::Resul
 
 /// Mean negative log-likelihood of the action tokens (differentiable).
 pub fn action_loss(model: &TinyVla, batch: &ActionBatch) -> candle_core::Result<Tensor> {
-    let logits = action_logits(model, batch)?;
-    let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
-    let picked = logp.gather(&batch.targets.unsqueeze(1)?, 1)?;
-    picked.mean_all()?.neg()
+    nll(&action_logits(model, batch)?, &batch.targets)
+}
+
+fn nll(logits: &Tensor, targets: &Tensor) -> candle_core::Result<Tensor> {
+    let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
+    logp.gather(&targets.unsqueeze(1)?, 1)?.mean_all()?.neg()
+}
+
+/// [`action_loss`] and, from the same forward pass, the decoder's final hidden
+/// state at each sample's answer position, `(B, D)` (differentiable).
+pub fn action_loss_and_answer(model: &TinyVla, batch: &ActionBatch) -> candle_core::Result<(Tensor, Tensor)> {
+    let h = model.hidden(&batch.pixels, &batch.prefix, &batch.suffix)?;
+    let (b, l, d) = h.dims3()?;
+    let flat = h.reshape((b * l, d))?;
+    let loss = nll(&model.text.logits(&flat.index_select(&batch.rows, 0)?)?, &batch.targets)?;
+    Ok((loss, flat.index_select(&batch.answer_rows, 0)?))
 }
 
 /// Summed log-probability of each sample's action tokens, `(B,)` (differentiable):

@@ -259,6 +259,46 @@ fn a_frozen_vision_encoder_keeps_its_weights_while_the_rest_trains() {
     );
 }
 
+#[test]
+fn the_stop_probe_trains_beside_the_model_resumes_exactly_and_is_not_exported() {
+    let t = tempfile::tempdir().unwrap();
+    let data = t.path().join("data");
+    demos::record(&data, &opts(1, 2), |_| {}).unwrap();
+    let samples = demos::read_dir(&data).unwrap();
+    assert!(samples.iter().any(|s| s.action.ends_with("LAND")) && samples.iter().any(|s| !s.action.ends_with("LAND")));
+    let cfg = fixture_cfg();
+    let dev = Device::Cpu;
+    let o = SftOptions { stop_probe: 1.0, ..small_opts(6) };
+    let plain = t.path().join("plain");
+    let (rp, _) = sft::run(&cfg, samples.clone(), &plain, &small_opts(6), None, false, &dev, |_| true).unwrap();
+    let straight = t.path().join("straight");
+    let (r, _) = sft::run(&cfg, samples.clone(), &straight, &o, None, false, &dev, |_| true).unwrap();
+    assert!(r.state.losses.iter().all(|l| l.is_finite()));
+    // The probe's term adds to the loss (it starts at ln 2 per sample) and moves the weights differently.
+    assert!(r.state.losses[0] > rp.state.losses[0] + 0.5, "{} vs {}", r.state.losses[0], rp.state.losses[0]);
+    assert!(weights(&straight) != weights(&plain));
+    let probe_file = straight.join(sft::CKPT_DIR).join(sft::STOP_PROBE_FILE);
+    assert!(probe_file.is_file(), "the checkpoint keeps the probe for --resume");
+    // The model's own weights (what is exported) hold no probe tensor.
+    assert!(!String::from_utf8_lossy(&weights(&straight)).contains("stop_probe"));
+    // Interrupted after step 3 and resumed: the same losses and weights (probe state included).
+    let split = t.path().join("split");
+    sft::run(&cfg, samples.clone(), &split, &o, None, false, &dev, |s| s.step < 3).unwrap();
+    let (r2, _) = sft::run(&cfg, samples.clone(), &split, &o, None, true, &dev, |_| true).unwrap();
+    assert_eq!(r2.state.losses, r.state.losses);
+    assert!(weights(&split) == weights(&straight));
+    assert_eq!(
+        std::fs::read(split.join(sft::CKPT_DIR).join(sft::STOP_PROBE_FILE)).unwrap(),
+        std::fs::read(&probe_file).unwrap()
+    );
+    // A checkpoint whose probe file is gone cannot be resumed.
+    let broken = t.path().join("broken");
+    sft::run(&cfg, samples.clone(), &broken, &o, None, false, &dev, |s| s.step < 2).unwrap();
+    std::fs::remove_file(broken.join(sft::CKPT_DIR).join(sft::STOP_PROBE_FILE)).unwrap();
+    let e = sft::run(&cfg, samples, &broken, &o, None, true, &dev, |_| true).unwrap_err();
+    assert!(matches!(e, SftError::Resume { .. }) && e.to_string().contains(sft::STOP_PROBE_FILE), "{e}");
+}
+
 fn named(vm: &candle_nn::VarMap) -> std::collections::BTreeMap<String, Vec<f32>> {
     let data = vm.data().lock().unwrap();
     data.iter().map(|(k, v)| (k.clone(), v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect()

@@ -280,6 +280,11 @@ enum Cmd {
         /// --init's); only the projector and the decoder train.
         #[arg(long)]
         freeze_vision: bool,
+        /// Weight of a training-only linear stop probe on the decoder's hidden
+        /// state at the answer position (binary cross-entropy against "the
+        /// action is a stop"); the probe is not exported. 0: off.
+        #[arg(long, default_value_t = 0.0)]
+        stop_probe: f64,
         /// Storage of the exported GGUF matrices: f32 or f16.
         #[arg(long, default_value = "f16")]
         dtype: ExportDType,
@@ -641,6 +646,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             hint_dropout,
             aux_target,
             freeze_vision,
+            stop_probe,
             dtype,
             json,
         } => {
@@ -667,6 +673,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 hint_dropout,
                 aux_target,
                 freeze_vision,
+                stop_probe,
                 ..Default::default()
             };
             let bar = progress(steps, "sft");
