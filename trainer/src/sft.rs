@@ -269,7 +269,9 @@ impl AdamW {
         let bc2 = 1.0 - o.beta2.powi(t as i32);
         for (i, g) in gs.into_iter().enumerate() {
             let Some(g) = g else { continue };
-            let g = (g * scale)?;
+            // A leaf's gradient is not detached by candle's backward: it may still
+            // reference the forward graph, which the moments would then keep alive.
+            let g = (g.detach() * scale)?;
             let m = ((&self.m[i] * o.beta1)? + (&g * (1.0 - o.beta1))?)?;
             let v = ((&self.v[i] * o.beta2)? + (g.sqr()? * (1.0 - o.beta2))?)?;
             let (_, var, decay) = &self.vars[i];
@@ -945,6 +947,29 @@ mod tests {
         assert!(seen.iter().all(|&c| c == 2), "{seen:?}");
         assert_eq!(batch_indices(n, 4, 5, 3), batch_indices(n, 4, 5, 3));
         assert_ne!(batch_indices(n, 4, 5, 0), batch_indices(n, 4, 6, 0));
+    }
+
+    #[test]
+    fn adamw_moments_keep_no_graph_alive() {
+        // The gradient of a weight that multiplies an activation references that
+        // activation's graph unless detached; moments built from it would chain
+        // every step's forward graph (memory growing by a batch's activations per step).
+        let dev = Device::Cpu;
+        let vm = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let w = vb.get_with_hints((3, 1), "w", candle_nn::Init::Const(0.5)).unwrap();
+        let x = vb.get_with_hints((4, 3), "x", candle_nn::Init::Const(1.0)).unwrap();
+        let mut opt = AdamW::new(&vm).unwrap();
+        let o = SftOptions::default();
+        for t in 1..=3 {
+            let act = x.sqr().unwrap();
+            let loss = act.matmul(&w).unwrap().sum_all().unwrap();
+            let grads = loss.backward().unwrap();
+            assert!(grads.get(&w).unwrap().track_op(), "the case under test: a gradient that tracks its graph");
+            opt.step(&grads, &o, 1e-2, t).unwrap();
+        }
+        assert!(opt.m.iter().chain(&opt.v).all(|m| !m.track_op()), "a moment references a graph");
+        assert!(vm.all_vars().iter().all(|v| v.as_tensor().is_variable()));
     }
 
     #[test]
