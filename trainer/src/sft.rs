@@ -353,7 +353,7 @@ impl StopProbe {
     /// `stop` (1/0), over the samples whose `mask` is 1.
     pub fn loss(&self, answer: &Tensor, stop: &[f32], mask: &[f32]) -> candle_core::Result<Tensor> {
         let dev = answer.device();
-        let z = answer.matmul(&self.w)?.squeeze(1)?.broadcast_add(&self.b)?;
+        let z = self.logits(answer)?;
         let y = Tensor::new(stop, dev)?;
         let m = Tensor::new(mask, dev)?;
         // log(1 + e^z) − y·z, computed stably.
