@@ -105,21 +105,20 @@ impl Raw {
         let embd = if rows.is_empty() { 0 } else { self.n_embd as i32 };
         // SAFETY: the batch holds `n` entries (token or embedding rows), filled in full before decoding.
         unsafe {
-            let b = sys::llama_batch_init(n as i32, embd, 1);
-            let mut b2 = b;
+            let mut b = sys::llama_batch_init(n as i32, embd, 1);
             if rows.is_empty() {
-                std::ptr::copy_nonoverlapping(tokens.as_ptr(), b2.token, n);
+                std::ptr::copy_nonoverlapping(tokens.as_ptr(), b.token, n);
             } else {
-                std::ptr::copy_nonoverlapping(rows.as_ptr(), b2.embd, rows.len());
+                std::ptr::copy_nonoverlapping(rows.as_ptr(), b.embd, rows.len());
             }
             for i in 0..n {
-                *b2.pos.add(i) = pos + i as i32;
-                *b2.n_seq_id.add(i) = 1;
-                **b2.seq_id.add(i) = 0;
-                *b2.logits.add(i) = i8::from(i + 1 == n);
+                *b.pos.add(i) = pos + i as i32;
+                *b.n_seq_id.add(i) = 1;
+                **b.seq_id.add(i) = 0;
+                *b.logits.add(i) = i8::from(i + 1 == n);
             }
-            b2.n_tokens = n as i32;
-            let rc = sys::llama_decode(self.ctx(), b2);
+            b.n_tokens = n as i32;
+            let rc = sys::llama_decode(self.ctx(), b);
             sys::llama_batch_free(b);
             ensure!(rc == 0, "llama_decode returned {rc}");
         }

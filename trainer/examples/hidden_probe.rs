@@ -16,20 +16,7 @@ use candle_core::{Device, IndexOp, Tensor};
 
 /// ROC AUC of `score` against `label` (0.5: no information).
 fn auc(score: &[f64], label: &[bool]) -> f64 {
-    let mut v: Vec<(f64, bool)> = score.iter().copied().zip(label.iter().copied()).collect();
-    v.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let (mut rank_sum, mut n_pos) = (0f64, 0f64);
-    for (i, (_, y)) in v.iter().enumerate() {
-        if *y {
-            rank_sum += (i + 1) as f64;
-            n_pos += 1.0;
-        }
-    }
-    let n_neg = v.len() as f64 - n_pos;
-    if n_pos == 0.0 || n_neg == 0.0 {
-        return f64::NAN;
-    }
-    (rank_sum - n_pos * (n_pos + 1.0) / 2.0) / (n_pos * n_neg)
+    aerodpo_trainer::eval::roc_auc(&score.iter().copied().zip(label.iter().copied()).collect::<Vec<_>>())
 }
 
 /// Features of one batch: (mean image embedding, front mean ‖ down mean, answer-position hidden), and the model's stop log-probability.

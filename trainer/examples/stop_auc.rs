@@ -10,20 +10,7 @@ use aerodpo_trainer::{
 use candle_core::Device;
 
 fn auc(scores: &[(f32, bool)]) -> f64 {
-    let mut v = scores.to_vec();
-    v.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let (mut rank_sum, mut n_pos) = (0f64, 0f64);
-    for (i, (_, y)) in v.iter().enumerate() {
-        if *y {
-            rank_sum += (i + 1) as f64;
-            n_pos += 1.0;
-        }
-    }
-    let n_neg = v.len() as f64 - n_pos;
-    if n_pos == 0.0 || n_neg == 0.0 {
-        return f64::NAN;
-    }
-    (rank_sum - n_pos * (n_pos + 1.0) / 2.0) / (n_pos * n_neg)
+    aerodpo_trainer::eval::roc_auc(&scores.iter().map(|&(s, y)| (f64::from(s), y)).collect::<Vec<_>>())
 }
 
 fn main() -> anyhow::Result<()> {

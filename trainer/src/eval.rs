@@ -92,6 +92,27 @@ impl Agreement {
     }
 }
 
+/// ROC AUC of scores against binary labels, `(score, label)` pairs (the
+/// probability that a random positive scores above a random negative; ties
+/// count by rank order): 0.5 carries no information, NaN when one class is
+/// absent.
+pub fn roc_auc(scored: &[(f64, bool)]) -> f64 {
+    let mut v = scored.to_vec();
+    v.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut rank_sum, mut n_pos) = (0f64, 0f64);
+    for (i, (_, y)) in v.iter().enumerate() {
+        if *y {
+            rank_sum += (i + 1) as f64;
+            n_pos += 1.0;
+        }
+    }
+    let n_neg = v.len() as f64 - n_pos;
+    if n_pos == 0.0 || n_neg == 0.0 {
+        return f64::NAN;
+    }
+    (rank_sum - n_pos * (n_pos + 1.0) / 2.0) / (n_pos * n_neg)
+}
+
 impl Pilot for LlamaPilot {
     fn name(&self) -> &str {
         &self.name
@@ -109,5 +130,20 @@ impl Pilot for LlamaPilot {
         self.decisions += 1;
         self.decide_ms += out.timings.total_ms;
         Ok(out.decision)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::roc_auc;
+
+    #[test]
+    fn roc_auc_ranks_positives_above_negatives() {
+        assert_eq!(roc_auc(&[(0.1, false), (0.4, false), (0.6, true), (0.9, true)]), 1.0);
+        assert_eq!(roc_auc(&[(0.1, true), (0.4, true), (0.6, false), (0.9, false)]), 0.0);
+        // One of the four (positive, negative) pairs is ordered wrongly.
+        assert_eq!(roc_auc(&[(0.1, false), (0.5, true), (0.6, false), (0.9, true)]), 0.75);
+        assert!(roc_auc(&[(0.1, true), (0.2, true)]).is_nan());
+        assert!(roc_auc(&[]).is_nan());
     }
 }

@@ -368,24 +368,13 @@ impl StopProbe {
         answer.matmul(&self.w)?.squeeze(1)?.broadcast_add(&self.b)
     }
 
-    fn step(
-        &mut self,
-        grads: &candle_core::backprop::GradStore,
-        o: &SftOptions,
-        lr: f64,
-        t: u64,
-    ) -> candle_core::Result<f32> {
-        self.opt.step(grads, o, lr, t)
-    }
-
     fn save(&self, path: &Path) -> Result<(), SftError> {
-        let data = self.varmap.data().lock().expect("varmap lock");
-        let mut named: Vec<(String, Tensor)> = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
-        drop(data);
+        let mut named: Vec<(String, Tensor)> = {
+            let data = self.varmap.data().lock().expect("varmap lock");
+            data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()
+        };
         named.extend(self.opt.state());
-        let bytes =
-            safetensors::serialize(named.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| io(path, e))?;
-        crate::fsutil::write_atomic(path, &bytes).map_err(|e| io(path, e))
+        write_tensors(path, &named)
     }
 
     /// The probe saved in a checkpoint's [`STOP_PROBE_FILE`] (weights and moments).
@@ -604,6 +593,12 @@ pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
     [CKPT_DIR, CKPT_OLD].iter().map(|d| out.join(d)).find(|d| d.join(STATE_FILE).is_file())
 }
 
+/// Writes named tensors as one safetensors file (atomically).
+fn write_tensors(path: &Path, named: &[(String, Tensor)]) -> Result<(), SftError> {
+    let bytes = safetensors::serialize(named.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| io(path, e))?;
+    crate::fsutil::write_atomic(path, &bytes).map_err(|e| io(path, e))
+}
+
 fn save_checkpoint(
     out: &Path,
     cfg: &ModelConfig,
@@ -618,10 +613,7 @@ fn save_checkpoint(
     if let Some(p) = probe {
         p.save(&tmp.join(STOP_PROBE_FILE))?;
     }
-    let st = opt.state();
-    let opath = tmp.join(OPTIM_FILE);
-    let bytes = safetensors::serialize(st.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| io(&opath, e))?;
-    crate::fsutil::write_atomic(&opath, &bytes).map_err(|e| io(&opath, e))?;
+    write_tensors(&tmp.join(OPTIM_FILE), &opt.state())?;
     let spath = tmp.join(STATE_FILE);
     let js = serde_json::to_vec(state).map_err(|e| io(&spath, e))?;
     crate::fsutil::write_atomic(&spath, &js).map_err(|e| io(&spath, e))?;
@@ -793,7 +785,7 @@ pub fn run(
         let lr = o.lr_at(state.step);
         let grad_norm = opt.step(&grads, o, lr, state.step + 1)?;
         if let Some(p) = probe.as_mut() {
-            p.step(&grads, o, lr, state.step + 1)?;
+            p.opt.step(&grads, o, lr, state.step + 1)?;
         }
         state.step += 1;
         state.losses.push(lv);
