@@ -385,6 +385,79 @@ impl ActionVocab {
     }
 }
 
+/// Earlier actions as drafts for the next one: prompt-lookup decoding over the
+/// action history.
+///
+/// A drone's consecutive actions repeat (cruise, a held turn), and they repeat
+/// most under the same instruction (the same direction hint and description), so
+/// the draft for the action being generated is the newest earlier action taken
+/// under the same instruction (`key`) that starts like it, else the newest one
+/// under any instruction. The fast path decodes such a draft in one decoder call
+/// and keeps the prefix that greedy decoding under the grammar confirms, position
+/// by position, so the decision is the one without drafts. Buffers are reused:
+/// recording allocates only until the book is full.
+#[derive(Debug, Clone)]
+pub struct DraftBook<T> {
+    /// Newest first: (instruction key, tokens).
+    entries: std::collections::VecDeque<(u64, Vec<T>)>,
+    capacity: usize,
+}
+
+impl<T: Copy + PartialEq> DraftBook<T> {
+    /// A book that keeps up to `capacity` distinct (instruction, action) pairs
+    /// (0 keeps none: no drafts).
+    pub fn new(capacity: usize) -> Self {
+        DraftBook { entries: std::collections::VecDeque::with_capacity(capacity), capacity }
+    }
+
+    /// How many actions it holds.
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// Whether it holds none.
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// Records a finished action's tokens, taken under instruction `key`, as the
+    /// newest (an equal entry moves to the front instead of being stored twice;
+    /// the oldest falls out when the book is full).
+    pub fn record(&mut self, key: u64, tokens: &[T]) {
+        if self.capacity == 0 || tokens.is_empty() {
+            return;
+        }
+        if let Some(i) = self.entries.iter().position(|(k, e)| *k == key && e.as_slice() == tokens) {
+            if let Some(e) = self.entries.remove(i) {
+                self.entries.push_front(e);
+            }
+            return;
+        }
+        let mut buf = if self.entries.len() == self.capacity { self.entries.pop_back().map(|(_, b)| b) } else { None }
+            .unwrap_or_else(|| Vec::with_capacity(tokens.len()));
+        buf.clear();
+        buf.extend_from_slice(tokens);
+        self.entries.push_front((key, buf));
+    }
+
+    /// The continuation of the newest recorded action under `key` that starts
+    /// with `prefix` and is longer than it, else of the newest such action under
+    /// any key (empty when there is none).
+    pub fn continuation(&self, key: u64, prefix: &[T]) -> &[T] {
+        let fits = |e: &Vec<T>| e.len() > prefix.len() && e.starts_with(prefix);
+        self.entries
+            .iter()
+            .find(|(k, e)| *k == key && fits(e))
+            .or_else(|| self.entries.iter().find(|(_, e)| fits(e)))
+            .map_or(&[], |(_, e)| &e[prefix.len()..])
+    }
+
+    /// Forgets every action.
+    pub fn clear(&mut self) {
+        self.entries.clear();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -570,5 +643,53 @@ mod tests {
         assert!(matches!(e, CanonicalError::Ambiguous { n: 2, .. }), "{e}");
         let no_eog: Vec<_> = spm_like().into_iter().filter(|t| !t.2).collect();
         assert_eq!(ActionVocab::canonical(no_eog, spm_tokenize).unwrap_err(), CanonicalError::NoEog);
+    }
+    #[test]
+    fn draft_book_offers_the_newest_matching_continuation() {
+        let mut b = DraftBook::new(3);
+        assert!(b.continuation(0, &[]).is_empty());
+        b.record(0, &[1, 2, 3, 4]);
+        b.record(0, &[1, 2, 5, 6]);
+        assert_eq!(b.continuation(0, &[]), &[1, 2, 5, 6]);
+        assert_eq!(b.continuation(0, &[1, 2]), &[5, 6]);
+        assert_eq!(b.continuation(0, &[1, 2, 3]), &[4]);
+        // A complete match has nothing left to offer; no match offers nothing.
+        assert!(b.continuation(0, &[1, 2, 3, 4]).is_empty());
+        assert!(b.continuation(0, &[7]).is_empty());
+        // Recording an action again moves it to the front without a copy.
+        b.record(0, &[1, 2, 3, 4]);
+        assert_eq!(b.len(), 2);
+        assert_eq!(b.continuation(0, &[1]), &[2, 3, 4]);
+        // Full: the oldest falls out.
+        b.record(0, &[8, 9]);
+        b.record(0, &[7, 7]);
+        assert_eq!(b.len(), 3);
+        assert!(b.continuation(0, &[1, 2, 5]).is_empty(), "the oldest entry was dropped");
+        assert_eq!(b.continuation(0, &[1, 2]), &[3, 4]);
+        b.clear();
+        assert!(b.is_empty());
+        // A book of capacity 0 never offers a draft.
+        let mut z = DraftBook::new(0);
+        z.record(0, &[1, 2]);
+        assert!(z.is_empty() && z.continuation(0, &[1]).is_empty());
+    }
+
+    #[test]
+    fn draft_book_prefers_the_same_instruction() {
+        let mut b = DraftBook::new(8);
+        b.record(1, &[1, 2, 3]);
+        b.record(2, &[1, 2, 4]);
+        b.record(2, &[5, 6, 7]);
+        // The newest under the key, even when another key's action is newer.
+        assert_eq!(b.continuation(1, &[]), &[1, 2, 3]);
+        assert_eq!(b.continuation(2, &[]), &[5, 6, 7]);
+        assert_eq!(b.continuation(2, &[1]), &[2, 4]);
+        // Nothing under the key that fits: the newest under any key.
+        assert_eq!(b.continuation(1, &[5]), &[6, 7]);
+        assert_eq!(b.continuation(3, &[]), &[5, 6, 7]);
+        // The same tokens under two keys are two entries.
+        b.record(1, &[5, 6, 7]);
+        assert_eq!(b.len(), 4);
+        assert_eq!(b.continuation(1, &[]), &[5, 6, 7]);
     }
 }

@@ -194,7 +194,8 @@ pub struct BenchReport {
     /// Median of the fast path's image encode + prompt prefill / median bare
     /// total: the ratio the fast path would reach if tokenizing and decoding the
     /// action cost nothing (the evaluation of the image and the text after it
-    /// is the same work in every path).
+    /// is the same work in every path; the fast path's prefill includes the draft
+    /// decoded with the text after the image).
     pub ratio_fast_floor: f64,
     /// Fraction of observations where the fast path gave the plain path's decision.
     pub agreement: f64,
@@ -204,6 +205,10 @@ pub struct BenchReport {
     pub mean_decode_calls: [f64; 2],
     /// Mean prompt positions reused from the KV cache by the fast path.
     pub mean_reused_tokens: f64,
+    /// Mean draft tokens (earlier actions) the fast path decoded per decision.
+    pub mean_drafted_tokens: f64,
+    /// Mean draft tokens it kept (greedy decoding confirmed them) per decision.
+    pub mean_accepted_draft_tokens: f64,
     /// Fraction of observations where the bare loop's unconstrained greedy picks
     /// were exactly the runtime's tokens (then end of generation).
     pub bare_greedy_agreement: f64,
@@ -273,6 +278,7 @@ pub fn run_bench(
     let obs = synthetic_observations(seed, warmup + n, view);
     let (mut tp, mut tf, mut tb) = (Vec::new(), Vec::new(), Vec::<BareTimings>::new());
     let (mut agree, mut toks, mut calls_p, mut calls_f, mut reused) = (0usize, 0usize, 0usize, 0usize, 0usize);
+    let (mut drafted, mut accepted) = (0usize, 0usize);
     let mut greedy_agree = 0usize;
     for (i, o) in obs.iter().enumerate() {
         let turn = UserTurn::new(o.hint, o.description).map_err(DecideError::from)?;
@@ -320,6 +326,8 @@ pub fn run_bench(
         calls_p += p.decode_calls as usize;
         calls_f += f.decode_calls as usize;
         reused += f.reused_tokens as usize;
+        drafted += f.drafted_tokens as usize;
+        accepted += f.accepted_draft_tokens as usize;
         greedy_agree += usize::from(b.greedy_agrees);
     }
     let bq = |f: fn(&BareTimings) -> f64| quantiles(&tb.iter().map(f).collect::<Vec<_>>());
@@ -354,6 +362,8 @@ pub fn run_bench(
         mean_tokens: toks as f64 / m,
         mean_decode_calls: [calls_p as f64 / m, calls_f as f64 / m],
         mean_reused_tokens: reused as f64 / m,
+        mean_drafted_tokens: drafted as f64 / m,
+        mean_accepted_draft_tokens: accepted as f64 / m,
         bare_greedy_agreement: greedy_agree as f64 / m,
     })
 }

@@ -3,7 +3,7 @@
 //! See `configs/fly.example.toml` for a documented example.
 
 use crate::decision_loop::{LoopLimits, Mission};
-use crate::llama::{DecodeMode, LlamaConfig};
+use crate::llama::{DecodeMode, LlamaConfig, MAX_ACTION_DRAFTS};
 use aerodpo_core::{DirectionHint, FrameLayout, Ned, UserTurn, MAX_EPISODE_STEPS};
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -48,6 +48,9 @@ pub struct ModelSection {
     /// `fast` or `plain`.
     #[serde(default)]
     pub decode: DecodeMode,
+    /// Fast path: earlier actions kept as drafts (see `LlamaConfig::action_drafts`).
+    #[serde(default = "default_drafts")]
+    pub action_drafts: usize,
     /// LoRA scale per adapter file name.
     #[serde(default)]
     pub adapter_scales: BTreeMap<String, f32>,
@@ -55,6 +58,10 @@ pub struct ModelSection {
 
 fn default_ctx() -> u32 {
     2048
+}
+
+fn default_drafts() -> usize {
+    LlamaConfig::default().action_drafts
 }
 
 /// `[camera]`.
@@ -247,6 +254,9 @@ impl FlyConfig {
         if !(64..=1 << 20).contains(&self.model.context) {
             return bad("model.context", format!("is {}; use 64..=1048576", self.model.context));
         }
+        if self.model.action_drafts > MAX_ACTION_DRAFTS {
+            return bad("model.action_drafts", format!("is {}; use 0..={MAX_ACTION_DRAFTS}", self.model.action_drafts));
+        }
         for (name, s) in &self.model.adapter_scales {
             if !s.is_finite() {
                 return bad("model.adapter_scales", format!("{name} = {s} is not finite"));
@@ -316,6 +326,7 @@ impl FlyConfig {
             n_ctx: self.model.context,
             adapter_scales: self.model.adapter_scales.clone(),
             mode: self.model.decode,
+            action_drafts: self.model.action_drafts,
             ..LlamaConfig::default()
         }
     }
@@ -422,6 +433,7 @@ mod tests {
             ("max_steps = 200", "max_steps = 201", "limits.max_steps"),
             ("stall_land_ms = 5000", "stall_land_ms = 9999999", "limits.stall_land_ms"),
             ("gpu_layers = 0", "gpu_layers = 0\nthreads = 0", "model.threads"),
+            ("action_drafts = 16", "action_drafts = 1000", "model.action_drafts"),
             ("description = \"a red water tower on a flat roof\"", "description = \"  \"", "mission.description"),
         ];
         for (from, to, key) in cases {

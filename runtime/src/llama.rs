@@ -14,8 +14,11 @@
 //!   forced tokens (separators, the end after ` LAND`) without looking at logits
 //!   (decoded with the chosen token in one batch where that is cheaper, see
 //!   [`LlamaConfig::batch_forced`]); generation stops as soon as the text is final.
+//!   Where an earlier action starts like the one being generated, the rest of it
+//!   is decoded as a draft in one call and the prefix that greedy decoding
+//!   confirms is kept ([`LlamaConfig::action_drafts`], [`DraftBook`]).
 
-use crate::action_tokens::{ActionText, ActionVocab, Next};
+use crate::action_tokens::{ActionText, ActionVocab, DraftBook, Next};
 use crate::model_dir::{ModelDirError, ModelFiles, ModelSummary};
 use crate::policy::{Observation, Policy, PolicyOutput, StageTimings};
 use aerodpo_core::grammar::{ACTION_GBNF, ACTION_GBNF_ROOT};
@@ -80,6 +83,14 @@ pub struct LlamaConfig {
     /// 2.8× on a 12-layer Q8_0 decoder). Either way forced tokens are taken
     /// without looking at logits and the decision is the same.
     pub batch_forced: Option<bool>,
+    /// Fast path: how many distinct earlier actions are kept as drafts for the
+    /// next one (0 = no drafts). A draft's tokens go through the decoder in one
+    /// call beside the chosen token; each position's greedy choice under the
+    /// grammar is then read from that call's logits, and the draft is kept up to
+    /// the first position where the choice differs (the cache after it is
+    /// dropped). The decision is the one without drafts; when the policy repeats
+    /// itself, generation takes one decoder call instead of one per token.
+    pub action_drafts: usize,
 }
 
 impl Default for LlamaConfig {
@@ -93,9 +104,13 @@ impl Default for LlamaConfig {
             adapter_scales: BTreeMap::new(),
             mode: DecodeMode::Fast,
             batch_forced: None,
+            action_drafts: 32,
         }
     }
 }
+
+/// The most earlier actions a policy keeps as drafts ([`LlamaConfig::action_drafts`]).
+pub const MAX_ACTION_DRAFTS: usize = 256;
 
 /// The number of physical cores (hyper-threads counted once), at least 1.
 pub fn physical_cores() -> u32 {
@@ -306,6 +321,12 @@ pub struct LlamaPolicy {
     mode: DecodeMode,
     batch_forced: bool,
     last_tokens: Vec<LlamaToken>,
+    /// Earlier actions (fast path drafts).
+    drafts: DraftBook<LlamaToken>,
+    /// Whether the text after the image tokenizes apart from it (checked once).
+    rest_ok: Option<bool>,
+    /// The text after the image and its tokens (changes only with the turn).
+    rest: (String, Vec<LlamaToken>),
     prompt: String,
     /// The plain path's candidate buffer (reused: no allocation per token).
     candidates: Vec<LlamaTokenData>,
@@ -345,6 +366,12 @@ impl LlamaPolicy {
     pub fn load_files(files: ModelFiles, cfg: &LlamaConfig) -> Result<Self, LoadError> {
         if cfg.n_ctx < 64 || cfg.n_batch == 0 {
             return Err(LoadError::Config(format!("n_ctx {} must be ≥ 64 and n_batch ≥ 1", cfg.n_ctx)));
+        }
+        if cfg.action_drafts > MAX_ACTION_DRAFTS {
+            return Err(LoadError::Config(format!(
+                "action_drafts {} is more than {MAX_ACTION_DRAFTS}",
+                cfg.action_drafts
+            )));
         }
         let summary = files.check()?;
         if files.adapters.len() > 1 {
@@ -445,6 +472,9 @@ impl LlamaPolicy {
             mode: cfg.mode,
             batch_forced: cfg.batch_forced.unwrap_or(cfg.n_gpu_layers > 0),
             last_tokens: Vec::with_capacity(MAX_ACTION_TOKENS),
+            drafts: DraftBook::new(cfg.action_drafts),
+            rest_ok: None,
+            rest: (String::new(), Vec::new()),
             prompt: String::with_capacity(1024),
             candidates: Vec::new(),
             head_chunks: None,
@@ -637,6 +667,42 @@ impl LlamaPolicy {
         self.ctx.decode(&mut self.batch).map_err(|e| DecideError::Decode(e.to_string()))
     }
 
+    /// `tokens` then `draft` from `n_past`, with logits for the last of `tokens`
+    /// and for every draft token after which the grammar leaves a choice (`text`
+    /// is the action text the draft continues; a row before a forced token or
+    /// after the final one is never read).
+    fn decode_drafted(
+        &mut self,
+        tokens: &[LlamaToken],
+        draft: &[LlamaToken],
+        text: &ActionText,
+        n_past: i32,
+    ) -> Result<(), DecideError> {
+        self.batch.clear();
+        let last = tokens.len() - 1;
+        for (i, &t) in tokens.iter().enumerate() {
+            self.batch.add(t, n_past + i as i32, &[0], i == last).map_err(|e| DecideError::Decode(e.to_string()))?;
+        }
+        let mut t = *text;
+        for (j, &d) in draft.iter().enumerate() {
+            let ok = self.vocab.piece(d.0).is_some_and(|p| t.push(p));
+            let logits = !ok || self.vocab.next(&t) == Next::Choose;
+            self.batch
+                .add(d, n_past + (tokens.len() + j) as i32, &[0], logits)
+                .map_err(|e| DecideError::Decode(e.to_string()))?;
+        }
+        self.ctx.decode(&mut self.batch).map_err(|e| DecideError::Decode(e.to_string()))
+    }
+
+    /// The greedy choice under the grammar from the logits of batch row `row`.
+    fn choose(&self, text: &ActionText, row: i32) -> Result<i32, DecideError> {
+        let logits = self.ctx.get_logits_ith(row);
+        let bias = &self.bias;
+        self.vocab
+            .choose(text, logits, |id| bias.get(&id).copied().unwrap_or(0.0))
+            .ok_or_else(|| DecideError::Stuck { text: text.as_str().to_string() })
+    }
+
     fn finish(&self, text: &str) -> Result<Decision, DecideError> {
         Decision::parse(text).map_err(|source| DecideError::Parse { text: text.to_string(), source })
     }
@@ -760,6 +826,8 @@ impl LlamaPolicy {
             reused_tokens: 0,
             generated_tokens: self.last_tokens.len() as u32,
             decode_calls: calls,
+            drafted_tokens: 0,
+            accepted_draft_tokens: 0,
         })
     }
 
@@ -770,27 +838,57 @@ impl LlamaPolicy {
         let whole = self.tokenize(full, true, Some(bitmap))?;
         let h = self.tokenize(head, true, None)?;
         let t = self.tokenize(tail, false, Some(bitmap))?;
-        let flat = |c: &MtmdInputChunks| -> Vec<(bool, Vec<i32>, usize)> {
-            (0..c.len())
-                .filter_map(|i| c.get(i))
-                .map(|ch| {
-                    let text = ch.chunk_type() == MtmdInputChunkType::Text;
-                    (text, ch.text_tokens().map(|t| t.iter().map(|x| x.0).collect()).unwrap_or_default(), ch.n_tokens())
-                })
-                .collect()
-        };
-        let mut joined = flat(&h);
-        let mut rest = flat(&t);
-        // A text chunk of the head and a leading text chunk of the tail are one chunk in `whole`.
-        if let (Some(last), Some(first)) = (joined.last_mut(), rest.first()) {
-            if last.0 && first.0 {
-                last.1.extend_from_slice(&first.1);
-                last.2 += first.2;
-                rest.remove(0);
+        let mut joined = flat_chunks(&h);
+        join_chunks(&mut joined, flat_chunks(&t));
+        Ok(joined == flat_chunks(&whole) && h.len() == 1)
+    }
+
+    /// Whether `tail` (the image marker, then `rest`) tokenizes as the marker
+    /// alone followed by `rest` tokenized as plain text.
+    fn rest_split_is_exact(&self, tail: &str, rest: &str, bitmap: &MtmdBitmap) -> Result<bool, DecideError> {
+        let whole = self.tokenize(tail, false, Some(bitmap))?;
+        let image = self.tokenize(&self.marker, false, Some(bitmap))?;
+        let r = self.model.vocab().tokenize(rest.as_bytes(), false, true);
+        let mut joined = flat_chunks(&image);
+        join_chunks(&mut joined, vec![(true, r.iter().map(|t| t.0).collect(), r.len())]);
+        Ok(!r.is_empty() && joined == flat_chunks(&whole))
+    }
+
+    /// Walks `draft` the way greedy decoding under the grammar goes: the choice
+    /// before the draft's first token is read from batch row `row`, each later
+    /// one from the row of the draft token before it. Appends the tokens it
+    /// keeps to `text` and `last_tokens`; returns how many it kept and the token
+    /// that comes next (`None` when the text is final).
+    fn walk_draft(
+        &mut self,
+        text: &mut ActionText,
+        draft: &[LlamaToken],
+        mut row: i32,
+    ) -> Result<(usize, Option<i32>), DecideError> {
+        let mut k = 0;
+        loop {
+            let want = match self.vocab.next(text) {
+                Next::Done => return Ok((k, None)),
+                Next::Forced(f) => f,
+                Next::Choose => self.choose(text, row)?,
+                Next::Stuck => return Err(DecideError::Stuck { text: text.as_str().to_string() }),
+            };
+            if k == draft.len() || want != draft[k].0 {
+                return Ok((k, Some(want)));
             }
+            if !self.vocab.piece(want).is_some_and(|p| text.push(p)) {
+                return Err(DecideError::Stuck { text: text.as_str().to_string() });
+            }
+            self.last_tokens.push(draft[k]);
+            k += 1;
+            row += 1;
         }
-        joined.extend(rest);
-        Ok(joined == flat(&whole) && h.len() == 1)
+    }
+
+    /// Drops the cache from position `pos` on (a rejected draft's rest).
+    fn drop_from(&mut self, pos: i32) -> Result<(), DecideError> {
+        self.ctx.clear_kv_cache_seq(Some(0), Some(pos as u32), None).map_err(|e| DecideError::Decode(e.to_string()))?;
+        Ok(())
     }
 
     fn decide_fast(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, DecideError> {
@@ -809,6 +907,27 @@ impl LlamaPolicy {
             }
         }
         let reuse = self.prefix_ok == Some(true) && !head.is_empty();
+        // Drafts are looked up by the instruction: the text after the image.
+        let key = {
+            use std::hash::{Hash, Hasher};
+            let mut h = std::collections::hash_map::DefaultHasher::new();
+            tail.hash(&mut h);
+            h.finish()
+        };
+        // With the head reused, the text after the image can go through the
+        // decoder in one call with a draft of the action after it.
+        let rest_text = &tail[self.marker.len()..];
+        if reuse && self.rest_ok.is_none() {
+            self.rest_ok = Some(self.rest_split_is_exact(tail, rest_text, &bitmap)?);
+        }
+        let mut rest = std::mem::take(&mut self.rest);
+        if reuse && self.rest_ok == Some(true) && rest.0 != rest_text {
+            rest.0.clear();
+            rest.0.push_str(rest_text);
+            rest.1 = self.model.vocab().tokenize(rest_text.as_bytes(), false, true);
+        }
+        // (One call takes at most `n_batch` tokens; a longer text goes the usual way.)
+        let merge = reuse && self.rest_ok == Some(true) && rest.1.len() < self.n_batch as usize;
         let (chunks, mut tokenize_ms, mut prefill_ms, mut encode_ms, start, reused);
         if reuse {
             let head_chunks = if self.prefix.as_ref().is_some_and(|p| p.text == head) {
@@ -816,7 +935,7 @@ impl LlamaPolicy {
             } else {
                 Some(self.tokenize(head, true, None)?)
             };
-            chunks = self.tokenize(tail, false, Some(&bitmap))?;
+            chunks = self.tokenize(if merge { &self.marker } else { tail }, false, Some(&bitmap))?;
             tokenize_ms = t0.elapsed().as_secs_f64() * 1e3;
             prefill_ms = 0.0;
             encode_ms = 0.0;
@@ -846,21 +965,60 @@ impl LlamaPolicy {
             start = 0;
             reused = 0;
         }
-        let (mut n_past, e, p) = self.eval(&chunks, start, true)?;
+        let (mut n_past, e, p) = self.eval(&chunks, start, !merge)?;
         encode_ms += e;
         prefill_ms += p;
         tokenize_ms = tokenize_ms.max(0.0);
-        let t1 = Instant::now();
         self.last_tokens.clear();
         let mut text = ActionText::default();
         let mut pending: [LlamaToken; MAX_ACTION_TOKENS] = [LlamaToken(0); MAX_ACTION_TOKENS];
-        let mut calls = 0u32;
-        loop {
-            // Choose from the logits of the last decoded position.
-            let logits = self.ctx.get_logits_ith(-1);
-            let bias = &self.bias;
-            let Some(tok) = self.vocab.choose(&text, logits, |id| bias.get(&id).copied().unwrap_or(0.0)) else {
-                return Err(DecideError::Stuck { text: text.as_str().to_string() });
+        let mut draft: [LlamaToken; MAX_ACTION_TOKENS] = [LlamaToken(0); MAX_ACTION_TOKENS];
+        let (mut calls, mut drafted, mut accepted) = (0u32, 0u32, 0u32);
+        // A choice already read while walking a draft.
+        let mut chosen: Option<i32> = None;
+        let mut prompt_positions = chunks.total_positions() as u32;
+        if merge {
+            // The text after the image, then the newest earlier action as a draft.
+            let t = Instant::now();
+            let cont = self.drafts.continuation(key, &[]);
+            let nd = cont.len().min(MAX_ACTION_TOKENS).min((self.n_batch as usize).saturating_sub(rest.1.len()));
+            draft[..nd].copy_from_slice(&cont[..nd]);
+            let need = n_past as u32 + (rest.1.len() + MAX_ACTION_TOKENS) as u32;
+            if need > self.n_ctx {
+                return Err(DecideError::ContextFull { need, n_ctx: self.n_ctx });
+            }
+            self.decode_drafted(&rest.1, &draft[..nd], &text, n_past)?;
+            n_past += rest.1.len() as i32;
+            prompt_positions += rest.1.len() as u32;
+            let (k, next) = self.walk_draft(&mut text, &draft[..nd], rest.1.len() as i32 - 1)?;
+            n_past += k as i32;
+            if k < nd {
+                self.drop_from(n_past)?;
+            }
+            drafted += nd as u32;
+            accepted += k as u32;
+            prefill_ms += t.elapsed().as_secs_f64() * 1e3;
+            chosen = next;
+            if next.is_none() {
+                // The draft was a whole final action (it ended in ` LAND`).
+                self.rest = rest;
+                return self.finish_fast(
+                    key,
+                    &text,
+                    t0,
+                    (tokenize_ms, encode_ms, prefill_ms, Instant::now()),
+                    (prompt_positions, reused, calls, drafted, accepted),
+                );
+            }
+        }
+        self.rest = rest;
+        let t1 = Instant::now();
+        // The batch row whose logits give the next choice (-1: the last one).
+        let mut row: i32 = -1;
+        'generate: loop {
+            let tok = match chosen.take() {
+                Some(t) => t,
+                None => self.choose(&text, row)?,
             };
             if self.vocab.is_eog(tok) {
                 break;
@@ -892,17 +1050,60 @@ impl LlamaPolicy {
             if done {
                 break;
             }
-            if self.batch_forced {
-                self.decode_one(&pending[..n], n_past)?;
-                calls += 1;
-            } else {
-                for (i, &t) in pending[..n].iter().enumerate() {
-                    self.decode_one(&[t], n_past + i as i32)?;
+            let cont = self.drafts.continuation(key, &self.last_tokens);
+            // (The context takes at most `n_batch` tokens per call.)
+            let nd = cont.len().min(MAX_ACTION_TOKENS).min((self.n_batch as usize).saturating_sub(n));
+            draft[..nd].copy_from_slice(&cont[..nd]);
+            if nd == 0 {
+                if self.batch_forced {
+                    self.decode_one(&pending[..n], n_past)?;
+                    calls += 1;
+                } else {
+                    for (i, &t) in pending[..n].iter().enumerate() {
+                        self.decode_one(&[t], n_past + i as i32)?;
+                    }
+                    calls += n as u32;
                 }
-                calls += n as u32;
+                n_past += n as i32;
+                row = -1;
+                continue;
             }
+            // The new tokens and the draft after them in one call, with logits
+            // for the last new token and every draft token.
+            self.decode_drafted(&pending[..n], &draft[..nd], &text, n_past)?;
+            calls += 1;
+            drafted += nd as u32;
             n_past += n as i32;
+            let (k, next) = self.walk_draft(&mut text, &draft[..nd], n as i32 - 1)?;
+            accepted += k as u32;
+            n_past += k as i32;
+            if k < nd {
+                self.drop_from(n_past)?;
+            }
+            match next {
+                None => break 'generate,
+                Some(t) => chosen = Some(t),
+            }
         }
+        self.finish_fast(
+            key,
+            &text,
+            t0,
+            (tokenize_ms, encode_ms, prefill_ms, t1),
+            (prompt_positions, reused, calls, drafted, accepted),
+        )
+    }
+
+    /// Records the action as a draft and assembles the fast path's output.
+    fn finish_fast(
+        &mut self,
+        key: u64,
+        text: &ActionText,
+        t0: Instant,
+        (tokenize_ms, encode_ms, prefill_ms, t1): (f64, f64, f64, Instant),
+        (prompt_tokens, reused_tokens, decode_calls, drafted_tokens, accepted_draft_tokens): (u32, u32, u32, u32, u32),
+    ) -> Result<PolicyOutput, DecideError> {
+        self.drafts.record(key, &self.last_tokens);
         let decision = self.finish(text.as_str())?;
         let decode_ms = t1.elapsed().as_secs_f64() * 1e3;
         Ok(PolicyOutput {
@@ -914,12 +1115,38 @@ impl LlamaPolicy {
                 decode_ms,
                 total_ms: t0.elapsed().as_secs_f64() * 1e3,
             },
-            prompt_tokens: chunks.total_positions() as u32,
-            reused_tokens: reused,
+            prompt_tokens,
+            reused_tokens,
             generated_tokens: self.last_tokens.len() as u32,
-            decode_calls: calls,
+            decode_calls,
+            drafted_tokens,
+            accepted_draft_tokens,
         })
     }
+}
+
+/// A chunk list as (is text, text tokens, token count) per chunk.
+fn flat_chunks(c: &MtmdInputChunks) -> Vec<(bool, Vec<i32>, usize)> {
+    (0..c.len())
+        .filter_map(|i| c.get(i))
+        .map(|ch| {
+            let text = ch.chunk_type() == MtmdInputChunkType::Text;
+            (text, ch.text_tokens().map(|t| t.iter().map(|x| x.0).collect()).unwrap_or_default(), ch.n_tokens())
+        })
+        .collect()
+}
+
+/// Appends `rest` to `joined`; a text chunk at the end of `joined` and one at
+/// the start of `rest` are one chunk when the texts are tokenized together.
+fn join_chunks(joined: &mut Vec<(bool, Vec<i32>, usize)>, mut rest: Vec<(bool, Vec<i32>, usize)>) {
+    if let (Some(last), Some(first)) = (joined.last_mut(), rest.first()) {
+        if last.0 && first.0 {
+            last.1.extend_from_slice(&first.1);
+            last.2 += first.2;
+            rest.remove(0);
+        }
+    }
+    joined.extend(rest);
 }
 
 fn apply_template(model: &LlamaModel, template: &LlamaChatTemplate, content: String) -> Result<String, DecideError> {

@@ -81,7 +81,8 @@ pub struct StageTimings {
     pub tokenize_ms: f64,
     /// Vision encoder (image → embeddings).
     pub encode_ms: f64,
-    /// Text decoder over the prompt (text tokens and image embeddings).
+    /// Text decoder over the prompt (text tokens and image embeddings; on the
+    /// fast path also the draft decoded in one call with the text after the image).
     pub prefill_ms: f64,
     /// Generating the action tokens.
     pub decode_ms: f64,
@@ -104,6 +105,10 @@ pub struct PolicyOutput {
     pub generated_tokens: u32,
     /// Decoder calls made while generating.
     pub decode_calls: u32,
+    /// Draft tokens decoded (fast path, see `LlamaConfig::action_drafts`).
+    pub drafted_tokens: u32,
+    /// Draft tokens that greedy decoding confirmed and kept.
+    pub accepted_draft_tokens: u32,
 }
 
 /// An onboard policy: observation → decision.

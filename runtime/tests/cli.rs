@@ -131,6 +131,9 @@ fn bench_reports_both_paths_and_the_bare_loop() {
         // (A percentile interval of 4 observations need not hold the point estimate.)
         assert!(lo > 0.0 && lo <= hi && hi.is_finite(), "{k} interval [{lo}, {hi}]");
     }
+    let (drafted, kept) =
+        (v["mean_drafted_tokens"].as_f64().unwrap(), v["mean_accepted_draft_tokens"].as_f64().unwrap());
+    assert!(kept >= 0.0 && kept <= drafted, "drafts: {kept} kept of {drafted}");
     for path in ["plain", "fast"] {
         for s in ["tokenize_ms", "encode_ms", "prefill_ms", "decode_ms", "total_ms"] {
             assert!(v[path][s]["median"].as_f64().unwrap() <= v[path][s]["p90"].as_f64().unwrap(), "{path}.{s}");

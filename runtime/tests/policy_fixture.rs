@@ -76,40 +76,43 @@ fn loads_decides_and_the_output_always_parses() {
 }
 
 /// The fast path decides exactly like the plain path (same tokens too) on 200
-/// observations, with forced tokens batched and one per call: 100 as the model
-/// stands, 100 with random logit biases on the action tokens so that the
-/// random-init model produces varied actions.
+/// observations, with forced tokens batched and one per call, and with drafts
+/// from earlier actions: 100 as the model stands, 100 with random logit biases
+/// on the action tokens so that the random-init model produces varied actions
+/// (and drafts are often wrong part of the way).
 #[test]
 fn fast_path_equals_plain_path_on_200_observations() {
     let mut plain = load(DecodeMode::Plain);
-    let mut batched =
-        LlamaPolicy::load(&fixture_dir(), &LlamaConfig { batch_forced: Some(true), ..cfg(DecodeMode::Fast) }).unwrap();
-    let mut single = load(DecodeMode::Fast);
+    let no_drafts = |batch_forced| LlamaConfig { batch_forced, action_drafts: 0, ..cfg(DecodeMode::Fast) };
+    let mut batched = LlamaPolicy::load(&fixture_dir(), &no_drafts(Some(true))).unwrap();
+    let mut single = LlamaPolicy::load(&fixture_dir(), &no_drafts(None)).unwrap();
+    let mut drafted = load(DecodeMode::Fast);
     assert!(batched.batch_forced() && !single.batch_forced(), "CPU default: one call per token");
     let action_tokens: Vec<LlamaToken> = plain.action_token_ids();
     assert!(action_tokens.len() >= 11, "digits, space and LAND: {}", action_tokens.len());
     let mut rng = ChaCha8Rng::seed_from_u64(2024);
     let obs = synthetic_observations(5, 200, 96);
     let mut seen = HashSet::new();
-    let mut lands = 0;
+    let (mut lands, mut partly, mut wholly, mut rejected) = (0, 0, 0, 0);
     for (i, o) in obs.iter().enumerate() {
         let bias: Vec<(LlamaToken, f32)> = if i < 100 {
             Vec::new()
         } else {
             action_tokens.iter().map(|&t| (t, rng.gen_range(-4.0..4.0f32))).collect()
         };
-        plain.set_logit_bias(&bias).unwrap();
-        batched.set_logit_bias(&bias).unwrap();
-        single.set_logit_bias(&bias).unwrap();
+        for p in [&mut plain, &mut batched, &mut single, &mut drafted] {
+            p.set_logit_bias(&bias).unwrap();
+        }
         let turn = UserTurn::new(o.hint, o.description).unwrap();
         let ob = Observation::new(&o.rgb, o.width, o.height, &turn).unwrap();
         let a = plain.decide(&ob).unwrap();
         let b = batched.decide(&ob).unwrap();
         let c = single.decide(&ob).unwrap();
-        assert_eq!(a.decision, b.decision, "observation {i}");
-        assert_eq!(a.decision, c.decision, "observation {i}");
-        assert_eq!(plain.last_tokens(), batched.last_tokens(), "observation {i}");
-        assert_eq!(plain.last_tokens(), single.last_tokens(), "observation {i}");
+        let d = drafted.decide(&ob).unwrap();
+        for (name, out, p) in [("batched", &b, &batched), ("single", &c, &single), ("drafted", &d, &drafted)] {
+            assert_eq!(a.decision, out.decision, "observation {i}, {name}");
+            assert_eq!(plain.last_tokens(), p.last_tokens(), "observation {i}, {name}");
+        }
         // One token per call on the plain path. Batched, the fast path decodes
         // both separators with the digit before them and stops without decoding
         // the last token: six calls for every action; one per call, eight (the
@@ -117,11 +120,53 @@ fn fast_path_equals_plain_path_on_200_observations() {
         assert_eq!(a.decode_calls, a.generated_tokens, "observation {i}");
         assert_eq!(b.decode_calls, 6, "observation {i}: {}", b.decision);
         assert_eq!(c.decode_calls, 8, "observation {i}: {}", c.decision);
+        assert_eq!((b.drafted_tokens, c.drafted_tokens), (0, 0));
+        // With drafts: never more calls than without, kept ≤ decoded ≤ the action.
+        assert!(d.decode_calls <= c.decode_calls, "observation {i}: {} calls", d.decode_calls);
+        assert!(d.accepted_draft_tokens <= d.drafted_tokens && d.accepted_draft_tokens <= d.generated_tokens);
+        if i > 0 {
+            assert!(d.drafted_tokens > 0, "observation {i}: an earlier action is always a draft");
+        }
+        partly += usize::from(d.accepted_draft_tokens > 0 && d.accepted_draft_tokens < d.generated_tokens);
+        wholly += usize::from(d.accepted_draft_tokens == d.generated_tokens);
+        rejected += usize::from(d.accepted_draft_tokens < d.drafted_tokens);
         lands += usize::from(a.decision.land);
         seen.insert(a.decision);
     }
     assert!(seen.len() >= 20, "only {} distinct decisions", seen.len());
     assert!(lands > 0 && lands < 200, "LAND in {lands} of 200");
+    // Both ways a draft goes were taken: kept whole, and cut where the choice differed.
+    assert!(wholly >= 10 && partly >= 10 && rejected >= 10, "whole {wholly}, part {partly}, cut {rejected}");
+}
+
+/// A repeated observation is decided from its own earlier action: no decoder
+/// call while generating, every action token from the draft, the same decision.
+#[test]
+fn a_repeated_observation_is_generated_from_its_draft() {
+    let mut p = load(DecodeMode::Fast);
+    let o = &synthetic_observations(17, 1, 96)[0];
+    let turn = UserTurn::new(o.hint, o.description).unwrap();
+    let ob = Observation::new(&o.rgb, o.width, o.height, &turn).unwrap();
+    let first = p.decide(&ob).unwrap();
+    assert_eq!(first.drafted_tokens, 0, "nothing to draft from yet");
+    let tokens = p.last_tokens().to_vec();
+    let again = p.decide(&ob).unwrap();
+    assert_eq!(again.decision, first.decision);
+    assert_eq!(p.last_tokens(), tokens.as_slice());
+    assert_eq!(again.decode_calls, 0);
+    assert_eq!(again.accepted_draft_tokens, again.generated_tokens);
+    assert_eq!(again.drafted_tokens, again.generated_tokens);
+    // A context that takes 4 tokens per call: the text after the image goes
+    // apart from the draft, drafts are cut to fit, the decision is the same.
+    let mut small = LlamaPolicy::load(&fixture_dir(), &LlamaConfig { n_batch: 4, ..cfg(DecodeMode::Fast) }).unwrap();
+    for step in 0..3 {
+        let out = small.decide(&ob).unwrap();
+        assert_eq!(out.decision, first.decision, "step {step}");
+        assert_eq!(small.last_tokens(), tokens.as_slice(), "step {step}");
+        if step > 0 {
+            assert!(out.drafted_tokens > 0 && out.decode_calls > 1, "step {step}: {out:?}");
+        }
+    }
 }
 
 #[test]

@@ -19,6 +19,15 @@ pub struct LlamaPilot {
     pub decisions: u64,
     /// Sum of decision wall times, ms (reports only).
     pub decide_ms: f64,
+    /// Sums over the decisions: action tokens, decoder calls while generating,
+    /// draft tokens decoded and kept (reports only).
+    pub generated_tokens: u64,
+    /// See `generated_tokens`.
+    pub decode_calls: u64,
+    /// See `generated_tokens`.
+    pub drafted_tokens: u64,
+    /// See `generated_tokens`.
+    pub accepted_draft_tokens: u64,
 }
 
 impl std::fmt::Debug for LlamaPilot {
@@ -50,11 +59,28 @@ impl LlamaPilot {
             name,
             decisions: 0,
             decide_ms: 0.0,
+            generated_tokens: 0,
+            decode_calls: 0,
+            drafted_tokens: 0,
+            accepted_draft_tokens: 0,
         })
     }
 }
 
 impl LlamaPilot {
+    /// One line on how the decisions went: ms, decoder calls and the action
+    /// tokens that came from drafts, per decision.
+    pub fn decode_summary(&self) -> String {
+        let n = self.decisions.max(1) as f64;
+        format!(
+            "{:.1} ms/decision, {:.2} decoder calls and {:.2} of {:.2} action tokens from drafts per decision",
+            self.decide_ms / n,
+            self.decode_calls as f64 / n,
+            self.accepted_draft_tokens as f64 / n,
+            self.generated_tokens as f64 / n
+        )
+    }
+
     /// The policy's decision on a recorded sample (its mosaic and prompt).
     pub fn decide_sample(&mut self, sample: &crate::demos::Sample) -> anyhow::Result<Decision> {
         let (rgb, w, h) = sample.decode_rgb()?;
@@ -129,6 +155,10 @@ impl Pilot for LlamaPilot {
         let out = self.policy.decide(&obs)?;
         self.decisions += 1;
         self.decide_ms += out.timings.total_ms;
+        self.generated_tokens += u64::from(out.generated_tokens);
+        self.decode_calls += u64::from(out.decode_calls);
+        self.drafted_tokens += u64::from(out.drafted_tokens);
+        self.accepted_draft_tokens += u64::from(out.accepted_draft_tokens);
         Ok(out.decision)
     }
 }

@@ -146,6 +146,10 @@ struct ModelArgs {
     /// the CPU, where ggml's kernels for 2-row batches cost more than two 1-row calls.
     #[arg(long)]
     batch_forced: Option<bool>,
+    /// Fast path: distinct earlier actions kept as drafts for the next one (0 = none).
+    /// A draft is decoded in one call and kept as far as greedy decoding confirms it.
+    #[arg(long, default_value_t = LlamaConfig::default().action_drafts)]
+    action_drafts: usize,
 }
 
 fn parse_scale(s: &str) -> Result<(String, f32), String> {
@@ -167,6 +171,7 @@ impl ModelArgs {
             adapter_scales: self.adapter_scale.iter().cloned().collect::<BTreeMap<_, _>>(),
             mode: if self.plain { DecodeMode::Plain } else { DecodeMode::Fast },
             batch_forced: self.batch_forced,
+            action_drafts: self.action_drafts,
             ..LlamaConfig::default()
         }
     }
@@ -458,6 +463,8 @@ fn once(model: ModelArgs, image: PathBuf, object: String, bearing_deg: f64, json
             "prompt_tokens": out.prompt_tokens,
             "generated_tokens": out.generated_tokens,
             "decode_calls": out.decode_calls,
+            "drafted_tokens": out.drafted_tokens,
+            "accepted_draft_tokens": out.accepted_draft_tokens,
             "decode": policy.mode(),
             "threads": policy.threads(),
         });
@@ -537,6 +544,10 @@ fn bench(model: ModelArgs, n: usize, warmup: usize, view: Option<u32>, seed: u64
             r.mean_decode_calls[1],
             r.mean_tokens,
             100.0 * r.bare_greedy_agreement
+        );
+        println!(
+            "fast path drafts: {:.2} tokens decoded, {:.2} kept per decision",
+            r.mean_drafted_tokens, r.mean_accepted_draft_tokens
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -820,7 +820,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             let report = aerodpo_sim::EvalReport::from_results(split, &results);
             let name = pilot.name().to_string();
-            let (decisions, decide_ms) = llama_pilot.as_ref().map_or((0, 0.0), |p| (p.decisions, p.decide_ms));
+            let decode_summary = llama_pilot.as_ref().map(|p| format!(" ({})", p.decode_summary())).unwrap_or_default();
             bar.finish_and_clear();
             if let Some(e) = plot_err {
                 return Err(e.context("writing trajectory plots"));
@@ -829,13 +829,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
                 println!(
-                    "{} on {} routes {start}..{} ({} episodes): {} ({:.1} ms/decision)",
+                    "{} on {} routes {start}..{} ({} episodes): {}{decode_summary}",
                     name,
                     split,
                     start + n,
                     report.episodes,
                     report.summary_line(),
-                    decide_ms / decisions.max(1) as f64
                 );
                 println!("  easy: {:?}\n  hard: {:?}\n  ncf: {:?}", report.easy, report.hard, report.ncf_breakdown);
             }
