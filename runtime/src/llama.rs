@@ -974,7 +974,6 @@ impl LlamaPolicy {
         let mut pending: [LlamaToken; MAX_ACTION_TOKENS] = [LlamaToken(0); MAX_ACTION_TOKENS];
         let mut draft: [LlamaToken; MAX_ACTION_TOKENS] = [LlamaToken(0); MAX_ACTION_TOKENS];
         let (mut calls, mut drafted, mut accepted) = (0u32, 0u32, 0u32);
-        // A choice already read while walking a draft.
         let mut chosen: Option<i32> = None;
         let mut prompt_positions = chunks.total_positions() as u32;
         if merge {
@@ -1013,12 +1012,11 @@ impl LlamaPolicy {
         }
         self.rest = rest;
         let t1 = Instant::now();
-        // The batch row whose logits give the next choice (-1: the last one).
-        let mut row: i32 = -1;
         'generate: loop {
+            // A choice read while walking a draft, else from the last decoded row.
             let tok = match chosen.take() {
                 Some(t) => t,
-                None => self.choose(&text, row)?,
+                None => self.choose(&text, -1)?,
             };
             if self.vocab.is_eog(tok) {
                 break;
@@ -1065,7 +1063,6 @@ impl LlamaPolicy {
                     calls += n as u32;
                 }
                 n_past += n as i32;
-                row = -1;
                 continue;
             }
             // The new tokens and the draft after them in one call, with logits
