@@ -48,6 +48,9 @@ struct Args {
     /// Write the trained model here as a checkpoint.
     #[arg(long)]
     save: Option<PathBuf>,
+    /// Put the instruction before the image (the model contract has it after).
+    #[arg(long)]
+    text_first: bool,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -75,7 +78,8 @@ fn main() -> anyhow::Result<()> {
         any_colour: a.any_colour,
         distractors: a.distractors,
     };
-    let tok = Tokenizer::for_config(&cfg)?;
+    let mut tok = Tokenizer::for_config(&cfg)?;
+    tok.set_text_first(a.text_first);
     let o = sft::SftOptions { steps: a.steps, lr: a.lr, warmup_steps: 20, seed: a.seed, ..Default::default() };
     let mut opt = sft::AdamW::new(&vm.varmap)?;
     let mut held = ChaCha8Rng::seed_from_u64(99);
@@ -86,7 +90,28 @@ fn main() -> anyhow::Result<()> {
     println!("0\t-\t{:.3}", accuracy()?);
     let mut window = Vec::new();
     for step in 0..a.steps {
-        let (x, acts) = task.batch(&mut rng, o.batch_size);
+        let (x, acts) = if a.text_first {
+            // The prompt before the image varies with the colour's name: a batch
+            // takes samples whose prompts are as long as its first one's.
+            let answers = task.answers();
+            let len = |o: &aerodpo_trainer::obs::Observation| -> anyhow::Result<usize> {
+                let turn = aerodpo_core::UserTurn::new(o.hint, &o.description)?;
+                Ok(tok.prompt_tokens(&turn)?.prefix.len())
+            };
+            let (first, i) = task.sample(&mut rng);
+            let want = len(&first)?;
+            let (mut x, mut acts) = (vec![first], vec![answers[i].clone()]);
+            while x.len() < o.batch_size {
+                let (s, i) = task.sample(&mut rng);
+                if len(&s)? == want {
+                    x.push(s);
+                    acts.push(answers[i].clone());
+                }
+            }
+            (x, acts)
+        } else {
+            task.batch(&mut rng, o.batch_size)
+        };
         let b = train::ActionBatch::new(&vm.model, &tok, &x, &acts, &dev)?;
         let loss = train::action_loss(&vm.model, &b)?;
         window.push(loss.to_scalar::<f32>()?);

@@ -4,6 +4,7 @@
 //! (threshold-free: 0.5 = the stop is not seen at all).
 //!
 //! `cargo run -p aerodpo-trainer --example stop_auc -- CKPT DATA_DIR [MAX]`
+//! (`--text-first` anywhere for a model trained with `sft --text-first`)
 use aerodpo_trainer::{
     checkpoint, demos, infer, llama::Tokenizer, obs::Observation, sft, sft::Shown, train, MAX_ACTION_TOKENS,
 };
@@ -14,13 +15,16 @@ fn auc(scores: &[(f32, bool)]) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
-    let a: Vec<String> = std::env::args().collect();
+    let mut a: Vec<String> = std::env::args().collect();
+    let text_first = a.iter().any(|x| x == "--text-first");
+    a.retain(|x| x != "--text-first");
     if a.len() < 3 {
         anyhow::bail!("usage: stop_auc CHECKPOINT DEMOS_DIR [MAX_SAMPLES]");
     }
     let dev = Device::Cpu;
     let (cfg, vm) = checkpoint::load(std::path::Path::new(&a[1]), &dev)?;
-    let tok = Tokenizer::for_config(&cfg)?;
+    let mut tok = Tokenizer::for_config(&cfg)?;
+    tok.set_text_first(text_first);
     let mut samples = demos::read_dir(std::path::Path::new(&a[2]))?;
     if let Some(m) = a.get(3) {
         samples.truncate(m.parse()?);
@@ -34,8 +38,7 @@ fn main() -> anyhow::Result<()> {
                 .map(|s| Ok(sft::shown_sample(s, shown)?.0))
                 .collect::<anyhow::Result<Vec<Observation>>>()?;
             let acts = vec!["00 49 49 LAND".to_string(); chunk.len()];
-            let b = train::ActionBatch::new(&vm.model, &tok, &obs, &acts, &dev)?;
-            let lp = train::action_logps(&vm.model, &b)?.to_vec1::<f32>()?;
+            let lp = train::PrefixGroups::new(&vm.model, &tok, &obs, &acts, &dev)?.action_logps(&vm.model)?;
             for (s, l) in chunk.iter().zip(lp) {
                 let y = s.action.ends_with("LAND");
                 if drop {

@@ -90,6 +90,7 @@ pub struct Tokenizer {
     model: LlamaModel,
     path: PathBuf,
     pieces: Vec<Vec<u8>>,
+    text_first: bool,
 }
 
 impl Tokenizer {
@@ -105,7 +106,7 @@ impl Tokenizer {
     fn wrap(model: LlamaModel, path: &Path) -> Self {
         let vocab = model.vocab();
         let pieces = (0..vocab.n_tokens()).map(|i| vocab.token_to_piece(LlamaToken(i), false, None)).collect();
-        Self { model, path: path.into(), pieces }
+        Self { model, path: path.into(), pieces, text_first: false }
     }
 
     /// Loads the vocabulary the project writes for `cfg` (via a temporary
@@ -154,9 +155,23 @@ impl Tokenizer {
         chat_prompt(&self.model, &self.path, turn)
     }
 
+    /// Puts the instruction before the image in [`Tokenizer::prompt_tokens`]
+    /// (an experiment on the order: the model contract has the image first).
+    pub fn set_text_first(&mut self, on: bool) {
+        self.text_first = on;
+    }
+
     /// The prompt tokens of one user turn, split at the image.
     pub fn prompt_tokens(&self, turn: &UserTurn<'_>) -> Result<PromptTokens, LlamaError> {
-        let prompt = self.chat_prompt(turn)?;
+        let prompt = if self.text_first {
+            let terr = |message: String| LlamaError::Template { path: self.path.clone(), message };
+            let tmpl = self.model.chat_template(None).map_err(|e| terr(e.to_string()))?;
+            let content = format!("{}{}", turn.text(), mtmd_default_marker());
+            let msg = LlamaChatMessage::new("user".into(), content).map_err(|e| terr(e.to_string()))?;
+            self.model.apply_chat_template(&tmpl, &[msg], true).map_err(|e| terr(e.to_string()))?
+        } else {
+            self.chat_prompt(turn)?
+        };
         let marker = mtmd_default_marker();
         let (pre, post) = prompt
             .split_once(marker)

@@ -84,6 +84,12 @@ pub struct SftOptions {
     /// Weight of the stop probe's loss (see [`StopProbe`]); 0: no probe.
     #[serde(default)]
     pub stop_probe: f64,
+    /// Put the instruction before the image in the prompt (an experiment on
+    /// the order; the model contract, and every exported model, has the image
+    /// first). Samples of a step are then batched by the length of the prompt
+    /// before the image ([`crate::train::PrefixGroups`]).
+    #[serde(default)]
+    pub text_first: bool,
 }
 
 fn one() -> usize {
@@ -112,6 +118,7 @@ impl Default for SftOptions {
             aux_target: 0.0,
             freeze_vision: false,
             stop_probe: 0.0,
+            text_first: false,
         }
     }
 }
@@ -146,6 +153,9 @@ impl SftOptions {
         }
         if !(self.stop_probe >= 0.0 && self.stop_probe.is_finite()) {
             return bad("--stop-probe must be a finite weight ≥ 0");
+        }
+        if self.text_first && self.stop_probe > 0.0 {
+            return bad("--stop-probe is not available with --text-first");
         }
         Ok(())
     }
@@ -537,6 +547,29 @@ pub fn make_batch_shown(
     shown: &[Shown],
     dev: &Device,
 ) -> Result<ActionBatch, SftError> {
+    let (obs, acts) = shown_inputs(samples, idx, shown)?;
+    ActionBatch::new(model, tok, &obs, &acts, dev).map_err(|e| batch_error(e, samples, idx))
+}
+
+/// [`make_batch_shown`] for prompts whose part before the image varies in
+/// length (`--text-first`): one batch per length.
+pub fn make_groups_shown(
+    model: &crate::TinyVla,
+    tok: &Tokenizer,
+    samples: &[Sample],
+    idx: &[usize],
+    shown: &[Shown],
+    dev: &Device,
+) -> Result<crate::train::PrefixGroups, SftError> {
+    let (obs, acts) = shown_inputs(samples, idx, shown)?;
+    crate::train::PrefixGroups::new(model, tok, &obs, &acts, dev).map_err(|e| batch_error(e, samples, idx))
+}
+
+fn shown_inputs(
+    samples: &[Sample],
+    idx: &[usize],
+    shown: &[Shown],
+) -> Result<(Vec<Observation>, Vec<String>), SftError> {
     let mut obs = Vec::with_capacity(idx.len());
     let mut acts = Vec::with_capacity(idx.len());
     for (j, &i) in idx.iter().enumerate() {
@@ -550,7 +583,11 @@ pub fn make_batch_shown(
         obs.push(o);
         acts.push(a);
     }
-    ActionBatch::new(model, tok, &obs, &acts, dev).map_err(|e| match e {
+    Ok((obs, acts))
+}
+
+fn batch_error(e: crate::infer::InferError, samples: &[Sample], idx: &[usize]) -> SftError {
+    match e {
         crate::infer::InferError::Mosaic(m) => SftError::Sample {
             index: idx[0],
             route: samples[idx[0]].route,
@@ -558,7 +595,7 @@ pub fn make_batch_shown(
             message: m.to_string(),
         },
         e => e.into(),
-    })
+    }
 }
 
 /// Mean action loss over `samples` (no gradients), in batches of `batch`.
@@ -571,8 +608,8 @@ pub fn mean_loss(
 ) -> Result<f32, SftError> {
     let (mut sum, mut n) = (0f64, 0usize);
     for chunk in (0..samples.len()).collect::<Vec<_>>().chunks(batch.max(1)) {
-        let b = make_batch(model, tok, samples, chunk, dev)?;
-        let l = action_loss(model, &b)?.detach().to_scalar::<f32>()?;
+        let l =
+            make_groups_shown(model, tok, samples, chunk, &[], dev)?.action_loss(model)?.detach().to_scalar::<f32>()?;
         sum += l as f64 * chunk.len() as f64;
         n += chunk.len();
     }
@@ -684,7 +721,8 @@ pub fn run(
     }
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let (train, val) = split_samples(samples, o);
-    let tok = Tokenizer::for_config(cfg)?;
+    let mut tok = Tokenizer::for_config(cfg)?;
+    tok.set_text_first(o.text_first);
     let (mut vm, mut opt, mut state) = match (resume, latest_checkpoint(out)) {
         (true, Some(ck)) => {
             let rerr = |m: String| SftError::Resume { path: ck.clone(), message: m };
@@ -765,10 +803,13 @@ pub fn run(
         let t0 = std::time::Instant::now();
         let idx = batch_indices(train.len(), o.batch_size, o.seed, state.step);
         let shown = shown_at(idx.len(), o.seed, state.step, o.hint_dropout, o.aux_target);
-        let batch = make_batch_shown(&vm.model, &tok, &train, &idx, &shown, dev)?;
         let loss = match &probe {
-            None => action_loss(&vm.model, &batch)?,
+            None if o.text_first => {
+                make_groups_shown(&vm.model, &tok, &train, &idx, &shown, dev)?.action_loss(&vm.model)?
+            }
+            None => action_loss(&vm.model, &make_batch_shown(&vm.model, &tok, &train, &idx, &shown, dev)?)?,
             Some(p) => {
+                let batch = make_batch_shown(&vm.model, &tok, &train, &idx, &shown, dev)?;
                 let (lm, answer) = crate::train::action_loss_and_answer(&vm.model, &batch)?;
                 // The probe sees the samples shown as actions (not the auxiliary question).
                 let mask: Vec<f32> = shown.iter().map(|s| f32::from(u8::from(*s != Shown::AuxTarget))).collect();
@@ -962,6 +1003,14 @@ mod tests {
         }
         assert!(opt.m.iter().chain(&opt.v).all(|m| !m.track_op()), "a moment references a graph");
         assert!(vm.all_vars().iter().all(|v| v.as_tensor().is_variable()));
+    }
+
+    #[test]
+    fn text_first_refuses_the_stop_probe() {
+        let o = SftOptions { text_first: true, ..Default::default() };
+        assert!(o.validate().is_ok());
+        let e = SftOptions { stop_probe: 1.0, ..o }.validate().unwrap_err();
+        assert!(e.to_string().contains("--text-first"), "{e}");
     }
 
     #[test]

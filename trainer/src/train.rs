@@ -13,7 +13,7 @@ use candle_core::{Device, Tensor, D};
 pub struct ActionBatch {
     /// `(B, 3, S, S)` normalised pixels.
     pub pixels: Tensor,
-    /// `(B, Lp)` tokens before the image (the same for every sample).
+    /// `(B, Lp)` tokens before the image (as long for every sample; see [`PrefixGroups`]).
     pub prefix: Tensor,
     /// `(B, Ls)` tokens after the image, right-padded.
     pub suffix: Tensor,
@@ -44,14 +44,15 @@ impl ActionBatch {
         let s = cfg.vision.image_size;
         let n_img = cfg.image_tokens();
         let mut px = Vec::with_capacity(obs.len() * 3 * s * s);
-        let mut prefix: Option<Vec<u32>> = None;
+        let mut prefixes: Vec<u32> = Vec::new();
+        let mut lp: Option<usize> = None;
         let mut suffixes = Vec::with_capacity(obs.len());
         let mut spans = Vec::with_capacity(obs.len());
         for (o, a) in obs.iter().zip(actions) {
             px.extend(crate::mosaic::preprocess(cfg, &o.rgb, o.width, o.height)?);
             let p = tok.prompt_tokens(&UserTurn::new(o.hint, &o.description)?)?;
-            if prefix.as_ref().is_some_and(|pre| pre != &p.prefix) {
-                return Err(InferError::Batch("the chat prefix before the image differs between samples".into()));
+            if lp.is_some_and(|l| l != p.prefix.len()) {
+                return Err(InferError::Batch("the prompt before the image has different lengths in one batch".into()));
             }
             // Targets must be valid action texts (the grammar's language).
             a.parse::<aerodpo_core::Decision>()
@@ -62,17 +63,18 @@ impl ActionBatch {
             sfx.extend_from_slice(&act);
             spans.push((start, act));
             suffixes.push(sfx);
-            prefix.get_or_insert(p.prefix);
+            lp = Some(p.prefix.len());
+            prefixes.extend_from_slice(&p.prefix);
         }
-        let prefix = prefix.unwrap_or_default();
+        let lp = lp.unwrap_or(0);
         let ls = suffixes.iter().map(|x| x.len()).max().unwrap_or(0);
-        let total = prefix.len() + n_img + ls;
+        let total = lp + n_img + ls;
         let mut rows = Vec::new();
         let mut targets = Vec::new();
         let mut lengths = Vec::new();
         let mut answer_rows = Vec::with_capacity(spans.len());
         for (b, (start, act)) in spans.iter().enumerate() {
-            let base = b * total + prefix.len() + n_img + start;
+            let base = b * total + lp + n_img + start;
             answer_rows.push((base - 1) as u32);
             for (k, &t) in act.iter().enumerate() {
                 rows.push((base + k - 1) as u32);
@@ -86,17 +88,88 @@ impl ActionBatch {
         let bsz = obs.len();
         Ok(Self {
             pixels: Tensor::from_vec(px, (bsz, 3, s, s), dev)?,
-            prefix: Tensor::from_vec(
-                prefix.iter().copied().cycle().take(bsz * prefix.len()).collect::<Vec<_>>(),
-                (bsz, prefix.len()),
-                dev,
-            )?,
+            prefix: Tensor::from_vec(prefixes, (bsz, lp), dev)?,
             suffix: Tensor::from_vec(suffix, (bsz, ls), dev)?,
             rows: Tensor::new(rows.as_slice(), dev)?,
             targets: Tensor::new(targets.as_slice(), dev)?,
             lengths,
             answer_rows: Tensor::new(answer_rows.as_slice(), dev)?,
         })
+    }
+}
+
+/// The samples of one step as batches whose prompts before the image have one
+/// length each (one batch when they all do: the image-first contract's prompt
+/// before the image is the constant template head; with the instruction first
+/// it varies). `groups[k]` lists the positions in `obs` of batch `k`'s samples.
+pub struct PrefixGroups {
+    /// The batches.
+    pub batches: Vec<ActionBatch>,
+    /// Positions in the input of each batch's samples.
+    pub groups: Vec<Vec<usize>>,
+}
+
+impl PrefixGroups {
+    /// Groups `obs` (with target `actions`) by the length of their prompt before the image.
+    pub fn new(
+        model: &TinyVla,
+        tok: &Tokenizer,
+        obs: &[Observation],
+        actions: &[String],
+        dev: &Device,
+    ) -> Result<Self, InferError> {
+        if obs.len() != actions.len() || obs.is_empty() {
+            return Err(InferError::Batch(format!("{} observations and {} actions", obs.len(), actions.len())));
+        }
+        let mut by_len: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
+        for (i, o) in obs.iter().enumerate() {
+            let n = tok.prompt_tokens(&UserTurn::new(o.hint, &o.description)?)?.prefix.len();
+            by_len.entry(n).or_default().push(i);
+        }
+        let mut batches = Vec::with_capacity(by_len.len());
+        let mut groups = Vec::with_capacity(by_len.len());
+        for (_, g) in by_len {
+            let o: Vec<Observation> = g.iter().map(|&i| obs[i].clone()).collect();
+            let a: Vec<String> = g.iter().map(|&i| actions[i].clone()).collect();
+            batches.push(ActionBatch::new(model, tok, &o, &a, dev)?);
+            groups.push(g);
+        }
+        Ok(PrefixGroups { batches, groups })
+    }
+
+    /// The mean NLL of all the action tokens of all the batches (differentiable;
+    /// with one batch exactly [`action_loss`]).
+    pub fn action_loss(&self, model: &TinyVla) -> candle_core::Result<Tensor> {
+        if let [b] = self.batches.as_slice() {
+            return action_loss(model, b);
+        }
+        let mut total: Option<Tensor> = None;
+        let mut n = 0usize;
+        for b in &self.batches {
+            let k = b.targets.dim(0)?;
+            let l = (action_loss(model, b)? * k as f64)?;
+            total = Some(match total {
+                None => l,
+                Some(t) => (t + l)?,
+            });
+            n += k;
+        }
+        match total {
+            Some(t) => t / n.max(1) as f64,
+            None => candle_core::bail!("no batch"),
+        }
+    }
+
+    /// [`action_logps`] of every sample, in the input's order.
+    pub fn action_logps(&self, model: &TinyVla) -> candle_core::Result<Vec<f32>> {
+        let n: usize = self.groups.iter().map(Vec::len).sum();
+        let mut out = vec![0f32; n];
+        for (b, g) in self.batches.iter().zip(&self.groups) {
+            for (&i, v) in g.iter().zip(action_logps(model, b)?.to_vec1::<f32>()?) {
+                out[i] = v;
+            }
+        }
+        Ok(out)
     }
 }
 

@@ -7,7 +7,7 @@ mod common;
 use aerodpo_trainer::checkpoint::{self, LoadError};
 use aerodpo_trainer::infer::greedy;
 use aerodpo_trainer::llama::{FlashAttn, Runner, SessionOptions, Tokenizer};
-use aerodpo_trainer::train::{action_logps, action_loss, ActionBatch};
+use aerodpo_trainer::train::{action_logps, action_loss, ActionBatch, PrefixGroups};
 use aerodpo_trainer::{gguf, init, obs, parity, ModelConfig, MAX_ACTION_TOKENS};
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
@@ -227,4 +227,50 @@ fn the_image_pathway_alone_learns_where_a_square_is() {
     eprintln!("square task: held-out accuracy {before:.3} -> {after:.3}, loss (last 20 steps) {tail:.4}");
     assert!(before < 0.4, "an untrained model already places the square ({before})");
     assert!(after >= 0.8, "held-out accuracy {after} after {STEPS} steps (chance 0.11)");
+}
+
+/// With the instruction before the image, the prompt before the image varies in
+/// length: one batch refuses mixed lengths, `PrefixGroups` splits them, scores
+/// every sample as it would alone and averages the loss over all action tokens.
+#[test]
+fn text_first_prompts_are_grouped_by_length_and_scored_as_alone() {
+    let dev = Device::Cpu;
+    let cfg = fixture_config();
+    let vm = init::init(&cfg, 5, &dev).unwrap();
+    let mut tok = Tokenizer::for_config(&cfg).unwrap();
+    let o = obs::observations(9, 8, cfg.mosaic.view_size);
+    let acts = actions(8);
+    // Image first (the contract): one group, exactly the batch's loss.
+    let g = PrefixGroups::new(&vm.model, &tok, &o, &acts, &dev).unwrap();
+    assert_eq!(g.batches.len(), 1);
+    let b = ActionBatch::new(&vm.model, &tok, &o, &acts, &dev).unwrap();
+    let scalar = |t: Tensor| t.to_scalar::<f32>().unwrap();
+    assert_eq!(scalar(g.action_loss(&vm.model).unwrap()), scalar(action_loss(&vm.model, &b).unwrap()));
+    // Instruction first: the description is before the image.
+    tok.set_text_first(true);
+    let turn = aerodpo_core::UserTurn::new(o[0].hint, &o[0].description).unwrap();
+    let p = tok.prompt_tokens(&turn).unwrap();
+    let text = |ids: &[u32]| {
+        String::from_utf8_lossy(&ids.iter().flat_map(|&t| tok.piece(t).to_vec()).collect::<Vec<u8>>()).into_owned()
+    };
+    assert!(text(&p.prefix).contains(&o[0].description), "the description precedes the image: {:?}", text(&p.prefix));
+    assert!(!text(&p.suffix).contains(&o[0].description), "{:?}", text(&p.suffix));
+    assert!(ActionBatch::new(&vm.model, &tok, &o, &acts, &dev).is_err(), "mixed lengths in one batch");
+    let g = PrefixGroups::new(&vm.model, &tok, &o, &acts, &dev).unwrap();
+    assert!(g.batches.len() > 1, "the observations' prompts have several lengths");
+    let mut seen: Vec<usize> = g.groups.concat();
+    seen.sort_unstable();
+    assert_eq!(seen, (0..8).collect::<Vec<_>>());
+    // Every sample's score is its score alone; the loss is the mean over all tokens.
+    let grouped = g.action_logps(&vm.model).unwrap();
+    let (mut sum, mut tokens) = (0f64, 0usize);
+    for i in 0..8 {
+        let alone = ActionBatch::new(&vm.model, &tok, &o[i..=i], &acts[i..=i], &dev).unwrap();
+        let lp = action_logps(&vm.model, &alone).unwrap().to_vec1::<f32>().unwrap()[0];
+        assert!((lp - grouped[i]).abs() < 1e-4 * lp.abs().max(1.0), "sample {i}: {lp} vs {}", grouped[i]);
+        sum += f64::from(lp);
+        tokens += alone.lengths[0];
+    }
+    let mean = scalar(g.action_loss(&vm.model).unwrap()) as f64;
+    assert!((mean + sum / tokens as f64).abs() < 1e-4, "{mean} vs {}", -sum / tokens as f64);
 }

@@ -285,6 +285,11 @@ enum Cmd {
         /// action is a stop"); the probe is not exported. 0: off.
         #[arg(long, default_value_t = 0.0)]
         stop_probe: f64,
+        /// Experiment: put the instruction before the image in the training
+        /// prompt. The runtime builds image-first prompts (the model contract),
+        /// so the exported model is for offline scoring only.
+        #[arg(long)]
+        text_first: bool,
         /// Storage of the exported GGUF matrices: f32 or f16.
         #[arg(long, default_value = "f16")]
         dtype: ExportDType,
@@ -647,9 +652,16 @@ fn run(cli: Cli) -> Result<ExitCode> {
             aux_target,
             freeze_vision,
             stop_probe,
+            text_first,
             dtype,
             json,
         } => {
+            if text_first {
+                eprintln!(
+                    "warning: --text-first trains on instruction-first prompts; the exported model does not follow \
+                     the runtime's image-first prompt"
+                );
+            }
             let cfg = ModelConfig::from_file(&config)?;
             let mut samples = Vec::new();
             for d in &data {
@@ -674,6 +686,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 aux_target,
                 freeze_vision,
                 stop_probe,
+                text_first,
                 ..Default::default()
             };
             let bar = progress(steps, "sft");
