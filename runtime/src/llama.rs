@@ -228,6 +228,9 @@ pub enum DecideError {
     /// The user turn could not be put into the prompt.
     #[error("prompt: {0}")]
     Prompt(#[from] PromptError),
+    /// The observation's pixels do not match its size.
+    #[error("observation: {0}")]
+    Observation(#[from] crate::policy::ObservationError),
     /// The observation image does not match what the model was configured for.
     #[error("observation image is {got_w}×{got_h} px but this policy expects {want_w}×{want_h}")]
     FrameSize {
@@ -480,6 +483,23 @@ impl LlamaPolicy {
             head_chunks: None,
             frame,
         })
+    }
+
+    /// Decides `n` times on a mid-grey `width × height` mosaic with `description`
+    /// and the hint "straight ahead", so that the first real decision finds the
+    /// weights paged in and llama.cpp's buffers allocated (a cold first decision
+    /// takes several times a warm one); then forgets the actions it produced
+    /// (no drafts from it). Returns each decision's total ms.
+    pub fn warm_up(&mut self, n: usize, width: u32, height: u32, description: &str) -> Result<Vec<f64>, DecideError> {
+        let turn = aerodpo_core::UserTurn::new(aerodpo_core::DirectionHint::StraightAhead, description)?;
+        let rgb = vec![128u8; width as usize * height as usize * 3];
+        let obs = Observation::new(&rgb, width, height, &turn)?;
+        let mut ms = Vec::with_capacity(n);
+        for _ in 0..n {
+            ms.push(self.decide(&obs)?.timings.total_ms);
+        }
+        self.drafts.clear();
+        Ok(ms)
     }
 
     /// The files loaded.

@@ -390,3 +390,22 @@ fn canonical_spelling_is_the_tokenizers_on_every_bin_pair() {
     let canon: Vec<LlamaToken> = p.action_token_ids();
     assert_eq!(all_spaces.iter().filter(|t| canon.contains(t)).count(), 1);
 }
+
+/// A warm-up decides on a grey mosaic and leaves no draft behind; an empty
+/// mosaic or description is an error and the policy stays usable.
+#[test]
+fn a_warm_up_decides_and_leaves_no_draft() {
+    let mut p = load(DecodeMode::Fast);
+    let ms = p.warm_up(2, 96, 192, "a red water tower").unwrap();
+    assert_eq!(ms.len(), 2);
+    assert!(ms.iter().all(|&t| t > 0.0 && t.is_finite()), "{ms:?}");
+    let o = &synthetic_observations(4, 1, 96)[0];
+    let turn = UserTurn::new(o.hint, o.description).unwrap();
+    let ob = Observation::new(&o.rgb, o.width, o.height, &turn).unwrap();
+    let first = p.decide(&ob).unwrap();
+    assert_eq!(first.drafted_tokens, 0, "the warm-up's actions are forgotten");
+    assert!(p.warm_up(1, 0, 192, "a red water tower").is_err());
+    assert!(p.warm_up(1, 96, 192, "   ").is_err(), "an empty description");
+    assert_eq!(p.decide(&ob).unwrap().decision, first.decision);
+    assert!(p.warm_up(0, 96, 192, "a red water tower").unwrap().is_empty());
+}

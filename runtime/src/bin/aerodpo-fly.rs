@@ -115,6 +115,10 @@ struct RunArgs {
     /// Take-off altitude in m above the local origin; default: the altitude the vehicle is at.
     #[arg(long)]
     takeoff_alt: Option<f32>,
+    /// Decisions on a grey mosaic right after loading, before connecting to the vehicle, so
+    /// that the first decision of the flight is not a cold one (0: none).
+    #[arg(long, default_value_t = 2)]
+    warmup: usize,
 }
 
 #[derive(Args)]
@@ -209,8 +213,15 @@ fn real_main(cli: Cli) -> Result<ExitCode> {
 fn run(args: RunArgs) -> Result<ExitCode> {
     let path = &args.config;
     let cfg = FlyConfig::load(path)?;
-    let policy = LlamaPolicy::load(&cfg.model.dir, &cfg.llama_config())
+    let mut policy = LlamaPolicy::load(&cfg.model.dir, &cfg.llama_config())
         .with_context(|| format!("loading the model of {}", path.display()))?;
+    let view = cfg.camera.view_size;
+    let warmup_ms = policy
+        .warm_up(args.warmup, view, 2 * view, &cfg.mission.description)
+        .context("warming the policy up on a grey mosaic")?;
+    if !warmup_ms.is_empty() {
+        tracing::info!("warm-up decisions: {warmup_ms:?} ms");
+    }
     let clock_kind = if args.fc_clock { ClockKind::FlightController } else { cfg.limits.clock };
     let frames = IceoryxFrameSource::open(&cfg.camera.service, Some(cfg.frame_layout()))?;
     if args.json {
@@ -282,6 +293,7 @@ fn run(args: RunArgs) -> Result<ExitCode> {
             "stream": stream_stats,
             "setpoint_send_times_s": send_times,
             "clock": clock_kind,
+            "warmup_ms": warmup_ms,
             "stall_injected": args.stall_policy_ms.map(|ms| serde_json::json!({ "step": args.stall_at_step, "ms": ms })),
         });
         write_atomic(out, serde_json::to_string(&v)?.as_bytes())?;
