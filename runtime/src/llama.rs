@@ -905,10 +905,33 @@ impl LlamaPolicy {
         }
     }
 
-    /// Drops the cache from position `pos` on (a rejected draft's rest).
-    fn drop_from(&mut self, pos: i32) -> Result<(), DecideError> {
-        self.ctx.clear_kv_cache_seq(Some(0), Some(pos as u32), None).map_err(|e| DecideError::Decode(e.to_string()))?;
-        Ok(())
+    /// Decodes `tokens` (the end of the prompt, or action tokens already in
+    /// `text`) and after them, in the same call, the draft that continues
+    /// `last_tokens` under instruction `key` (as much as the call holds); walks
+    /// the draft ([`LlamaPolicy::walk_draft`]) and drops its rejected rest from
+    /// the cache. Returns (draft tokens decoded, kept, the token that comes next).
+    fn decode_with_draft(
+        &mut self,
+        key: u64,
+        tokens: &[LlamaToken],
+        text: &mut ActionText,
+        n_past: i32,
+    ) -> Result<(usize, usize, Option<i32>), DecideError> {
+        let mut draft = [LlamaToken(0); MAX_ACTION_TOKENS];
+        let cont = self.drafts.continuation(key, &self.last_tokens);
+        // (The context takes at most `n_batch` tokens per call.)
+        let nd = cont.len().min(MAX_ACTION_TOKENS).min((self.n_batch as usize).saturating_sub(tokens.len()));
+        draft[..nd].copy_from_slice(&cont[..nd]);
+        self.decode_drafted(tokens, &draft[..nd], text, n_past)?;
+        let (k, next) = self.walk_draft(text, &draft[..nd], tokens.len() as i32 - 1)?;
+        if k < nd {
+            // The cache holds the rejected rest of the draft.
+            let from = n_past + (tokens.len() + k) as i32;
+            self.ctx
+                .clear_kv_cache_seq(Some(0), Some(from as u32), None)
+                .map_err(|e| DecideError::Decode(e.to_string()))?;
+        }
+        Ok((nd, k, next))
     }
 
     fn decide_fast(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, DecideError> {
@@ -992,47 +1015,30 @@ impl LlamaPolicy {
         self.last_tokens.clear();
         let mut text = ActionText::default();
         let mut pending: [LlamaToken; MAX_ACTION_TOKENS] = [LlamaToken(0); MAX_ACTION_TOKENS];
-        let mut draft: [LlamaToken; MAX_ACTION_TOKENS] = [LlamaToken(0); MAX_ACTION_TOKENS];
         let (mut calls, mut drafted, mut accepted) = (0u32, 0u32, 0u32);
         let mut chosen: Option<i32> = None;
+        let mut done = false;
         let mut prompt_positions = chunks.total_positions() as u32;
         if merge {
             // The text after the image, then the newest earlier action as a draft.
             let t = Instant::now();
-            let cont = self.drafts.continuation(key, &[]);
-            let nd = cont.len().min(MAX_ACTION_TOKENS).min((self.n_batch as usize).saturating_sub(rest.1.len()));
-            draft[..nd].copy_from_slice(&cont[..nd]);
             let need = n_past as u32 + (rest.1.len() + MAX_ACTION_TOKENS) as u32;
             if need > self.n_ctx {
                 return Err(DecideError::ContextFull { need, n_ctx: self.n_ctx });
             }
-            self.decode_drafted(&rest.1, &draft[..nd], &text, n_past)?;
-            n_past += rest.1.len() as i32;
+            let (nd, k, next) = self.decode_with_draft(key, &rest.1, &mut text, n_past)?;
+            n_past += (rest.1.len() + k) as i32;
             prompt_positions += rest.1.len() as u32;
-            let (k, next) = self.walk_draft(&mut text, &draft[..nd], rest.1.len() as i32 - 1)?;
-            n_past += k as i32;
-            if k < nd {
-                self.drop_from(n_past)?;
-            }
             drafted += nd as u32;
             accepted += k as u32;
             prefill_ms += t.elapsed().as_secs_f64() * 1e3;
             chosen = next;
-            if next.is_none() {
-                // The draft was a whole final action (it ended in ` LAND`).
-                self.rest = rest;
-                return self.finish_fast(
-                    key,
-                    &text,
-                    t0,
-                    (tokenize_ms, encode_ms, prefill_ms, Instant::now()),
-                    (prompt_positions, reused, calls, drafted, accepted),
-                );
-            }
+            // No next token: the draft was a whole final action (it ended in ` LAND`).
+            done = next.is_none();
         }
         self.rest = rest;
         let t1 = Instant::now();
-        'generate: loop {
+        while !done {
             // A choice read while walking a draft, else from the last decoded row.
             let tok = match chosen.take() {
                 Some(t) => t,
@@ -1052,7 +1058,7 @@ impl LlamaPolicy {
                 return Err(DecideError::Stuck { text: text.as_str().to_string() });
             }
             // Take every forced token without looking at logits.
-            let done = loop {
+            let final_text = loop {
                 match self.vocab.next(&text) {
                     Next::Forced(f) => {
                         if !push(f, &mut text, &mut n) {
@@ -1065,14 +1071,10 @@ impl LlamaPolicy {
                 }
             };
             self.last_tokens.extend_from_slice(&pending[..n]);
-            if done {
+            if final_text {
                 break;
             }
-            let cont = self.drafts.continuation(key, &self.last_tokens);
-            // (The context takes at most `n_batch` tokens per call.)
-            let nd = cont.len().min(MAX_ACTION_TOKENS).min((self.n_batch as usize).saturating_sub(n));
-            draft[..nd].copy_from_slice(&cont[..nd]);
-            if nd == 0 {
+            if self.drafts.continuation(key, &self.last_tokens).is_empty() || n >= self.n_batch as usize {
                 if self.batch_forced {
                     self.decode_one(&pending[..n], n_past)?;
                     calls += 1;
@@ -1085,41 +1087,14 @@ impl LlamaPolicy {
                 n_past += n as i32;
                 continue;
             }
-            // The new tokens and the draft after them in one call, with logits
-            // for the last new token and every draft token.
-            self.decode_drafted(&pending[..n], &draft[..nd], &text, n_past)?;
+            let (nd, k, next) = self.decode_with_draft(key, &pending[..n], &mut text, n_past)?;
             calls += 1;
             drafted += nd as u32;
-            n_past += n as i32;
-            let (k, next) = self.walk_draft(&mut text, &draft[..nd], n as i32 - 1)?;
             accepted += k as u32;
-            n_past += k as i32;
-            if k < nd {
-                self.drop_from(n_past)?;
-            }
-            match next {
-                None => break 'generate,
-                Some(t) => chosen = Some(t),
-            }
+            n_past += (n + k) as i32;
+            chosen = next;
+            done = next.is_none();
         }
-        self.finish_fast(
-            key,
-            &text,
-            t0,
-            (tokenize_ms, encode_ms, prefill_ms, t1),
-            (prompt_positions, reused, calls, drafted, accepted),
-        )
-    }
-
-    /// Records the action as a draft and assembles the fast path's output.
-    fn finish_fast(
-        &mut self,
-        key: u64,
-        text: &ActionText,
-        t0: Instant,
-        (tokenize_ms, encode_ms, prefill_ms, t1): (f64, f64, f64, Instant),
-        (prompt_tokens, reused_tokens, decode_calls, drafted_tokens, accepted_draft_tokens): (u32, u32, u32, u32, u32),
-    ) -> Result<PolicyOutput, DecideError> {
         self.drafts.record(key, &self.last_tokens);
         let decision = self.finish(text.as_str())?;
         let decode_ms = t1.elapsed().as_secs_f64() * 1e3;
@@ -1132,12 +1107,12 @@ impl LlamaPolicy {
                 decode_ms,
                 total_ms: t0.elapsed().as_secs_f64() * 1e3,
             },
-            prompt_tokens,
-            reused_tokens,
+            prompt_tokens: prompt_positions,
+            reused_tokens: reused,
             generated_tokens: self.last_tokens.len() as u32,
-            decode_calls,
-            drafted_tokens,
-            accepted_draft_tokens,
+            decode_calls: calls,
+            drafted_tokens: drafted,
+            accepted_draft_tokens: accepted,
         })
     }
 }
