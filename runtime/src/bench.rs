@@ -175,6 +175,10 @@ pub struct BenchReport {
     pub mosaic: [u32; 2],
     /// Threads (decoder, batch).
     pub threads: [u32; 2],
+    /// Flash attention as asked for (both paths and the bare loop share the context).
+    pub flash_attn: crate::llama::FlashAttention,
+    /// KV cache element types (K, V).
+    pub kv_cache: [&'static str; 2],
     /// Plain path.
     pub plain: StageQuantiles,
     /// Fast path.
@@ -349,6 +353,8 @@ pub fn run_bench(
             let (a, b) = plain.threads();
             [a, b]
         },
+        flash_attn: cfg.flash_attn,
+        kv_cache: [cfg.cache_type_k.name(), cfg.cache_type_v.name()],
         ratio_plain: plain_q.total_ms.median / bare.total_ms.median,
         ratio_fast: fast_q.total_ms.median / bare.total_ms.median,
         ratio_plain_ci95: ratio_interval(&totals(&tp), &bare_totals, seed),

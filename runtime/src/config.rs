@@ -3,7 +3,7 @@
 //! See `configs/fly.example.toml` for a documented example.
 
 use crate::decision_loop::{LoopLimits, Mission};
-use crate::llama::{DecodeMode, LlamaConfig, MAX_ACTION_DRAFTS};
+use crate::llama::{CacheType, DecodeMode, FlashAttention, LlamaConfig, MAX_ACTION_DRAFTS};
 use aerodpo_core::{DirectionHint, FrameLayout, Ned, UserTurn, MAX_EPISODE_STEPS};
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -51,6 +51,15 @@ pub struct ModelSection {
     /// Fast path: earlier actions kept as drafts (see `LlamaConfig::action_drafts`).
     #[serde(default = "default_drafts")]
     pub action_drafts: usize,
+    /// Flash attention in the decoder: `auto`, `on` or `off`.
+    #[serde(default)]
+    pub flash_attn: FlashAttention,
+    /// KV cache element type of K (`f16`, `q8_0`, …).
+    #[serde(default)]
+    pub cache_type_k: CacheType,
+    /// KV cache element type of V (quantized types need flash attention).
+    #[serde(default)]
+    pub cache_type_v: CacheType,
     /// LoRA scale per adapter file name.
     #[serde(default)]
     pub adapter_scales: BTreeMap<String, f32>,
@@ -257,6 +266,15 @@ impl FlyConfig {
         if self.model.action_drafts > MAX_ACTION_DRAFTS {
             return bad("model.action_drafts", format!("is {}; use 0..={MAX_ACTION_DRAFTS}", self.model.action_drafts));
         }
+        if self.model.cache_type_v.is_quantized() && self.model.flash_attn == FlashAttention::Off {
+            return bad(
+                "model.cache_type_v",
+                format!(
+                    "is {}, which needs flash attention; set flash_attn to auto or on, or use f16",
+                    self.model.cache_type_v.name()
+                ),
+            );
+        }
         for (name, s) in &self.model.adapter_scales {
             if !s.is_finite() {
                 return bad("model.adapter_scales", format!("{name} = {s} is not finite"));
@@ -327,6 +345,9 @@ impl FlyConfig {
             adapter_scales: self.model.adapter_scales.clone(),
             mode: self.model.decode,
             action_drafts: self.model.action_drafts,
+            flash_attn: self.model.flash_attn,
+            cache_type_k: self.model.cache_type_k,
+            cache_type_v: self.model.cache_type_v,
             ..LlamaConfig::default()
         }
     }
@@ -409,6 +430,29 @@ mod tests {
     }
 
     #[test]
+    fn attention_and_kv_cache_settings_reach_the_policy() {
+        let c = FlyConfig::parse(EXAMPLE, Path::new("fly.example.toml")).unwrap().llama_config();
+        assert_eq!(
+            (c.flash_attn, c.cache_type_k, c.cache_type_v),
+            (FlashAttention::Auto, CacheType::F16, CacheType::F16)
+        );
+        let text = EXAMPLE
+            .replace("flash_attn = \"auto\"", "flash_attn = \"on\"")
+            .replace("cache_type_k = \"f16\"", "cache_type_k = \"q8_0\"")
+            .replace("cache_type_v = \"f16\"", "cache_type_v = \"q4_0\"");
+        let c = FlyConfig::parse(&text, Path::new("x.toml")).unwrap().llama_config();
+        assert_eq!(
+            (c.flash_attn, c.cache_type_k, c.cache_type_v),
+            (FlashAttention::On, CacheType::Q8_0, CacheType::Q4_0)
+        );
+        // A quantized K cache alone needs no flash attention.
+        let text = EXAMPLE
+            .replace("flash_attn = \"auto\"", "flash_attn = \"off\"")
+            .replace("cache_type_k = \"f16\"", "cache_type_k = \"q8_0\"");
+        assert_eq!(FlyConfig::parse(&text, Path::new("x.toml")).unwrap().llama_config().cache_type_k, CacheType::Q8_0);
+    }
+
+    #[test]
     fn the_clock_is_chosen_in_the_file() {
         let text = EXAMPLE.replace("clock = \"wall\"", "clock = \"flight_controller\"");
         assert_ne!(text, EXAMPLE, "the example names its clock");
@@ -434,6 +478,11 @@ mod tests {
             ("stall_land_ms = 5000", "stall_land_ms = 9999999", "limits.stall_land_ms"),
             ("gpu_layers = 0", "gpu_layers = 0\nthreads = 0", "model.threads"),
             ("action_drafts = 16", "action_drafts = 1000", "model.action_drafts"),
+            (
+                "flash_attn = \"auto\"\ncache_type_k = \"f16\"\ncache_type_v = \"f16\"",
+                "flash_attn = \"off\"\ncache_type_k = \"f16\"\ncache_type_v = \"q8_0\"",
+                "model.cache_type_v",
+            ),
             ("description = \"a red water tower on a flat roof\"", "description = \"  \"", "mission.description"),
         ];
         for (from, to, key) in cases {
@@ -451,5 +500,9 @@ mod tests {
         let e = FlyConfig::parse(&EXAMPLE.replace("autopilot = \"px4\"", "autopilot = \"inav\""), Path::new("x.toml"))
             .unwrap_err();
         assert!(e.to_string().contains("inav"), "{e}");
+        let e =
+            FlyConfig::parse(&EXAMPLE.replace("cache_type_k = \"f16\"", "cache_type_k = \"q9\""), Path::new("x.toml"))
+                .unwrap_err();
+        assert!(matches!(e, ConfigError::Parse { .. }) && e.to_string().contains("q9"), "{e}");
     }
 }

@@ -33,6 +33,6 @@ pub use decision_loop::{
     run_episode, LoopLimits, LoopReport, Mission, MotionSink, SinkError, VehicleState, VehicleStateSource,
 };
 pub use frames::{FrameSource, FrameStats, IceoryxFramePublisher, IceoryxFrameSource, PngFrameSource};
-pub use llama::{DecideError, DecodeMode, LlamaConfig, LlamaPolicy, LoadError};
+pub use llama::{CacheType, DecideError, DecodeMode, FlashAttention, LlamaConfig, LlamaPolicy, LoadError};
 pub use model_dir::{ModelDirError, ModelFiles};
 pub use policy::{Observation, Policy, PolicyOutput, StageTimings};

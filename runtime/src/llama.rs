@@ -23,7 +23,7 @@ use crate::model_dir::{ModelDirError, ModelFiles, ModelSummary};
 use crate::policy::{Observation, Policy, PolicyOutput, StageTimings};
 use aerodpo_core::grammar::{ACTION_GBNF, ACTION_GBNF_ROOT};
 use aerodpo_core::{Decision, ParseError, PromptError};
-use llama_cpp_2::context::params::LlamaContextParams;
+use llama_cpp_2::context::params::{KvCacheType, LlamaContextParams};
 use llama_cpp_2::context::LlamaContext;
 use llama_cpp_2::llama_backend::LlamaBackend;
 use llama_cpp_2::llama_batch::LlamaBatch;
@@ -55,6 +55,98 @@ pub enum DecodeMode {
     /// token where that is cheaper, see [`LlamaConfig::batch_forced`]), early stop.
     #[default]
     Fast,
+}
+
+/// Flash attention in the decoder (llama.cpp's `--flash-attn`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum FlashAttention {
+    /// llama.cpp decides per backend (on where the backend has the kernel).
+    #[default]
+    Auto,
+    /// Always (fails at load where the backend has no kernel).
+    On,
+    /// Never (a quantized V cache then cannot be used).
+    Off,
+}
+
+impl FlashAttention {
+    fn llama(self) -> i32 {
+        match self {
+            FlashAttention::Auto => -1,
+            FlashAttention::Off => 0,
+            FlashAttention::On => 1,
+        }
+    }
+}
+
+/// Element type of the decoder's KV cache (llama.cpp's `--cache-type-k/-v`).
+/// Quantized caches shrink the cache (the deployment's 2B decoder: ~2× for
+/// `q8_0`); the tiny model's cache is small either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum CacheType {
+    /// 32-bit float.
+    F32,
+    /// 16-bit float (llama.cpp's default).
+    #[default]
+    F16,
+    /// bfloat16.
+    Bf16,
+    /// 8-bit blocks.
+    #[value(name = "q8_0")]
+    Q8_0,
+    /// 5-bit blocks with offset.
+    #[value(name = "q5_1")]
+    Q5_1,
+    /// 5-bit blocks.
+    #[value(name = "q5_0")]
+    Q5_0,
+    /// 4-bit blocks with offset.
+    #[value(name = "q4_1")]
+    Q4_1,
+    /// 4-bit blocks.
+    #[value(name = "q4_0")]
+    Q4_0,
+    /// 4-bit non-linear blocks.
+    #[value(name = "iq4_nl")]
+    Iq4Nl,
+}
+
+impl CacheType {
+    /// Whether the type is a block-quantized one (a V cache of such a type needs flash attention).
+    pub fn is_quantized(self) -> bool {
+        !matches!(self, CacheType::F32 | CacheType::F16 | CacheType::Bf16)
+    }
+
+    /// The name llama.cpp's tools use (`q8_0`, …).
+    pub fn name(self) -> &'static str {
+        match self {
+            CacheType::F32 => "f32",
+            CacheType::F16 => "f16",
+            CacheType::Bf16 => "bf16",
+            CacheType::Q8_0 => "q8_0",
+            CacheType::Q5_1 => "q5_1",
+            CacheType::Q5_0 => "q5_0",
+            CacheType::Q4_1 => "q4_1",
+            CacheType::Q4_0 => "q4_0",
+            CacheType::Iq4Nl => "iq4_nl",
+        }
+    }
+
+    fn llama(self) -> KvCacheType {
+        match self {
+            CacheType::F32 => KvCacheType::F32,
+            CacheType::F16 => KvCacheType::F16,
+            CacheType::Bf16 => KvCacheType::BF16,
+            CacheType::Q8_0 => KvCacheType::Q8_0,
+            CacheType::Q5_1 => KvCacheType::Q5_1,
+            CacheType::Q5_0 => KvCacheType::Q5_0,
+            CacheType::Q4_1 => KvCacheType::Q4_1,
+            CacheType::Q4_0 => KvCacheType::Q4_0,
+            CacheType::Iq4Nl => KvCacheType::IQ4_NL,
+        }
+    }
 }
 
 /// Settings of a [`LlamaPolicy`].
@@ -91,6 +183,12 @@ pub struct LlamaConfig {
     /// dropped). The decision is the one without drafts; when the policy repeats
     /// itself, generation takes one decoder call instead of one per token.
     pub action_drafts: usize,
+    /// Flash attention in the decoder.
+    pub flash_attn: FlashAttention,
+    /// Element type of the K cache.
+    pub cache_type_k: CacheType,
+    /// Element type of the V cache (quantized only with flash attention).
+    pub cache_type_v: CacheType,
 }
 
 impl Default for LlamaConfig {
@@ -105,8 +203,41 @@ impl Default for LlamaConfig {
             mode: DecodeMode::Fast,
             batch_forced: None,
             action_drafts: 32,
+            flash_attn: FlashAttention::Auto,
+            cache_type_k: CacheType::F16,
+            cache_type_v: CacheType::F16,
         }
     }
+}
+
+/// With flash attention a quantized cache stores each head's row in blocks of
+/// 32 values, so the head size must be a multiple of 32 (llama.cpp only logs
+/// this and fails the context; here it is a named setting error).
+fn check_cache_types(model: &LlamaModel, cfg: &LlamaConfig, path: &Path) -> Result<(), LoadError> {
+    if cfg.flash_attn == FlashAttention::Off {
+        return Ok(());
+    }
+    let arch = model.meta_val_str("general.architecture").unwrap_or_default();
+    let fallback = model.n_embd() as u32 / model.n_head().max(1);
+    let dim = |key: &str| {
+        model
+            .meta_val_str(&format!("{arch}.attention.{key}"))
+            .ok()
+            .and_then(|v| v.parse::<u32>().ok())
+            .unwrap_or(fallback)
+    };
+    for (which, ty, head) in [("K", cfg.cache_type_k, dim("key_length")), ("V", cfg.cache_type_v, dim("value_length"))]
+    {
+        if ty.is_quantized() && head % 32 != 0 {
+            return Err(LoadError::Config(format!(
+                "a {} {which} cache needs heads of a multiple of 32 values with flash attention; {} has {head} (use f16{})",
+                ty.name(),
+                path.display(),
+                if which == "K" { ", or flash_attn off" } else { "" }
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// The most earlier actions a policy keeps as drafts ([`LlamaConfig::action_drafts`]).
@@ -183,12 +314,20 @@ pub enum LoadError {
         path: PathBuf,
     },
     /// llama.cpp could not create a context.
-    #[error("llama.cpp could not create a context of {n_ctx} tokens for {path}")]
+    #[error(
+        "llama.cpp could not create a context of {n_ctx} tokens for {path} (flash attention {flash_attn:?}, KV cache {cache_k}/{cache_v}; run with RUST_LOG=llama_cpp_2=info for its log)"
+    )]
     Context {
         /// The model.
         path: PathBuf,
         /// The requested context.
         n_ctx: u32,
+        /// The flash-attention setting asked for.
+        flash_attn: FlashAttention,
+        /// The K cache type asked for.
+        cache_k: &'static str,
+        /// The V cache type asked for.
+        cache_v: &'static str,
     },
     /// mtmd refused the projector.
     #[error("mtmd could not load the projector {mmproj} for {model} (run with RUST_LOG=llama_cpp_2=info for its log)")]
@@ -370,6 +509,12 @@ impl LlamaPolicy {
         if cfg.n_ctx < 64 || cfg.n_batch == 0 {
             return Err(LoadError::Config(format!("n_ctx {} must be ≥ 64 and n_batch ≥ 1", cfg.n_ctx)));
         }
+        if cfg.cache_type_v.is_quantized() && cfg.flash_attn == FlashAttention::Off {
+            return Err(LoadError::Config(format!(
+                "a {} V cache needs flash attention (flash_attn auto or on, or an f16 V cache)",
+                cfg.cache_type_v.name()
+            )));
+        }
         if cfg.action_drafts > MAX_ACTION_DRAFTS {
             return Err(LoadError::Config(format!(
                 "action_drafts {} is more than {MAX_ACTION_DRAFTS}",
@@ -402,6 +547,7 @@ impl LlamaPolicy {
         // out of or lends mutably again; every borrower (context, projector,
         // sampler) is declared before `model` and therefore dropped before it.
         let model_ref: &'static LlamaModel = unsafe { &*(model.as_ref() as *const LlamaModel) };
+        check_cache_types(model_ref, cfg, &files.model)?;
         let template =
             model_ref.chat_template(None).map_err(|_| LoadError::NoChatTemplate { path: files.model.clone() })?;
         // Never run past the trained context (the prompt is far shorter anyway).
@@ -414,9 +560,17 @@ impl LlamaPolicy {
             .with_n_threads(n_threads as i32)
             .with_n_threads_batch(n_threads_batch as i32)
             // Keep llama.cpp's own decode timers: they split encode from prefill.
-            .with_no_perf(false);
-        let mut ctx =
-            model_ref.new_context(backend, cp).map_err(|_| LoadError::Context { path: files.model.clone(), n_ctx })?;
+            .with_no_perf(false)
+            .with_flash_attention_policy(cfg.flash_attn.llama())
+            .with_type_k(cfg.cache_type_k.llama())
+            .with_type_v(cfg.cache_type_v.llama());
+        let mut ctx = model_ref.new_context(backend, cp).map_err(|_| LoadError::Context {
+            path: files.model.clone(),
+            n_ctx,
+            flash_attn: cfg.flash_attn,
+            cache_k: cfg.cache_type_k.name(),
+            cache_v: cfg.cache_type_v.name(),
+        })?;
         for (a, f) in adapters.iter_mut().zip(&files.adapters) {
             ctx.lora_adapter_set(a, f.scale)
                 .map_err(|_| LoadError::Adapter { path: f.path.clone(), model: files.model.clone() })?;

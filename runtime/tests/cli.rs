@@ -117,11 +117,13 @@ fn bench_reports_both_paths_and_the_bare_loop() {
         .args(["bench", "--model"])
         .arg(fixture_dir())
         .args(["--n", "4", "--warmup", "1", "--threads", "1", "--threads-batch", "1", "--json"])
+        .args(["--flash-attn", "on", "--cache-type-k", "f32"])
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["observations"], 4);
+    assert_eq!((&v["flash_attn"], &v["kv_cache"]), (&serde_json::json!("on"), &serde_json::json!(["f32", "f16"])));
     assert_eq!(v["agreement"], 1.0);
     for k in ["ratio_plain", "ratio_fast"] {
         let r = v[k].as_f64().unwrap();

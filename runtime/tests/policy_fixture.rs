@@ -6,7 +6,7 @@ mod common;
 use aerodpo_core::{Decision, DirectionHint, UserTurn};
 use aerodpo_runtime::bench::synthetic_observations;
 use aerodpo_runtime::gguf::GgufError;
-use aerodpo_runtime::llama::{DecideError, DecodeMode, LlamaConfig, LlamaPolicy, LoadError};
+use aerodpo_runtime::llama::{CacheType, DecideError, DecodeMode, FlashAttention, LlamaConfig, LlamaPolicy, LoadError};
 use aerodpo_runtime::model_dir::ModelDirError;
 use aerodpo_runtime::policy::{Observation, ObservationError, Policy};
 use common::*;
@@ -393,6 +393,51 @@ fn canonical_spelling_is_the_tokenizers_on_every_bin_pair() {
 
 /// A warm-up decides on a grey mosaic and leaves no draft behind; an empty
 /// mosaic or description is an error and the policy stays usable.
+/// Flash attention and the KV cache types are the context's: every combination
+/// llama.cpp runs loads, decides validly and keeps fast == plain; those it cannot
+/// run are named setting errors before any context is made. (The fixture's
+/// heads are 16 wide: with flash attention no block-quantized cache fits them.)
+#[test]
+fn attention_and_kv_cache_types_load_and_decide() {
+    let obs = synthetic_observations(17, 12, 96);
+    for (fa, k, v) in [
+        (FlashAttention::Off, CacheType::F16, CacheType::F16),
+        (FlashAttention::Off, CacheType::Q8_0, CacheType::F32),
+        (FlashAttention::On, CacheType::F32, CacheType::Bf16),
+        (FlashAttention::Auto, CacheType::F16, CacheType::F32),
+    ] {
+        let with = |mode| LlamaConfig { flash_attn: fa, cache_type_k: k, cache_type_v: v, ..cfg(mode) };
+        let mut plain = LlamaPolicy::load(&fixture_dir(), &with(DecodeMode::Plain)).unwrap();
+        let mut fast = LlamaPolicy::load(&fixture_dir(), &with(DecodeMode::Fast)).unwrap();
+        for (i, o) in obs.iter().enumerate() {
+            let turn = UserTurn::new(o.hint, o.description).unwrap();
+            let ob = Observation::new(&o.rgb, o.width, o.height, &turn).unwrap();
+            let a = plain.decide(&ob).unwrap();
+            let b = fast.decide(&ob).unwrap();
+            assert_eq!(a.decision, b.decision, "{fa:?} {k:?}/{v:?}, observation {i}");
+            assert_eq!(plain.last_tokens(), fast.last_tokens(), "{fa:?} {k:?}/{v:?}, observation {i}");
+        }
+    }
+    for (fa, k, v, want) in [
+        (FlashAttention::Off, CacheType::F16, CacheType::Q8_0, "a q8_0 V cache needs flash attention"),
+        (FlashAttention::On, CacheType::Q8_0, CacheType::F16, "a q8_0 K cache needs heads of a multiple of 32"),
+        (FlashAttention::Auto, CacheType::F16, CacheType::Q4_0, "a q4_0 V cache needs heads of a multiple of 32"),
+    ] {
+        let bad = LlamaConfig { flash_attn: fa, cache_type_k: k, cache_type_v: v, ..cfg(DecodeMode::Fast) };
+        match LlamaPolicy::load(&fixture_dir(), &bad) {
+            Err(LoadError::Config(m)) => {
+                assert!(m.contains(want) && (fa == FlashAttention::Off || m.contains("has 16")), "{m}")
+            }
+            Err(e) => panic!("{fa:?} {k:?}/{v:?}: expected a setting error, got {e}"),
+            Ok(_) => panic!("{fa:?} {k:?}/{v:?} loaded"),
+        }
+    }
+    // Nothing was left half-made: the next load decides.
+    let mut p = load(DecodeMode::Fast);
+    let o = &obs[0];
+    assert!(decide(&mut p, &o.rgb, o.width, o.height, o.hint, o.description).is_ok());
+}
+
 #[test]
 fn a_warm_up_decides_and_leaves_no_draft() {
     let mut p = load(DecodeMode::Fast);

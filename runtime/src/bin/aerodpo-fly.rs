@@ -18,7 +18,9 @@ use aerodpo_runtime::bridge_sink::{BridgeSink, SinkOptions};
 use aerodpo_runtime::config::{Autopilot, ClockKind, FlyConfig};
 use aerodpo_runtime::decision_loop::{EndReason, LoopError};
 use aerodpo_runtime::frames::{FrameSource, IceoryxFrameSource, PngFrameSource};
-use aerodpo_runtime::{run_episode, DecodeMode, LlamaConfig, LlamaPolicy, Observation, Policy, PolicyOutput};
+use aerodpo_runtime::{
+    run_episode, CacheType, DecodeMode, FlashAttention, LlamaConfig, LlamaPolicy, Observation, Policy, PolicyOutput,
+};
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use std::collections::BTreeMap;
@@ -154,6 +156,15 @@ struct ModelArgs {
     /// A draft is decoded in one call and kept as far as greedy decoding confirms it.
     #[arg(long, default_value_t = LlamaConfig::default().action_drafts)]
     action_drafts: usize,
+    /// Flash attention in the decoder (auto: where the backend has the kernel).
+    #[arg(long, value_enum, default_value = "auto")]
+    flash_attn: FlashAttention,
+    /// Element type of the K cache.
+    #[arg(long, value_enum, default_value = "f16")]
+    cache_type_k: CacheType,
+    /// Element type of the V cache (quantized types need flash attention).
+    #[arg(long, value_enum, default_value = "f16")]
+    cache_type_v: CacheType,
 }
 
 fn parse_scale(s: &str) -> Result<(String, f32), String> {
@@ -176,6 +187,9 @@ impl ModelArgs {
             mode: if self.plain { DecodeMode::Plain } else { DecodeMode::Fast },
             batch_forced: self.batch_forced,
             action_drafts: self.action_drafts,
+            flash_attn: self.flash_attn,
+            cache_type_k: self.cache_type_k,
+            cache_type_v: self.cache_type_v,
             ..LlamaConfig::default()
         }
     }
@@ -529,8 +543,8 @@ fn bench(model: ModelArgs, n: usize, warmup: usize, view: Option<u32>, seed: u64
             )
         };
         println!(
-            "{} observations of {}×{} px, threads {:?} (ms, median / p90)",
-            r.observations, r.mosaic[0], r.mosaic[1], r.threads
+            "{} observations of {}×{} px, threads {:?}, flash attention {:?}, KV cache {}/{} (ms, median / p90)",
+            r.observations, r.mosaic[0], r.mosaic[1], r.threads, r.flash_attn, r.kv_cache[0], r.kv_cache[1]
         );
         row("plain", &r.plain);
         row("fast", &r.fast);
