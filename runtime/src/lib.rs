@@ -23,6 +23,7 @@ pub mod bench;
 pub mod bridge_sink;
 pub mod config;
 pub mod decision_loop;
+mod engine;
 pub mod frames;
 pub mod gguf;
 pub mod llama;

@@ -19,6 +19,7 @@
 //!   confirms is kept ([`LlamaConfig::action_drafts`], [`DraftBook`]).
 
 use crate::action_tokens::{ActionText, ActionVocab, DraftBook, Next};
+use crate::engine::{Chunks, Engine, EngineError, EngineParams};
 use crate::model_dir::{ModelDirError, ModelFiles, ModelSummary};
 use crate::policy::{Observation, Policy, PolicyOutput, StageTimings};
 use aerodpo_core::grammar::{ACTION_GBNF, ACTION_GBNF_ROOT};
@@ -29,9 +30,7 @@ use llama_cpp_2::llama_backend::LlamaBackend;
 use llama_cpp_2::llama_batch::LlamaBatch;
 use llama_cpp_2::model::params::LlamaModelParams;
 use llama_cpp_2::model::{LlamaChatMessage, LlamaChatTemplate, LlamaLoraAdapter, LlamaModel};
-use llama_cpp_2::mtmd::{
-    mtmd_default_marker, MtmdBitmap, MtmdContext, MtmdContextParams, MtmdInputChunkType, MtmdInputChunks, MtmdInputText,
-};
+use llama_cpp_2::mtmd::{mtmd_default_marker, MtmdBitmap, MtmdContext, MtmdContextParams, MtmdInputText};
 use llama_cpp_2::sampling::LlamaSampler;
 use llama_cpp_2::token::data::LlamaTokenData;
 use llama_cpp_2::token::data_array::LlamaTokenDataArray;
@@ -189,6 +188,11 @@ pub struct LlamaConfig {
     pub cache_type_k: CacheType,
     /// Element type of the V cache (quantized only with flash attention).
     pub cache_type_v: CacheType,
+    /// Fast path: decode the image, the text after it and the draft in one
+    /// decoder call, the text as its input embeddings (where that is exact, see
+    /// [`LlamaPolicy::merges_text_with_image`]); `false`: the image in one call,
+    /// the text and the draft in another. The decision is the same either way.
+    pub merge_image_text: bool,
 }
 
 impl Default for LlamaConfig {
@@ -206,6 +210,7 @@ impl Default for LlamaConfig {
             flash_attn: FlashAttention::Auto,
             cache_type_k: CacheType::F16,
             cache_type_v: CacheType::F16,
+            merge_image_text: true,
         }
     }
 }
@@ -296,16 +301,6 @@ pub enum LoadError {
         path: PathBuf,
         /// The base.
         model: PathBuf,
-    },
-    /// More adapters than llama-cpp-2's safe API can apply at once.
-    #[error(
-        "{dir} holds {n} adapter*.gguf files; this runtime applies at most one (merge them, or remove the extras)"
-    )]
-    TooManyAdapters {
-        /// The directory.
-        dir: PathBuf,
-        /// How many.
-        n: usize,
     },
     /// The model has no chat template.
     #[error("{path} carries no tokenizer.chat_template")]
@@ -442,11 +437,10 @@ struct Prefix {
 pub struct LlamaPolicy {
     // Field order is drop order: everything that points into `model` goes first.
     plain_sampler: LlamaSampler,
-    mtmd: MtmdContext,
-    ctx: LlamaContext<'static>,
-    _adapters: Vec<LlamaLoraAdapter>,
+    /// llama-cpp-2's own context and projector for [`LlamaPolicy::bare_reference`] (made on first use).
+    bare: Option<Box<BareLoop>>,
+    engine: Engine,
     model: Box<LlamaModel>,
-    batch: LlamaBatch<'static>,
     files: ModelFiles,
     summary: ModelSummary,
     template: LlamaChatTemplate,
@@ -473,15 +467,20 @@ pub struct LlamaPolicy {
     /// The plain path's candidate buffer (reused: no allocation per token).
     candidates: Vec<LlamaTokenData>,
     /// The tokenized prompt head and its text (constant across steps: tokenized once).
-    head_chunks: Option<(String, MtmdInputChunks)>,
+    head_chunks: Option<(String, Chunks)>,
+    /// Token ids and logits flags of the next decoder call (reused).
+    ids: Vec<i32>,
+    flags: Vec<bool>,
+    n_vocab: usize,
+    /// The settings the policy was loaded with (for the bare loop's context).
+    cfg: LlamaConfig,
     /// The chat template as text around the user turn (see `template_frame`).
     frame: Option<(String, String)>,
 }
 
 // SAFETY: every llama.cpp object here is owned by the policy and used only
-// through `&mut self`; `LlamaContext`, `MtmdContext`, `LlamaModel` and the
-// sampler are `Send` in llama-cpp-2 (the sampler and adapter are plain heap
-// objects not tied to a thread).
+// through `&mut self`; the engine, `LlamaContext`, `MtmdContext`, `LlamaModel`
+// and the sampler are not tied to a thread (the sampler is a plain heap object).
 unsafe impl Send for LlamaPolicy {}
 
 impl std::fmt::Debug for LlamaPolicy {
@@ -522,30 +521,18 @@ impl LlamaPolicy {
             )));
         }
         let summary = files.check()?;
-        if files.adapters.len() > 1 {
-            return Err(LoadError::TooManyAdapters { dir: files.dir.clone(), n: files.adapters.len() });
-        }
         let backend = backend()?;
         let cores = physical_cores();
         let n_threads = cfg.n_threads.unwrap_or(cores).max(1);
         let n_threads_batch = cfg.n_threads_batch.unwrap_or(cores).max(1);
         let mp = LlamaModelParams::default().with_n_gpu_layers(cfg.n_gpu_layers).with_use_mmap(true);
-        let mut model = Box::new(
+        let model = Box::new(
             LlamaModel::load_from_file(backend, &files.model, &mp)
                 .map_err(|_| LoadError::Model { path: files.model.clone() })?,
         );
-        // Adapters must be created before any context borrows the model.
-        let mut adapters = Vec::new();
-        for a in &files.adapters {
-            adapters.push(
-                model
-                    .lora_adapter_init(&a.path)
-                    .map_err(|_| LoadError::Adapter { path: a.path.clone(), model: files.model.clone() })?,
-            );
-        }
         // SAFETY: the model lives in a Box that `LlamaPolicy` owns and never moves
-        // out of or lends mutably again; every borrower (context, projector,
-        // sampler) is declared before `model` and therefore dropped before it.
+        // out of or lends mutably again; every borrower (engine, sampler, bare
+        // loop) is declared before `model` and therefore dropped before it.
         let model_ref: &'static LlamaModel = unsafe { &*(model.as_ref() as *const LlamaModel) };
         check_cache_types(model_ref, cfg, &files.model)?;
         let template =
@@ -553,42 +540,39 @@ impl LlamaPolicy {
         // Never run past the trained context (the prompt is far shorter anyway).
         let n_train = model_ref.n_ctx_train();
         let n_ctx = if n_train > 0 { cfg.n_ctx.min(n_train) } else { cfg.n_ctx };
-        let cp = LlamaContextParams::default()
-            .with_n_ctx(NonZeroU32::new(n_ctx))
-            .with_n_batch(cfg.n_batch)
-            .with_n_ubatch(cfg.n_batch)
-            .with_n_threads(n_threads as i32)
-            .with_n_threads_batch(n_threads_batch as i32)
-            // Keep llama.cpp's own decode timers: they split encode from prefill.
-            .with_no_perf(false)
-            .with_flash_attention_policy(cfg.flash_attn.llama())
-            .with_type_k(cfg.cache_type_k.llama())
-            .with_type_v(cfg.cache_type_v.llama());
-        let mut ctx = model_ref.new_context(backend, cp).map_err(|_| LoadError::Context {
-            path: files.model.clone(),
-            n_ctx,
-            flash_attn: cfg.flash_attn,
-            cache_k: cfg.cache_type_k.name(),
-            cache_v: cfg.cache_type_v.name(),
-        })?;
-        for (a, f) in adapters.iter_mut().zip(&files.adapters) {
-            ctx.lora_adapter_set(a, f.scale)
-                .map_err(|_| LoadError::Adapter { path: f.path.clone(), model: files.model.clone() })?;
-        }
         let marker = mtmd_default_marker().to_string();
-        let mp = MtmdContextParams {
+        let adapters: Vec<(PathBuf, f32)> = files.adapters.iter().map(|a| (a.path.clone(), a.scale)).collect();
+        let params = EngineParams {
+            n_ctx,
+            n_batch: cfg.n_batch,
+            n_threads: n_threads as i32,
+            n_threads_batch: n_threads_batch as i32,
+            flash_attn: cfg.flash_attn.llama(),
+            type_k: cfg.cache_type_k.llama().into(),
+            type_v: cfg.cache_type_v.llama().into(),
             use_gpu: cfg.n_gpu_layers > 0,
-            print_timings: false,
-            n_threads: n_threads_batch as i32,
-            media_marker: CString::new(marker.clone()).map_err(|e| LoadError::Config(e.to_string()))?,
-            image_min_tokens: -1,
-            image_max_tokens: -1,
+            merge_rows: cfg.merge_image_text,
         };
-        let path_str =
-            files.mmproj.to_str().ok_or_else(|| LoadError::Config(format!("{:?} is not UTF-8", files.mmproj)))?;
-        let mtmd = MtmdContext::init_from_file(path_str, model_ref, &mp)
-            .map_err(|_| LoadError::Mmproj { mmproj: files.mmproj.clone(), model: files.model.clone() })?;
-        if !mtmd.support_vision() {
+        let engine =
+            Engine::new(model_ref, &files.model, &files.mmproj, &marker, &adapters, params).map_err(|e| match e {
+                EngineError::Context => LoadError::Context {
+                    path: files.model.clone(),
+                    n_ctx,
+                    flash_attn: cfg.flash_attn,
+                    cache_k: cfg.cache_type_k.name(),
+                    cache_v: cfg.cache_type_v.name(),
+                },
+                EngineError::Projector => {
+                    LoadError::Mmproj { mmproj: files.mmproj.clone(), model: files.model.clone() }
+                }
+                EngineError::Adapter(path) => LoadError::Adapter { path, model: files.model.clone() },
+                EngineError::SetAdapters => LoadError::Adapter {
+                    path: adapters.first().map(|a| a.0.clone()).unwrap_or_default(),
+                    model: files.model.clone(),
+                },
+                e @ (EngineError::ModelHandle | EngineError::Path(_)) => LoadError::Config(e.to_string()),
+            })?;
+        if !engine.supports_vision() {
             return Err(LoadError::NoVision { mmproj: files.mmproj.clone() });
         }
         let vocab_handle = model_ref.vocab();
@@ -608,11 +592,10 @@ impl LlamaPolicy {
         }
         Ok(LlamaPolicy {
             plain_sampler,
-            mtmd,
-            ctx,
-            _adapters: adapters,
+            bare: None,
+            engine,
+            n_vocab: model_ref.n_vocab().max(0) as usize,
             model,
-            batch: LlamaBatch::new(MAX_ACTION_TOKENS.max(cfg.n_batch as usize), 1),
             files,
             summary,
             template,
@@ -635,6 +618,9 @@ impl LlamaPolicy {
             prompt: String::with_capacity(1024),
             candidates: Vec::new(),
             head_chunks: None,
+            ids: Vec::with_capacity(cfg.n_batch as usize),
+            flags: Vec::with_capacity(cfg.n_batch as usize),
+            cfg: cfg.clone(),
             frame,
         })
     }
@@ -676,6 +662,14 @@ impl LlamaPolicy {
     /// Whether the fast path decodes forced tokens in one call with the chosen token.
     pub fn batch_forced(&self) -> bool {
         self.batch_forced
+    }
+    /// Whether the fast path decodes the image, the text after it and the draft
+    /// in one decoder call (the text as input embeddings): where the decoder
+    /// takes plain positions and causal attention over the image, and no
+    /// adapter changes the token embeddings. Otherwise the image is one call
+    /// and the text with the draft another.
+    pub fn merges_text_with_image(&self) -> bool {
+        self.engine.can_merge()
     }
     /// Threads used (decoder, batch).
     pub fn threads(&self) -> (u32, u32) {
@@ -798,47 +792,33 @@ impl LlamaPolicy {
         Ok(())
     }
 
-    fn tokenize(
-        &self,
-        text: &str,
-        add_special: bool,
-        bitmap: Option<&MtmdBitmap>,
-    ) -> Result<MtmdInputChunks, DecideError> {
-        let bitmaps: Vec<&MtmdBitmap> = bitmap.into_iter().collect();
-        self.mtmd
-            .tokenize(MtmdInputText { text: text.to_string(), add_special, parse_special: true }, &bitmaps)
-            .map_err(|e| DecideError::Tokenize(e.to_string()))
+    fn tokenize(&self, text: &str, add_special: bool, image: Option<Image<'_>>) -> Result<Chunks, DecideError> {
+        self.engine.tokenize(text, add_special, image).map_err(DecideError::Tokenize)
     }
 
     /// Evaluates `chunks` from `n_past`; returns the new position and (encode, prefill) ms.
-    fn eval(&mut self, chunks: &MtmdInputChunks, n_past: i32, logits: bool) -> Result<(i32, f64, f64), DecideError> {
+    fn eval(&mut self, chunks: &Chunks, n_past: i32, logits: bool) -> Result<(i32, f64, f64), DecideError> {
         let need = n_past as u32 + chunks.total_positions() as u32 + MAX_ACTION_TOKENS as u32;
         if need > self.n_ctx {
             return Err(DecideError::ContextFull { need, n_ctx: self.n_ctx });
         }
-        let before = self.ctx.timings();
+        let before = self.engine.decoder_ms();
         let t0 = Instant::now();
-        let n = chunks
-            .eval_chunks(&mut self.mtmd, &mut self.ctx, n_past, 0, self.n_batch as i32, logits)
-            .map_err(|e| DecideError::Eval(e.to_string()))?;
-        self.ctx.synchronize();
+        let n = self.engine.eval_chunks(chunks, n_past, logits).map_err(DecideError::Eval)?;
+        let after = self.engine.decoder_ms();
         let wall = t0.elapsed().as_secs_f64() * 1e3;
-        let after = self.ctx.timings();
         // llama.cpp times its own decoder calls; the rest of the evaluation is the
         // vision encoder (plus negligible glue).
-        let dec = (after.t_p_eval_ms() - before.t_p_eval_ms()) + (after.t_eval_ms() - before.t_eval_ms());
+        let dec = after - before;
         let prefill = dec.clamp(0.0, wall);
         Ok((n, wall - prefill, prefill))
     }
 
     fn decode_one(&mut self, tokens: &[LlamaToken], n_past: i32) -> Result<(), DecideError> {
-        self.batch.clear();
-        for (i, &t) in tokens.iter().enumerate() {
-            self.batch
-                .add(t, n_past + i as i32, &[0], i + 1 == tokens.len())
-                .map_err(|e| DecideError::Decode(e.to_string()))?;
-        }
-        self.ctx.decode(&mut self.batch).map_err(|e| DecideError::Decode(e.to_string()))
+        self.ids.clear();
+        self.ids.extend(tokens.iter().map(|t| t.0));
+        let last = tokens.len().saturating_sub(1);
+        self.engine.decode_tokens(&self.ids, n_past, |i| i == last).map_err(DecideError::Decode)
     }
 
     /// `tokens` then `draft` from `n_past`, with logits for the last of `tokens`
@@ -852,25 +832,31 @@ impl LlamaPolicy {
         text: &ActionText,
         n_past: i32,
     ) -> Result<(), DecideError> {
-        self.batch.clear();
-        let last = tokens.len() - 1;
-        for (i, &t) in tokens.iter().enumerate() {
-            self.batch.add(t, n_past + i as i32, &[0], i == last).map_err(|e| DecideError::Decode(e.to_string()))?;
+        self.ids.clear();
+        self.flags.clear();
+        self.ids.extend(tokens.iter().chain(draft).map(|t| t.0));
+        self.flags.resize(tokens.len(), false);
+        if let Some(f) = self.flags.last_mut() {
+            *f = true;
         }
+        self.draft_flags(draft, text);
+        let flags = &self.flags;
+        self.engine.decode_tokens(&self.ids, n_past, |i| flags[i]).map_err(DecideError::Decode)
+    }
+
+    /// Appends to `flags` one entry per draft token: whether the grammar leaves a
+    /// choice after it (the row whose logits are read), walking from `text`.
+    fn draft_flags(&mut self, draft: &[LlamaToken], text: &ActionText) {
         let mut t = *text;
-        for (j, &d) in draft.iter().enumerate() {
+        for &d in draft {
             let ok = self.vocab.piece(d.0).is_some_and(|p| t.push(p));
-            let logits = !ok || self.vocab.next(&t) == Next::Choose;
-            self.batch
-                .add(d, n_past + (tokens.len() + j) as i32, &[0], logits)
-                .map_err(|e| DecideError::Decode(e.to_string()))?;
+            self.flags.push(!ok || self.vocab.next(&t) == Next::Choose);
         }
-        self.ctx.decode(&mut self.batch).map_err(|e| DecideError::Decode(e.to_string()))
     }
 
     /// The greedy choice under the grammar from the logits of batch row `row`.
     fn choose(&self, text: &ActionText, row: i32) -> Result<i32, DecideError> {
-        let logits = self.ctx.get_logits_ith(row);
+        let logits = self.engine.logits(row, self.n_vocab).map_err(DecideError::Decode)?;
         let bias = &self.bias;
         self.vocab
             .choose(text, logits, |id| bias.get(&id).copied().unwrap_or(0.0))
@@ -884,22 +870,21 @@ impl LlamaPolicy {
     /// The tokenized prompt head (the constant template text before the image),
     /// taken out of the cache or tokenized when the head changed. Put it back
     /// with [`LlamaPolicy::keep_head`].
-    fn take_head(&mut self, head: &str) -> Result<(String, MtmdInputChunks), DecideError> {
+    fn take_head(&mut self, head: &str) -> Result<(String, Chunks), DecideError> {
         match self.head_chunks.take() {
             Some((text, chunks)) if text == head => Ok((text, chunks)),
             _ => Ok((head.to_string(), self.tokenize(head, true, None)?)),
         }
     }
 
-    fn keep_head(&mut self, head: (String, MtmdInputChunks)) {
+    fn keep_head(&mut self, head: (String, Chunks)) {
         self.head_chunks = Some(head);
     }
 
     fn decide_plain(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, DecideError> {
         let t0 = Instant::now();
         self.prompt = self.prompt_text(obs)?;
-        let bitmap = MtmdBitmap::from_image_data(obs.width(), obs.height(), obs.rgb())
-            .map_err(|e| DecideError::Tokenize(e.to_string()))?;
+        let bitmap: Image<'_> = (obs.rgb(), obs.width(), obs.height());
         // The head (template text before the image) is evaluated as its own call
         // so that llama.cpp's decode timer stops before the vision encoder runs;
         // the tokens are the same as the whole prompt's (checked once). The whole
@@ -907,21 +892,21 @@ impl LlamaPolicy {
         let full = std::mem::take(&mut self.prompt);
         let cut = full.find(&self.marker);
         if let (None, Some(c)) = (self.prefix_ok, cut) {
-            self.prefix_ok = Some(self.split_is_exact(&full, &full[..c], &full[c..], &bitmap)?);
+            self.prefix_ok = Some(self.split_is_exact(&full, &full[..c], &full[c..], bitmap)?);
         }
         enum Prompt {
-            Split((String, MtmdInputChunks), MtmdInputChunks),
-            Whole(MtmdInputChunks),
+            Split((String, Chunks), Chunks),
+            Whole(Chunks),
         }
         let chunks = match cut {
             Some(c) if c > 0 && self.prefix_ok == Some(true) => {
-                Prompt::Split(self.take_head(&full[..c])?, self.tokenize(&full[c..], false, Some(&bitmap))?)
+                Prompt::Split(self.take_head(&full[..c])?, self.tokenize(&full[c..], false, Some(bitmap))?)
             }
-            _ => Prompt::Whole(self.tokenize(&full, true, Some(&bitmap))?),
+            _ => Prompt::Whole(self.tokenize(&full, true, Some(bitmap))?),
         };
         self.prompt = full;
         let tokenize_ms = t0.elapsed().as_secs_f64() * 1e3;
-        self.ctx.clear_kv_cache();
+        self.engine.clear();
         self.prefix = None;
         let (mut n_past, encode_ms, prefill_ms, n_prompt) = match chunks {
             Prompt::Split(h, rest) => {
@@ -949,7 +934,13 @@ impl LlamaPolicy {
             // Every other token is either rejected by the grammar anyway or a
             // non-canonical spelling (see `grammar_allowed` and its test), so no
             // walk over the whole vocabulary per token.
-            let logits = self.ctx.get_logits_ith(-1);
+            let logits = match self.engine.logits(-1, self.n_vocab) {
+                Ok(l) => l,
+                Err(e) => {
+                    self.candidates = cand;
+                    return Err(DecideError::Decode(e));
+                }
+            };
             cand.clear();
             cand.extend(
                 self.vocab
@@ -1008,7 +999,7 @@ impl LlamaPolicy {
     /// Checks once that tokenizing the head and the rest separately gives the
     /// same tokens as tokenizing the whole prompt (true for every template that
     /// puts the image after a special token or a newline; checked, not assumed).
-    fn split_is_exact(&self, full: &str, head: &str, tail: &str, bitmap: &MtmdBitmap) -> Result<bool, DecideError> {
+    fn split_is_exact(&self, full: &str, head: &str, tail: &str, bitmap: Image<'_>) -> Result<bool, DecideError> {
         let whole = self.tokenize(full, true, Some(bitmap))?;
         let h = self.tokenize(head, true, None)?;
         let t = self.tokenize(tail, false, Some(bitmap))?;
@@ -1019,7 +1010,7 @@ impl LlamaPolicy {
 
     /// Whether `tail` (the image marker, then `rest`) tokenizes as the marker
     /// alone followed by `rest` tokenized as plain text.
-    fn rest_split_is_exact(&self, tail: &str, rest: &str, bitmap: &MtmdBitmap) -> Result<bool, DecideError> {
+    fn rest_split_is_exact(&self, tail: &str, rest: &str, bitmap: Image<'_>) -> Result<bool, DecideError> {
         let whole = self.tokenize(tail, false, Some(bitmap))?;
         let image = self.tokenize(&self.marker, false, Some(bitmap))?;
         let r = self.model.vocab().tokenize(rest.as_bytes(), false, true);
@@ -1063,29 +1054,60 @@ impl LlamaPolicy {
     /// `text`) and after them, in the same call, the draft that continues
     /// `last_tokens` under instruction `key` (as much as the call holds); walks
     /// the draft ([`LlamaPolicy::walk_draft`]) and drops its rejected rest from
-    /// the cache. Returns (draft tokens decoded, kept, the token that comes next).
+    /// the cache. With `lead` > 0 the call starts with that many embedding rows
+    /// already in the engine (the image) and takes the tokens as rows after
+    /// them. The call's first entry is at position `start`. Returns (draft
+    /// tokens decoded, kept, the token that comes next).
     fn decode_with_draft(
         &mut self,
         key: u64,
         tokens: &[LlamaToken],
         text: &mut ActionText,
-        n_past: i32,
+        start: i32,
+        lead: usize,
     ) -> Result<(usize, usize, Option<i32>), DecideError> {
         let mut draft = [LlamaToken(0); MAX_ACTION_TOKENS];
         let cont = self.drafts.continuation(key, &self.last_tokens);
-        // (The context takes at most `n_batch` tokens per call.)
-        let nd = cont.len().min(MAX_ACTION_TOKENS).min((self.n_batch as usize).saturating_sub(tokens.len()));
+        // (The context takes at most `n_batch` entries per call.)
+        let room = (self.n_batch as usize).saturating_sub(lead + tokens.len());
+        let nd = cont.len().min(MAX_ACTION_TOKENS).min(room);
         draft[..nd].copy_from_slice(&cont[..nd]);
-        self.decode_drafted(tokens, &draft[..nd], text, n_past)?;
-        let (k, next) = self.walk_draft(text, &draft[..nd], tokens.len() as i32 - 1)?;
+        if lead == 0 {
+            self.decode_drafted(tokens, &draft[..nd], text, start)?;
+        } else {
+            self.decode_rows_drafted(lead, tokens, &draft[..nd], text, start)?;
+        }
+        let (k, next) = self.walk_draft(text, &draft[..nd], (lead + tokens.len()) as i32 - 1)?;
         if k < nd {
             // The cache holds the rejected rest of the draft.
-            let from = n_past + (tokens.len() + k) as i32;
-            self.ctx
-                .clear_kv_cache_seq(Some(0), Some(from as u32), None)
-                .map_err(|e| DecideError::Decode(e.to_string()))?;
+            let from = start + (lead + tokens.len() + k) as i32;
+            self.engine.forget_from(from).map_err(DecideError::Decode)?;
         }
         Ok((nd, k, next))
+    }
+
+    /// As [`LlamaPolicy::decode_drafted`], after `lead` embedding rows pending in
+    /// the engine (the image's), with `tokens` and `draft` as their input
+    /// embeddings: one decoder call for the image, the text after it and the draft.
+    fn decode_rows_drafted(
+        &mut self,
+        lead: usize,
+        tokens: &[LlamaToken],
+        draft: &[LlamaToken],
+        text: &ActionText,
+        start: i32,
+    ) -> Result<(), DecideError> {
+        self.ids.clear();
+        self.ids.extend(tokens.iter().chain(draft).map(|t| t.0));
+        self.flags.clear();
+        self.flags.resize(lead + tokens.len(), false);
+        if let Some(f) = self.flags.last_mut() {
+            *f = true;
+        }
+        self.draft_flags(draft, text);
+        self.engine.push_token_rows(&self.ids).map_err(DecideError::Eval)?;
+        let flags = &self.flags;
+        self.engine.decode_rows(start, |i| flags[i]).map_err(DecideError::Eval)
     }
 
     fn decide_fast(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, DecideError> {
@@ -1094,11 +1116,10 @@ impl LlamaPolicy {
         let Some(cut) = full.find(&self.marker) else {
             return Err(DecideError::Template("the chat template dropped the image marker".into()));
         };
-        let bitmap = MtmdBitmap::from_image_data(obs.width(), obs.height(), obs.rgb())
-            .map_err(|e| DecideError::Tokenize(e.to_string()))?;
+        let bitmap: Image<'_> = (obs.rgb(), obs.width(), obs.height());
         let (head, tail) = full.split_at(cut);
         if self.prefix_ok.is_none() {
-            self.prefix_ok = Some(self.split_is_exact(&full, head, tail, &bitmap)?);
+            self.prefix_ok = Some(self.split_is_exact(&full, head, tail, bitmap)?);
             if self.prefix_ok == Some(false) {
                 tracing::warn!("prompt head does not tokenize apart from the image; KV prefix reuse disabled");
             }
@@ -1115,7 +1136,7 @@ impl LlamaPolicy {
         // decoder in one call with a draft of the action after it.
         let rest_text = &tail[self.marker.len()..];
         if reuse && self.rest_ok.is_none() {
-            self.rest_ok = Some(self.rest_split_is_exact(tail, rest_text, &bitmap)?);
+            self.rest_ok = Some(self.rest_split_is_exact(tail, rest_text, bitmap)?);
         }
         let mut rest = std::mem::take(&mut self.rest);
         if reuse && self.rest_ok == Some(true) && rest.0 != rest_text {
@@ -1132,12 +1153,12 @@ impl LlamaPolicy {
             } else {
                 Some(self.tokenize(head, true, None)?)
             };
-            chunks = self.tokenize(if merge { &self.marker } else { tail }, false, Some(&bitmap))?;
+            chunks = self.tokenize(if merge { &self.marker } else { tail }, false, Some(bitmap))?;
             tokenize_ms = t0.elapsed().as_secs_f64() * 1e3;
             prefill_ms = 0.0;
             encode_ms = 0.0;
             if let Some(hc) = head_chunks {
-                self.ctx.clear_kv_cache();
+                self.engine.clear();
                 self.prefix = None;
                 let (n, e, p) = self.eval(&hc, 0, false)?;
                 encode_ms += e;
@@ -1149,22 +1170,17 @@ impl LlamaPolicy {
             }
             start = self.prefix.as_ref().map_or(0, |p| p.n_pos);
             // Drop everything after the head (the previous step's image, text and action).
-            self.ctx
-                .clear_kv_cache_seq(Some(0), Some(start as u32), None)
-                .map_err(|e| DecideError::Eval(e.to_string()))?;
+            self.engine.forget_from(start).map_err(DecideError::Eval)?;
         } else {
-            chunks = self.tokenize(&full, true, Some(&bitmap))?;
+            chunks = self.tokenize(&full, true, Some(bitmap))?;
             tokenize_ms = t0.elapsed().as_secs_f64() * 1e3;
             prefill_ms = 0.0;
             encode_ms = 0.0;
-            self.ctx.clear_kv_cache();
+            self.engine.clear();
             self.prefix = None;
             start = 0;
             reused = 0;
         }
-        let (mut n_past, e, p) = self.eval(&chunks, start, !merge)?;
-        encode_ms += e;
-        prefill_ms += p;
         tokenize_ms = tokenize_ms.max(0.0);
         self.last_tokens.clear();
         let mut text = ActionText::default();
@@ -1173,15 +1189,40 @@ impl LlamaPolicy {
         let mut chosen: Option<i32> = None;
         let mut done = false;
         let mut prompt_positions = chunks.total_positions() as u32;
+        let mut n_past;
         if merge {
-            // The text after the image, then the newest earlier action as a draft.
-            let t = Instant::now();
-            let need = n_past as u32 + (rest.1.len() + MAX_ACTION_TOKENS) as u32;
+            let need = start as u32 + prompt_positions + (rest.1.len() + MAX_ACTION_TOKENS) as u32;
             if need > self.n_ctx {
                 return Err(DecideError::ContextFull { need, n_ctx: self.n_ctx });
             }
-            let (nd, k, next) = self.decode_with_draft(key, &rest.1, &mut text, n_past)?;
-            n_past += (rest.1.len() + k) as i32;
+            // The image alone, as one chunk whose embeddings and the text after
+            // them fit one call: then image, text and draft are one decoder call.
+            let image = (chunks.len() == 1)
+                .then(|| chunks.get(0))
+                .flatten()
+                .filter(|c| !c.is_text() && c.n_tokens() + rest.1.len() < self.n_batch as usize);
+            let lead = match image {
+                Some(img) if self.engine.can_merge() => {
+                    let t = Instant::now();
+                    self.engine.clear_rows();
+                    self.engine.encode_into_rows(img).map_err(DecideError::Eval)?;
+                    encode_ms += t.elapsed().as_secs_f64() * 1e3;
+                    self.engine.pending_rows()
+                }
+                _ => {
+                    let (np, e, p) = self.eval(&chunks, start, false)?;
+                    encode_ms += e;
+                    prefill_ms += p;
+                    (np - start) as usize
+                }
+            };
+            // The text after the image, then the newest earlier action as a draft
+            // (with the image's rows when they are pending).
+            let t = Instant::now();
+            let pending_rows = self.engine.pending_rows();
+            let first = start + (lead - pending_rows) as i32;
+            let (nd, k, next) = self.decode_with_draft(key, &rest.1, &mut text, first, pending_rows)?;
+            n_past = start + (lead + rest.1.len() + k) as i32;
             prompt_positions += rest.1.len() as u32;
             drafted += nd as u32;
             accepted += k as u32;
@@ -1189,6 +1230,11 @@ impl LlamaPolicy {
             chosen = next;
             // No next token: the draft was a whole final action (it ended in ` LAND`).
             done = next.is_none();
+        } else {
+            let (np, e, p) = self.eval(&chunks, start, true)?;
+            encode_ms += e;
+            prefill_ms += p;
+            n_past = np;
         }
         self.rest = rest;
         let t1 = Instant::now();
@@ -1241,7 +1287,7 @@ impl LlamaPolicy {
                 n_past += n as i32;
                 continue;
             }
-            let (nd, k, next) = self.decode_with_draft(key, &pending[..n], &mut text, n_past)?;
+            let (nd, k, next) = self.decode_with_draft(key, &pending[..n], &mut text, n_past, 0)?;
             calls += 1;
             drafted += nd as u32;
             accepted += k as u32;
@@ -1271,15 +1317,12 @@ impl LlamaPolicy {
     }
 }
 
+/// An RGB image: pixels, width, height.
+type Image<'a> = (&'a [u8], u32, u32);
+
 /// A chunk list as (is text, text tokens, token count) per chunk.
-fn flat_chunks(c: &MtmdInputChunks) -> Vec<(bool, Vec<i32>, usize)> {
-    (0..c.len())
-        .filter_map(|i| c.get(i))
-        .map(|ch| {
-            let text = ch.chunk_type() == MtmdInputChunkType::Text;
-            (text, ch.text_tokens().map(|t| t.iter().map(|x| x.0).collect()).unwrap_or_default(), ch.n_tokens())
-        })
-        .collect()
+fn flat_chunks(c: &Chunks) -> Vec<(bool, Vec<i32>, usize)> {
+    (0..c.len()).filter_map(|i| c.get(i)).map(|ch| (ch.is_text(), ch.text_tokens().to_vec(), ch.n_tokens())).collect()
 }
 
 /// Appends `rest` to `joined`; a text chunk at the end of `joined` and one at
@@ -1345,7 +1388,8 @@ impl Policy for LlamaPolicy {
         };
         if r.is_err() {
             // Leave no half-evaluated state behind: the next call starts clean.
-            self.ctx.clear_kv_cache();
+            self.engine.clear();
+            self.engine.clear_rows();
             self.prefix = None;
         }
         r
@@ -1374,7 +1418,74 @@ pub struct BareTimings {
     pub greedy_agrees: bool,
 }
 
+/// llama-cpp-2's own context, projector and batch on the policy's model: what
+/// the bench's bare loop runs on (the same settings as the policy's engine).
+struct BareLoop {
+    // Field order is drop order: everything that points into `model` goes first.
+    mtmd: MtmdContext,
+    ctx: LlamaContext<'static>,
+    batch: LlamaBatch<'static>,
+    _adapters: Vec<LlamaLoraAdapter>,
+    model: Box<LlamaModel>,
+}
+
 impl LlamaPolicy {
+    /// The bare loop's own llama-cpp-2 model (the file is mapped, so its
+    /// weights are shared with the policy's), adapter, context and projector,
+    /// with the policy's settings.
+    fn bare_loop(&self) -> Result<BareLoop, DecideError> {
+        let err = |e: String| DecideError::Eval(format!("bare loop: {e}"));
+        if self.files.adapters.len() > 1 {
+            return Err(err(format!(
+                "llama-cpp-2 applies one adapter per context and {} holds {}",
+                self.files.dir.display(),
+                self.files.adapters.len()
+            )));
+        }
+        let c = &self.cfg;
+        let backend = backend().map_err(|e| err(e.to_string()))?;
+        let mp = LlamaModelParams::default().with_n_gpu_layers(c.n_gpu_layers).with_use_mmap(true);
+        let mut model =
+            Box::new(LlamaModel::load_from_file(backend, &self.files.model, &mp).map_err(|e| err(e.to_string()))?);
+        let mut adapters = Vec::new();
+        for a in &self.files.adapters {
+            adapters.push((model.lora_adapter_init(&a.path).map_err(|e| err(e.to_string()))?, a.scale));
+        }
+        // SAFETY (lifetime): the model is boxed in the bare loop, declared
+        // after (dropped after) everything that borrows it.
+        let model_ref: &'static LlamaModel = unsafe { &*(model.as_ref() as *const LlamaModel) };
+        let cp = LlamaContextParams::default()
+            .with_n_ctx(NonZeroU32::new(self.n_ctx))
+            .with_n_batch(self.n_batch)
+            .with_n_ubatch(self.n_batch)
+            .with_n_threads(self.n_threads as i32)
+            .with_n_threads_batch(self.n_threads_batch as i32)
+            .with_flash_attention_policy(c.flash_attn.llama())
+            .with_type_k(c.cache_type_k.llama())
+            .with_type_v(c.cache_type_v.llama());
+        let mut ctx = model_ref.new_context(backend, cp).map_err(|e| err(e.to_string()))?;
+        for (a, scale) in &mut adapters {
+            ctx.lora_adapter_set(a, *scale).map_err(|e| err(e.to_string()))?;
+        }
+        let mtp = MtmdContextParams {
+            use_gpu: c.n_gpu_layers > 0,
+            print_timings: false,
+            n_threads: self.n_threads_batch as i32,
+            media_marker: CString::new(self.marker.clone()).map_err(|e| err(e.to_string()))?,
+            image_min_tokens: -1,
+            image_max_tokens: -1,
+        };
+        let path = self.files.mmproj.to_str().ok_or_else(|| err(format!("{:?} is not UTF-8", self.files.mmproj)))?;
+        let mtmd = MtmdContext::init_from_file(path, model_ref, &mtp).map_err(|e| err(e.to_string()))?;
+        Ok(BareLoop {
+            mtmd,
+            ctx,
+            batch: LlamaBatch::new(self.n_batch as usize, 1),
+            _adapters: adapters.into_iter().map(|(a, _)| a).collect(),
+            model,
+        })
+    }
+
     /// The minimal llama-cpp-2 `mtmd` loop a user would write by hand, on this
     /// policy's model and context, for comparison: the given prompt text, one
     /// `tokenize` + `eval_chunks`, then plain greedy sampling without grammar,
@@ -1387,29 +1498,34 @@ impl LlamaPolicy {
         obs: &Observation<'_>,
         tokens: &[LlamaToken],
     ) -> Result<BareTimings, DecideError> {
+        if self.bare.is_none() {
+            self.bare = Some(Box::new(self.bare_loop()?));
+        }
+        let Some(bare) = self.bare.as_deref_mut() else { unreachable!("made above") };
+        let err = |e: &dyn std::fmt::Display| DecideError::Eval(format!("bare loop: {e}"));
         let t0 = Instant::now();
         let bitmap = MtmdBitmap::from_image_data(obs.width(), obs.height(), obs.rgb())
             .map_err(|e| DecideError::Tokenize(e.to_string()))?;
-        let chunks = self
+        let chunks = bare
             .mtmd
             .tokenize(MtmdInputText { text: prompt.to_string(), add_special: true, parse_special: true }, &[&bitmap])
             .map_err(|e| DecideError::Tokenize(e.to_string()))?;
         let t1 = Instant::now();
-        self.ctx.clear_kv_cache();
-        self.prefix = None;
-        let n_past = chunks
-            .eval_chunks(&mut self.mtmd, &mut self.ctx, 0, 0, self.n_batch as i32, true)
-            .map_err(|e| DecideError::Eval(e.to_string()))?;
+        bare.ctx.clear_kv_cache();
+        let n_past =
+            chunks.eval_chunks(&mut bare.mtmd, &mut bare.ctx, 0, 0, self.n_batch as i32, true).map_err(|e| err(&e))?;
         let t2 = Instant::now();
         let mut greedy = LlamaSampler::greedy();
         let mut agrees = true;
         for (i, &t) in tokens.iter().enumerate() {
-            agrees &= greedy.sample(&self.ctx, -1) == t;
-            self.decode_one(&[t], n_past + i as i32)?;
+            agrees &= greedy.sample(&bare.ctx, -1) == t;
+            bare.batch.clear();
+            bare.batch.add(t, n_past + i as i32, &[0], true).map_err(|e| err(&e))?;
+            bare.ctx.decode(&mut bare.batch).map_err(|e| err(&e))?;
         }
-        let last = greedy.sample(&self.ctx, -1);
+        let last = greedy.sample(&bare.ctx, -1);
         let t3 = Instant::now();
-        agrees &= self.model.vocab().is_eog(last);
+        agrees &= bare.model.vocab().is_eog(last);
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         Ok(BareTimings {
             tokenize_ms: ms(t0, t1),

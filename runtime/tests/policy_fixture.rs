@@ -77,7 +77,8 @@ fn loads_decides_and_the_output_always_parses() {
 
 /// The fast path decides exactly like the plain path (same tokens too) on 200
 /// observations, with forced tokens batched and one per call, and with drafts
-/// from earlier actions: 100 as the model stands, 100 with random logit biases
+/// from earlier actions, decoded with the image in one call (the text as input
+/// embeddings) and apart from it: 100 as the model stands, 100 with random logit biases
 /// on the action tokens so that the random-init model produces varied actions
 /// (and drafts are often wrong part of the way).
 #[test]
@@ -87,7 +88,10 @@ fn fast_path_equals_plain_path_on_200_observations() {
     let mut batched = LlamaPolicy::load(&fixture_dir(), &no_drafts(Some(true))).unwrap();
     let mut single = LlamaPolicy::load(&fixture_dir(), &no_drafts(None)).unwrap();
     let mut drafted = load(DecodeMode::Fast);
+    let mut unmerged =
+        LlamaPolicy::load(&fixture_dir(), &LlamaConfig { merge_image_text: false, ..cfg(DecodeMode::Fast) }).unwrap();
     assert!(batched.batch_forced() && !single.batch_forced(), "CPU default: one call per token");
+    assert!(drafted.merges_text_with_image() && !unmerged.merges_text_with_image());
     let action_tokens: Vec<LlamaToken> = plain.action_token_ids();
     assert!(action_tokens.len() >= 11, "digits, space and LAND: {}", action_tokens.len());
     let mut rng = ChaCha8Rng::seed_from_u64(2024);
@@ -100,7 +104,7 @@ fn fast_path_equals_plain_path_on_200_observations() {
         } else {
             action_tokens.iter().map(|&t| (t, rng.gen_range(-4.0..4.0f32))).collect()
         };
-        for p in [&mut plain, &mut batched, &mut single, &mut drafted] {
+        for p in [&mut plain, &mut batched, &mut single, &mut drafted, &mut unmerged] {
             p.set_logit_bias(&bias).unwrap();
         }
         let turn = UserTurn::new(o.hint, o.description).unwrap();
@@ -109,7 +113,11 @@ fn fast_path_equals_plain_path_on_200_observations() {
         let b = batched.decide(&ob).unwrap();
         let c = single.decide(&ob).unwrap();
         let d = drafted.decide(&ob).unwrap();
-        for (name, out, p) in [("batched", &b, &batched), ("single", &c, &single), ("drafted", &d, &drafted)] {
+        let u = unmerged.decide(&ob).unwrap();
+        assert_eq!((u.drafted_tokens, u.accepted_draft_tokens), (d.drafted_tokens, d.accepted_draft_tokens));
+        for (name, out, p) in
+            [("batched", &b, &batched), ("single", &c, &single), ("drafted", &d, &drafted), ("unmerged", &u, &unmerged)]
+        {
             assert_eq!(a.decision, out.decision, "observation {i}, {name}");
             assert_eq!(plain.last_tokens(), p.last_tokens(), "observation {i}, {name}");
         }
@@ -303,13 +311,22 @@ fn lora_adapters_load_apply_and_mismatches_are_rejected() {
     write_lora(&d.path().join("adapter.gguf"), "qwen3", &[("blk.9.attn_q.weight".into(), 64, 64)], 8, |_| 0.0);
     let e = LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap_err();
     assert!(e.to_string().contains("blk.9.attn_q.weight"), "{e}");
-    // Two adapters: more than this runtime applies.
-    write_lora(&d.path().join("adapter.gguf"), "qwen3", &targets, 8, |_| 0.0);
-    write_lora(&d.path().join("adapter-2.gguf"), "qwen3", &targets, 8, |_| 0.0);
-    assert!(matches!(
-        LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)),
-        Err(LoadError::TooManyAdapters { n: 2, .. })
-    ));
+    // Two adapters are applied together, each with its scale: with the second
+    // at scale 0 the first acts alone, and both at once differ from either alone.
+    write_lora(&d.path().join("adapter.gguf"), "qwen3", &targets, 8, |i| ((i * 13 % 7) as f32 - 3.0) * 2.0);
+    write_lora(&d.path().join("adapter-2.gguf"), "qwen3", &targets, 8, |i| ((i * 5 % 11) as f32 - 5.0) * 0.8);
+    let pair = |a: f32, b: f32| {
+        let mut c = cfg(DecodeMode::Fast);
+        c.adapter_scales.insert("adapter.gguf".into(), a);
+        c.adapter_scales.insert("adapter-2.gguf".into(), b);
+        let mut p = LlamaPolicy::load(d.path(), &c).unwrap();
+        assert_eq!(p.files().adapters.len(), 2);
+        decisions(&mut p)
+    };
+    assert_eq!(pair(1.0, 0.0), strong);
+    let (second, both) = (pair(0.0, 1.0), pair(1.0, 1.0));
+    assert!(second != base && second != strong, "the second adapter alone");
+    assert!(both != strong && both != second, "both adapters at once");
 }
 
 /// The fast path's automaton admits exactly the tokens llama.cpp's grammar
