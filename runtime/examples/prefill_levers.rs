@@ -5,8 +5,8 @@
 //! cargo run -p aerodpo-runtime --example prefill_levers -- models/aerodpo-tiny-sft --threads 2 --n 60
 //! ```
 //!
-//! The safe API (`LlamaPolicy`) can neither attach a persistent ggml threadpool
-//! to its context nor decode embeddings, so two levers stay out of the runtime:
+//! Two levers beyond what llama-cpp-2's safe types do; the runtime's engine
+//! (`src/engine.rs`) took the second, merged with the drafts of its fast path:
 //!
 //! * **pool** — a persistent threadpool (`llama_attach_threadpool`) instead of
 //!   the threads ggml creates and joins in every graph computation; paused while

@@ -179,6 +179,9 @@ pub struct BenchReport {
     pub flash_attn: crate::llama::FlashAttention,
     /// KV cache element types (K, V).
     pub kv_cache: [&'static str; 2],
+    /// Whether the fast path decoded the image, the text after it and the draft
+    /// in one call ([`LlamaPolicy::merges_text_with_image`]).
+    pub merged_image_text: bool,
     /// Plain path.
     pub plain: StageQuantiles,
     /// Fast path.
@@ -355,6 +358,7 @@ pub fn run_bench(
         },
         flash_attn: cfg.flash_attn,
         kv_cache: [cfg.cache_type_k.name(), cfg.cache_type_v.name()],
+        merged_image_text: fast.merges_text_with_image(),
         ratio_plain: plain_q.total_ms.median / bare.total_ms.median,
         ratio_fast: fast_q.total_ms.median / bare.total_ms.median,
         ratio_plain_ci95: ratio_interval(&totals(&tp), &bare_totals, seed),

@@ -60,6 +60,9 @@ pub struct ModelSection {
     /// KV cache element type of V (quantized types need flash attention).
     #[serde(default)]
     pub cache_type_v: CacheType,
+    /// Fast path: the image, the text after it and the draft in one decoder call (where exact).
+    #[serde(default = "yes")]
+    pub merge_image_text: bool,
     /// LoRA scale per adapter file name.
     #[serde(default)]
     pub adapter_scales: BTreeMap<String, f32>,
@@ -67,6 +70,10 @@ pub struct ModelSection {
 
 fn default_ctx() -> u32 {
     2048
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn default_drafts() -> usize {
@@ -348,6 +355,7 @@ impl FlyConfig {
             flash_attn: self.model.flash_attn,
             cache_type_k: self.model.cache_type_k,
             cache_type_v: self.model.cache_type_v,
+            merge_image_text: self.model.merge_image_text,
             ..LlamaConfig::default()
         }
     }
@@ -450,6 +458,9 @@ mod tests {
             .replace("flash_attn = \"auto\"", "flash_attn = \"off\"")
             .replace("cache_type_k = \"f16\"", "cache_type_k = \"q8_0\"");
         assert_eq!(FlyConfig::parse(&text, Path::new("x.toml")).unwrap().llama_config().cache_type_k, CacheType::Q8_0);
+        assert!(FlyConfig::parse(EXAMPLE, Path::new("x.toml")).unwrap().llama_config().merge_image_text);
+        let text = EXAMPLE.replace("merge_image_text = true", "merge_image_text = false");
+        assert!(!FlyConfig::parse(&text, Path::new("x.toml")).unwrap().llama_config().merge_image_text);
     }
 
     #[test]

@@ -289,7 +289,10 @@ impl Engine {
         p: EngineParams,
     ) -> Result<Self, EngineError> {
         let mptr = model_ptr(model)?;
-        let n_embd = model.n_embd().max(1);
+        // The width of the decoder's input rows (image embeddings are this wide;
+        // wider than the model's width for decoders that take extra image features).
+        // SAFETY: the checked model handle.
+        let n_embd = unsafe { sys::llama_model_n_embd_inp(mptr) }.max(1);
         // SAFETY: default parameters, then plain fields.
         let mut cp = unsafe { sys::llama_context_default_params() };
         cp.n_ctx = p.n_ctx;
@@ -358,7 +361,7 @@ impl Engine {
         let adapters_keep_embeddings = adapters.iter().all(|(p, _)| {
             GgufHeader::read(p).map(|h| h.tensors.iter().all(|t| !t.name.starts_with("token_embd"))).unwrap_or(false)
         });
-        let token_rows = if p.merge_rows && plain_positions && adapters_keep_embeddings {
+        let token_rows = if p.merge_rows && plain_positions && adapters_keep_embeddings && n_embd == model.n_embd() {
             TokenRows::open(model_path, n_embd as usize)
         } else {
             None

@@ -124,6 +124,7 @@ fn bench_reports_both_paths_and_the_bare_loop() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["observations"], 4);
     assert_eq!((&v["flash_attn"], &v["kv_cache"]), (&serde_json::json!("on"), &serde_json::json!(["f32", "f16"])));
+    assert_eq!(v["merged_image_text"], true, "the fixture's decoder takes plain positions");
     assert_eq!(v["agreement"], 1.0);
     for k in ["ratio_plain", "ratio_fast"] {
         let r = v[k].as_f64().unwrap();

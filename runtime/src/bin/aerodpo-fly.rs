@@ -165,6 +165,10 @@ struct ModelArgs {
     /// Element type of the V cache (quantized types need flash attention).
     #[arg(long, value_enum, default_value = "f16")]
     cache_type_v: CacheType,
+    /// Fast path: the image, the text after it and the draft in one decoder call
+    /// where that is exact (false: the image in one call, the text in another).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    merge_image_text: bool,
 }
 
 fn parse_scale(s: &str) -> Result<(String, f32), String> {
@@ -190,6 +194,7 @@ impl ModelArgs {
             flash_attn: self.flash_attn,
             cache_type_k: self.cache_type_k,
             cache_type_v: self.cache_type_v,
+            merge_image_text: self.merge_image_text,
             ..LlamaConfig::default()
         }
     }
@@ -543,8 +548,15 @@ fn bench(model: ModelArgs, n: usize, warmup: usize, view: Option<u32>, seed: u64
             )
         };
         println!(
-            "{} observations of {}×{} px, threads {:?}, flash attention {:?}, KV cache {}/{} (ms, median / p90)",
-            r.observations, r.mosaic[0], r.mosaic[1], r.threads, r.flash_attn, r.kv_cache[0], r.kv_cache[1]
+            "{} observations of {}×{} px, threads {:?}, flash attention {:?}, KV cache {}/{}, image + text {} (ms, median / p90)",
+            r.observations,
+            r.mosaic[0],
+            r.mosaic[1],
+            r.threads,
+            r.flash_attn,
+            r.kv_cache[0],
+            r.kv_cache[1],
+            if r.merged_image_text { "in one call" } else { "in two calls" }
         );
         row("plain", &r.plain);
         row("fast", &r.fast);
