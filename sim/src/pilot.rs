@@ -179,6 +179,58 @@ impl Pilot for Expert {
 #[derive(Debug, Default, Clone, Copy)]
 pub struct GreedyDirection;
 
+/// A diagnostic, not a pilot to ship: another pilot's moves with a privileged
+/// stop — ` LAND` once closer to the target than `radius_m` (as
+/// [`GreedyDirection`] does), never elsewhere: a stop the pilot asks for farther
+/// away becomes [`HOVER`]. Flown beside the pilot alone, it splits the pilot's
+/// failures into the stop and the flight (the moves still have to get there).
+pub struct OracleStop<'a> {
+    inner: &'a mut dyn Pilot,
+    radius_m: f32,
+    name: String,
+    /// Stops of the inner pilot replaced by [`HOVER`] (too far from the target).
+    pub suppressed: u64,
+    /// Stops taken for it (close enough, whatever it asked for).
+    pub taken: u64,
+}
+
+impl<'a> OracleStop<'a> {
+    /// The default radius: [`GreedyDirection`]'s (half a metre inside success).
+    pub const RADIUS_M: f32 = SUCCESS_RADIUS_M - 0.5;
+
+    /// `inner` with the privileged stop at `radius_m` (finite, positive).
+    pub fn new(inner: &'a mut dyn Pilot, radius_m: f32) -> Result<Self, String> {
+        if !(radius_m.is_finite() && radius_m > 0.0) {
+            return Err(format!("the oracle stop radius must be a positive number of metres, got {radius_m}"));
+        }
+        let name = format!("{}+oracle-stop", inner.name());
+        Ok(OracleStop { inner, radius_m, name, suppressed: 0, taken: 0 })
+    }
+}
+
+impl Pilot for OracleStop<'_> {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn reset(&mut self, episode: &Episode) {
+        self.inner.reset(episode);
+    }
+
+    fn decide(&mut self, ep: &Episode) -> anyhow::Result<Decision> {
+        if ep.distance_to_target() < self.radius_m {
+            self.taken += 1;
+            return Ok(LAND);
+        }
+        let d = self.inner.decide(ep)?;
+        if d.is_stop() {
+            self.suppressed += 1;
+            return Ok(HOVER);
+        }
+        Ok(d)
+    }
+}
+
 impl Pilot for GreedyDirection {
     fn name(&self) -> &str {
         "greedy-direction"

@@ -3,7 +3,7 @@
 //! states.
 
 use aerodpo_core::{Axis, Decision, Ned};
-use aerodpo_sim::{evaluate, Catalog, EndReason, Episode, Expert, GreedyDirection, Pilot, Split};
+use aerodpo_sim::{evaluate, Catalog, EndReason, Episode, Expert, GreedyDirection, OracleStop, Pilot, Split};
 
 #[test]
 fn expert_flies_every_test_split_without_collision() {
@@ -68,4 +68,49 @@ fn parallel_evaluation_equals_sequential() {
     let (b, rb) = aerodpo_sim::evaluate_parallel(&cat, Split::Seen, 6, || GreedyDirection, |_, _| {}).unwrap();
     assert_eq!(ra, rb);
     assert_eq!(a, b);
+}
+
+/// Asks to stop at once, everywhere.
+struct Lander;
+
+impl Pilot for Lander {
+    fn name(&self) -> &str {
+        "lander"
+    }
+    fn decide(&mut self, _: &Episode) -> anyhow::Result<Decision> {
+        Ok(aerodpo_sim::LAND)
+    }
+}
+
+#[test]
+fn the_oracle_stop_lands_close_and_nowhere_else() {
+    let cat = Catalog::new();
+    // Greedy-direction's own stop is the oracle's: wrapped, it flies exactly as alone.
+    let (alone, ra) = evaluate(&cat, Split::Seen, 6, &mut GreedyDirection, |_, _| {}).unwrap();
+    let mut greedy = GreedyDirection;
+    let mut wrapped = OracleStop::new(&mut greedy, OracleStop::RADIUS_M).unwrap();
+    assert_eq!(wrapped.name(), "greedy-direction+oracle-stop");
+    let (with, rw) = evaluate(&cat, Split::Seen, 6, &mut wrapped, |_, _| {}).unwrap();
+    assert_eq!((ra, alone.sr), (rw, with.sr));
+    assert_eq!(wrapped.suppressed, 0);
+    assert_eq!(wrapped.taken as f64, alone.sr * 6.0, "one stop taken per success");
+    // A pilot that only ever stops: alone it stops where it starts; with the
+    // oracle every stop far from the target is a hover, and none succeeds.
+    let (lone, _) = evaluate(&cat, Split::Seen, 4, &mut Lander, |_, _| {}).unwrap();
+    assert_eq!(lone.sr, 0.0);
+    assert_eq!(lone.ncf_breakdown.stopped_far, 1.0, "{lone:?}");
+    let mut lander = Lander;
+    let mut o = OracleStop::new(&mut lander, OracleStop::RADIUS_M).unwrap();
+    let (r, _) = evaluate(&cat, Split::Seen, 4, &mut o, |_, _| {}).unwrap();
+    assert_eq!((r.sr, r.ncf_breakdown.stopped_far), (0.0, 0.0), "{r:?}");
+    assert!(o.suppressed >= 4 && o.taken == 0);
+    // The expert lands at 8 m; the oracle takes the stop at 19.5 m, so never later.
+    let (e, _) = evaluate(&cat, Split::Seen, 4, &mut Expert::new(), |_, _| {}).unwrap();
+    let mut expert = Expert::new();
+    let mut o = OracleStop::new(&mut expert, OracleStop::RADIUS_M).unwrap();
+    let (eo, _) = evaluate(&cat, Split::Seen, 4, &mut o, |_, _| {}).unwrap();
+    assert!(eo.sr >= e.sr && o.suppressed == 0, "{eo:?} against {e:?}");
+    for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+        assert!(OracleStop::new(&mut GreedyDirection, bad).is_err(), "{bad}");
+    }
 }

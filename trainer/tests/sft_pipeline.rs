@@ -396,6 +396,25 @@ fn sft_cli_learns_exports_and_eval_prints_the_fly_report_shape() {
         .output()
         .unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("--start 300"));
+    // --oracle-stop: greedy-direction's stop is the oracle's, so the report is its
+    // own; the text says what the oracle did; a radius that is no distance is refused.
+    let oracle = |extra: &[&str]| {
+        Command::new(bin)
+            .args(["eval", "--split", "seen", "--episodes", "2", "--baseline", "greedy-direction"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = oracle(&["--oracle-stop", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let got: aerodpo_sim::EvalReport = serde_json::from_slice(&out.stdout).unwrap();
+    let greedy = aerodpo_sim::EvalReport::from_results(Split::Seen, &two);
+    assert_eq!(serde_json::to_value(&got).unwrap(), serde_json::to_value(&greedy).unwrap());
+    let out = oracle(&["--oracle-stop", "19.5"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("greedy-direction+oracle-stop") && text.contains("replaced by a hover"), "{text}");
+    let out = oracle(&["--oracle-stop=-3"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--oracle-stop"));
     // Bad input: a model directory without the files.
     let out = Command::new(bin)
         .args(["eval", "--split", "seen", "--episodes", "1", "--model"])

@@ -345,6 +345,12 @@ enum Cmd {
         /// Write a top-down trajectory PNG per episode into this directory.
         #[arg(long)]
         plot: Option<PathBuf>,
+        /// Diagnostic: replace the pilot's stop with a privileged one — land once
+        /// closer to the target than this many metres (default 19.5, as
+        /// greedy-direction does), never elsewhere (a stop asked for farther away
+        /// becomes a hover). Splits the failures into the stop and the flight.
+        #[arg(long, num_args = 0..=1, default_missing_value = "19.5", value_name = "RADIUS_M")]
+        oracle_stop: Option<f32>,
         /// Print the report as JSON on stdout.
         #[arg(long)]
         json: bool,
@@ -781,7 +787,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 println!("{out:#}");
             }
         }
-        Cmd::Eval { model, baseline, split, episodes, start, view_size, threads, plot, json } => {
+        Cmd::Eval { model, baseline, split, episodes, start, view_size, threads, plot, oracle_stop, json } => {
             let split: Split = split.parse()?;
             if episodes == 0 {
                 anyhow::bail!("--episodes must be at least 1");
@@ -814,6 +820,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 (None, Some(b)) => anyhow::bail!("unknown --baseline {b:?}: expected greedy-direction or expert"),
                 (None, None) => anyhow::bail!("give --model DIR or --baseline NAME"),
             };
+            let mut oracle = None;
+            let pilot: &mut dyn Pilot = match oracle_stop {
+                Some(r) => oracle
+                    .insert(aerodpo_sim::OracleStop::new(pilot, r).map_err(|e| anyhow::anyhow!("--oracle-stop: {e}"))?),
+                None => pilot,
+            };
             let n = episodes.min(split.len() - start);
             let cat = aerodpo_sim::Catalog::new();
             let bar = progress(n as u64, "eval");
@@ -833,6 +845,14 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             let report = aerodpo_sim::EvalReport::from_results(split, &results);
             let name = pilot.name().to_string();
+            let oracle_line = oracle.as_ref().map(|o| {
+                format!(
+                    "\n  oracle stop: {} stops taken within {} m, {} stops asked for farther away replaced by a hover",
+                    o.taken,
+                    oracle_stop.unwrap_or_default(),
+                    o.suppressed
+                )
+            });
             let decode_summary = llama_pilot.as_ref().map(|p| format!(" ({})", p.decode_summary())).unwrap_or_default();
             bar.finish_and_clear();
             if let Some(e) = plot_err {
@@ -850,6 +870,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     report.summary_line(),
                 );
                 println!("  easy: {:?}\n  hard: {:?}\n  ncf: {:?}", report.easy, report.hard, report.ncf_breakdown);
+                if let Some(l) = oracle_line {
+                    println!("{}", &l[1..]);
+                }
             }
         }
     }
