@@ -351,17 +351,14 @@ impl Engine {
         let mtmd = Projector(NonNull::new(mtmd).ok_or(EngineError::Projector)?);
         // Merging the text after the image into the image's decoder call feeds
         // the text as embedding rows: exact where the decoder takes plain
-        // positions and causal attention over the image, and where no adapter
-        // changes the token embeddings.
+        // positions and causal attention over the image (adapters of the token
+        // embeddings are refused when the directory is read).
         // SAFETY: a live projector.
         let plain_positions = unsafe {
             !sys::mtmd_decode_use_mrope(mtmd.0.as_ptr())
                 && !sys::mtmd_decode_use_non_causal(mtmd.0.as_ptr(), std::ptr::null())
         };
-        let adapters_keep_embeddings = adapters.iter().all(|(p, _)| {
-            GgufHeader::read(p).map(|h| h.tensors.iter().all(|t| !t.name.starts_with("token_embd"))).unwrap_or(false)
-        });
-        let token_rows = if p.merge_rows && plain_positions && adapters_keep_embeddings && n_embd == model.n_embd() {
+        let token_rows = if p.merge_rows && plain_positions && n_embd == model.n_embd() {
             TokenRows::open(model_path, n_embd as usize)
         } else {
             None

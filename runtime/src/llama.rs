@@ -665,8 +665,8 @@ impl LlamaPolicy {
     }
     /// Whether the fast path decodes the image, the text after it and the draft
     /// in one decoder call (the text as input embeddings): where the decoder
-    /// takes plain positions and causal attention over the image, and no
-    /// adapter changes the token embeddings. Otherwise the image is one call
+    /// takes plain positions and causal attention over the image (and
+    /// [`LlamaConfig::merge_image_text`] is on). Otherwise the image is one call
     /// and the text with the draft another.
     pub fn merges_text_with_image(&self) -> bool {
         self.engine.can_merge()

@@ -299,6 +299,15 @@ fn check_adapter(base: &GgufHeader, arch: &str, path: &Path) -> Result<(), Model
         let Some(b) = base.tensor(target) else {
             return Err(mismatch(format!("it adapts {target:?}, which the base does not have")));
         };
+        // The token embeddings are a lookup that llama.cpp adapts with a flipped
+        // pair and asserts on in the graph (a process abort, not an error); the
+        // runtime also feeds text as rows of the unadapted table. Refused here.
+        if target.ends_with("token_embd.weight") {
+            return Err(mismatch(format!(
+                "it adapts the token embeddings ({target}), which this runtime does not apply; \
+                 merge that part into the base model"
+            )));
+        }
         // lora_a: [n_in, r], lora_b: [r, n_out]; the base weight is [n_in, n_out].
         let (want, got, side) =
             if is_a { (b.dims.first(), t.dims.first(), "input") } else { (b.dims.get(1), t.dims.get(1), "output") };

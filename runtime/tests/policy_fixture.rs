@@ -329,6 +329,29 @@ fn lora_adapters_load_apply_and_mismatches_are_rejected() {
     assert!(both != strong && both != second, "both adapters at once");
 }
 
+/// An adapter of the token embeddings is refused by name before llama.cpp
+/// sees it (llama.cpp aborts the process in the graph on a malformed one, and
+/// the fast path feeds text as rows of the unadapted table).
+#[test]
+fn an_adapter_of_the_token_embeddings_is_refused_by_name() {
+    let h = aerodpo_runtime::gguf::GgufHeader::read(&fixture_dir().join("model.gguf")).unwrap();
+    let te = h.tensor("token_embd.weight").unwrap();
+    let d = fixture_copy();
+    write_lora(
+        &d.path().join("adapter.gguf"),
+        "qwen3",
+        &[("token_embd.weight".into(), te.dims[0], te.dims[1])],
+        4,
+        |_| 0.1,
+    );
+    let e = LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap_err();
+    assert!(matches!(e, LoadError::ModelDir(ModelDirError::AdapterMismatch { .. })), "{e}");
+    assert!(e.to_string().contains("token embeddings (token_embd.weight)"), "{e}");
+    // The directory without it loads and merges.
+    std::fs::remove_file(d.path().join("adapter.gguf")).unwrap();
+    assert!(LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap().merges_text_with_image());
+}
+
 /// The fast path's automaton admits exactly the tokens llama.cpp's grammar
 /// sampler admits among the canonical candidates, at every step of several
 /// texts — which is also why the plain path may apply the grammar to those
