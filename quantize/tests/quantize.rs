@@ -122,6 +122,25 @@ fn model_dir_gets_one_directory_per_type_and_a_card() {
         let card = std::fs::read_to_string(d.join("README.md")).unwrap();
         assert!(card.contains(&format!("## This form: {}", r.ty)), "{card}");
     }
+    // The runtime's fast path merges the image and the text in one decoder call
+    // only for float matrices (quantized kernels depend on a row's place in a
+    // batch): the quantized forms keep two calls, and still decide as plain.
+    let one = |d: &Path, mode| {
+        let cfg =
+            aerodpo_runtime::LlamaConfig { n_threads: Some(1), n_threads_batch: Some(1), mode, ..Default::default() };
+        aerodpo_runtime::LlamaPolicy::load(d, &cfg).unwrap()
+    };
+    assert!(one(&src, aerodpo_runtime::DecodeMode::Fast).merges_text_with_image());
+    let q = out.join("tiny-q8_0");
+    let (mut fast, mut plain) =
+        (one(&q, aerodpo_runtime::DecodeMode::Fast), one(&q, aerodpo_runtime::DecodeMode::Plain));
+    assert!(!fast.merges_text_with_image());
+    use aerodpo_runtime::Policy;
+    for o in aerodpo_runtime::bench::synthetic_observations(3, 8, 96) {
+        let turn = aerodpo_core::UserTurn::new(o.hint, o.description).unwrap();
+        let ob = aerodpo_runtime::Observation::new(&o.rgb, o.width, o.height, &turn).unwrap();
+        assert_eq!(fast.decide(&ob).unwrap().decision, plain.decide(&ob).unwrap().decision);
+    }
     let card = std::fs::read_to_string(src.join("README.md")).unwrap();
     assert!(card.starts_with("# tiny"));
     assert!(card.contains("tiny-q8_0") && card.contains("tiny-q4_k_m"), "{card}");

@@ -106,6 +106,17 @@ const MAX_CACHED_ROWS: usize = 4096;
 impl TokenRows {
     fn open(path: &Path, n_embd: usize) -> Option<Self> {
         let hdr = GgufHeader::read(path).ok()?;
+        // ggml's CPU kernels for block-quantized matrices compute a row
+        // differently depending on where it sits in a batch (measured: merging
+        // moved 2–3 % of the decisions of the tiny model's q8_0 and q4_k_m
+        // forms, two calls none), so only decoders whose matrices (the output
+        // and a tied embedding included) are all float merge.
+        let float = |t: &TensorInfo| {
+            matches!(t.ggml_type as sys::ggml_type, sys::GGML_TYPE_F32 | sys::GGML_TYPE_F16 | sys::GGML_TYPE_BF16)
+        };
+        if !hdr.tensors.iter().filter(|t| t.dims.len() == 2).all(float) {
+            return None;
+        }
         let te: &TensorInfo = hdr.tensor("token_embd.weight")?;
         if te.dims.len() != 2 || te.dims[0] as usize != n_embd {
             return None;
