@@ -821,36 +821,39 @@ impl LlamaPolicy {
         self.engine.decode_tokens(&self.ids, n_past, |i| i == last).map_err(DecideError::Decode)
     }
 
-    /// `tokens` then `draft` from `n_past`, with logits for the last of `tokens`
-    /// and for every draft token after which the grammar leaves a choice (`text`
-    /// is the action text the draft continues; a row before a forced token or
-    /// after the final one is never read).
+    /// `tokens` then `draft` from position `start` in one decoder call, with
+    /// logits for the last of `tokens` and for every draft token after which the
+    /// grammar leaves a choice (`text` is the action text the draft continues; a
+    /// row before a forced token or after the final one is never read). With
+    /// `lead` > 0 the call starts with that many embedding rows pending in the
+    /// engine (the image's) and takes `tokens` and `draft` as their input
+    /// embeddings after them.
     fn decode_drafted(
         &mut self,
+        lead: usize,
         tokens: &[LlamaToken],
         draft: &[LlamaToken],
         text: &ActionText,
-        n_past: i32,
+        start: i32,
     ) -> Result<(), DecideError> {
         self.ids.clear();
-        self.flags.clear();
         self.ids.extend(tokens.iter().chain(draft).map(|t| t.0));
-        self.flags.resize(tokens.len(), false);
+        self.flags.clear();
+        self.flags.resize(lead + tokens.len(), false);
         if let Some(f) = self.flags.last_mut() {
             *f = true;
         }
-        self.draft_flags(draft, text);
-        let flags = &self.flags;
-        self.engine.decode_tokens(&self.ids, n_past, |i| flags[i]).map_err(DecideError::Decode)
-    }
-
-    /// Appends to `flags` one entry per draft token: whether the grammar leaves a
-    /// choice after it (the row whose logits are read), walking from `text`.
-    fn draft_flags(&mut self, draft: &[LlamaToken], text: &ActionText) {
         let mut t = *text;
         for &d in draft {
             let ok = self.vocab.piece(d.0).is_some_and(|p| t.push(p));
             self.flags.push(!ok || self.vocab.next(&t) == Next::Choose);
+        }
+        let flags = &self.flags;
+        if lead == 0 {
+            self.engine.decode_tokens(&self.ids, start, |i| flags[i]).map_err(DecideError::Decode)
+        } else {
+            self.engine.push_token_rows(&self.ids).map_err(DecideError::Eval)?;
+            self.engine.decode_rows(start, |i| flags[i]).map_err(DecideError::Eval)
         }
     }
 
@@ -1072,11 +1075,7 @@ impl LlamaPolicy {
         let room = (self.n_batch as usize).saturating_sub(lead + tokens.len());
         let nd = cont.len().min(MAX_ACTION_TOKENS).min(room);
         draft[..nd].copy_from_slice(&cont[..nd]);
-        if lead == 0 {
-            self.decode_drafted(tokens, &draft[..nd], text, start)?;
-        } else {
-            self.decode_rows_drafted(lead, tokens, &draft[..nd], text, start)?;
-        }
+        self.decode_drafted(lead, tokens, &draft[..nd], text, start)?;
         let (k, next) = self.walk_draft(text, &draft[..nd], (lead + tokens.len()) as i32 - 1)?;
         if k < nd {
             // The cache holds the rejected rest of the draft.
@@ -1084,30 +1083,6 @@ impl LlamaPolicy {
             self.engine.forget_from(from).map_err(DecideError::Decode)?;
         }
         Ok((nd, k, next))
-    }
-
-    /// As [`LlamaPolicy::decode_drafted`], after `lead` embedding rows pending in
-    /// the engine (the image's), with `tokens` and `draft` as their input
-    /// embeddings: one decoder call for the image, the text after it and the draft.
-    fn decode_rows_drafted(
-        &mut self,
-        lead: usize,
-        tokens: &[LlamaToken],
-        draft: &[LlamaToken],
-        text: &ActionText,
-        start: i32,
-    ) -> Result<(), DecideError> {
-        self.ids.clear();
-        self.ids.extend(tokens.iter().chain(draft).map(|t| t.0));
-        self.flags.clear();
-        self.flags.resize(lead + tokens.len(), false);
-        if let Some(f) = self.flags.last_mut() {
-            *f = true;
-        }
-        self.draft_flags(draft, text);
-        self.engine.push_token_rows(&self.ids).map_err(DecideError::Eval)?;
-        let flags = &self.flags;
-        self.engine.decode_rows(start, |i| flags[i]).map_err(DecideError::Eval)
     }
 
     fn decide_fast(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, DecideError> {
@@ -1201,28 +1176,27 @@ impl LlamaPolicy {
                 .then(|| chunks.get(0))
                 .flatten()
                 .filter(|c| !c.is_text() && c.n_tokens() + rest.1.len() < self.n_batch as usize);
-            let lead = match image {
+            // (Where the call after the image starts, and how many image rows it carries.)
+            let (first, rows) = match image {
                 Some(img) if self.engine.can_merge() => {
                     let t = Instant::now();
                     self.engine.clear_rows();
                     self.engine.encode_into_rows(img).map_err(DecideError::Eval)?;
                     encode_ms += t.elapsed().as_secs_f64() * 1e3;
-                    self.engine.pending_rows()
+                    (start, self.engine.pending_rows())
                 }
                 _ => {
                     let (np, e, p) = self.eval(&chunks, start, false)?;
                     encode_ms += e;
                     prefill_ms += p;
-                    (np - start) as usize
+                    (np, 0)
                 }
             };
             // The text after the image, then the newest earlier action as a draft
             // (with the image's rows when they are pending).
             let t = Instant::now();
-            let pending_rows = self.engine.pending_rows();
-            let first = start + (lead - pending_rows) as i32;
-            let (nd, k, next) = self.decode_with_draft(key, &rest.1, &mut text, first, pending_rows)?;
-            n_past = start + (lead + rest.1.len() + k) as i32;
+            let (nd, k, next) = self.decode_with_draft(key, &rest.1, &mut text, first, rows)?;
+            n_past = first + (rows + rest.1.len() + k) as i32;
             prompt_positions += rest.1.len() as u32;
             drafted += nd as u32;
             accepted += k as u32;

@@ -28,6 +28,14 @@ pub struct ActionBatch {
     pub answer_rows: Tensor,
 }
 
+/// A batch needs one action per observation, and at least one of each.
+fn check_pairs(obs: &[Observation], actions: &[String]) -> Result<(), InferError> {
+    if obs.len() != actions.len() || obs.is_empty() {
+        return Err(InferError::Batch(format!("{} observations and {} actions", obs.len(), actions.len())));
+    }
+    Ok(())
+}
+
 impl ActionBatch {
     /// Builds a batch; `actions[i]` is the action text of `obs[i]` (e.g. `"49 49 60"`).
     pub fn new(
@@ -37,9 +45,7 @@ impl ActionBatch {
         actions: &[String],
         dev: &Device,
     ) -> Result<Self, InferError> {
-        if obs.len() != actions.len() || obs.is_empty() {
-            return Err(InferError::Batch(format!("{} observations and {} actions", obs.len(), actions.len())));
-        }
+        check_pairs(obs, actions)?;
         let cfg = model.config();
         let s = cfg.vision.image_size;
         let n_img = cfg.image_tokens();
@@ -118,9 +124,7 @@ impl PrefixGroups {
         actions: &[String],
         dev: &Device,
     ) -> Result<Self, InferError> {
-        if obs.len() != actions.len() || obs.is_empty() {
-            return Err(InferError::Batch(format!("{} observations and {} actions", obs.len(), actions.len())));
-        }
+        check_pairs(obs, actions)?;
         let mut by_len: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
         for (i, o) in obs.iter().enumerate() {
             let n = tok.prompt_tokens(&UserTurn::new(o.hint, &o.description)?)?.prefix.len();
