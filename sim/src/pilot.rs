@@ -6,7 +6,9 @@ use crate::episode::Episode;
 use crate::geometry::{to_v3, V3};
 use crate::planner;
 use crate::routes::Split;
-use aerodpo_core::{wrap_angle, Action, ActionBins, Decision, DirectionHint, MotionPrimitive, SUCCESS_RADIUS_M};
+use aerodpo_core::{
+    wrap_angle, Action, ActionBins, Decision, DirectionHint, MotionPrimitive, SUCCESS_RADIUS_M, YAW_TRANSLATE_THRESHOLD_RAD,
+};
 
 /// A decision maker flying episodes.
 pub trait Pilot {
@@ -170,6 +172,112 @@ impl Pilot for Expert {
             return Ok(up);
         }
         Ok(HOVER)
+    }
+}
+
+/// Sweep radius of the [`ReactiveExpert`]'s candidate motions, m (body 0.4 m plus margin).
+pub const REACTIVE_SWEEP_RADIUS_M: f32 = 0.9;
+/// Below this clearance at a motion's end the [`ReactiveExpert`]'s field repels, m.
+pub const REACTIVE_CLEARANCE_M: f32 = 3.0;
+/// Within this horizontal distance of the goal the [`ReactiveExpert`] descends (or
+/// climbs) towards it; farther away it keeps its altitude unless blocked, m.
+pub const REACTIVE_APPROACH_RANGE_M: f32 = 40.0;
+/// The [`ReactiveExpert`] never climbs above this altitude, m.
+const REACTIVE_CEILING_M: f32 = crate::episode::MAX_ALTITUDE_M - 10.0;
+
+/// The privileged reactive expert: a local potential field over the exact geometry,
+/// with no plan and no memory, whose turns are a function of the fuzzy hint.
+///
+/// Each decision, in order:
+/// 1. ` LAND` within [`EXPERT_LAND_RADIUS_M`] of the target;
+/// 2. a hint other than straight ahead is answered by a fixed turn in place —
+///    ±0.3 rad for forward-left / forward-right (small enough that a turn never
+///    jumps over the ±15° straight-ahead band), ±1.1 rad for the side and rear
+///    hints — so a policy that sees only the hint can learn the turn exactly;
+/// 3. straight ahead, it scores candidate motions — heading offsets within the
+///    translate limit (towards the exact bearing), 1–5 m forward, holding or
+///    tracking the goal's altitude (only within [`REACTIVE_APPROACH_RANGE_M`]) or
+///    climbing 2.5 / 5 m — by the progress towards the goal (4 m above the
+///    target), minus a quadratic repulsion below [`REACTIVE_CLEARANCE_M`] of
+///    clearance at the motion's end and small costs for climbing and steering;
+///    every candidate's swept ball must be free of the world and the objects;
+/// 4. with no candidate worth taking (blocked ahead), it climbs 5 m if the way
+///    up is free, else turns right in place.
+///
+/// The obstacles that change its moves are the ones ahead of it, in the front
+/// camera's view, and the altitude it keeps is the one it has: what it does is
+/// what a policy can see, unlike the [`Expert`]'s global detours. Its stop
+/// still needs the privileged distance. It is also the synthesiser of preferred
+/// actions a potential-field correction needs.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct ReactiveExpert;
+
+impl ReactiveExpert {
+    /// The turn in place that answers `hint`, rad (0 for straight ahead / here).
+    pub const fn hint_turn(hint: DirectionHint) -> f32 {
+        match hint {
+            DirectionHint::StraightAhead | DirectionHint::Here => 0.0,
+            DirectionHint::ForwardRight => 0.3,
+            DirectionHint::ForwardLeft => -0.3,
+            DirectionHint::Right | DirectionHint::RightRear => 1.1,
+            DirectionHint::Left | DirectionHint::LeftRear => -1.1,
+        }
+    }
+}
+
+impl Pilot for ReactiveExpert {
+    fn name(&self) -> &str {
+        "reactive"
+    }
+
+    fn decide(&mut self, ep: &Episode) -> anyhow::Result<Decision> {
+        if ep.distance_to_target() <= EXPERT_LAND_RADIUS_M {
+            return Ok(LAND);
+        }
+        let pose = ep.pose();
+        let p = to_v3(pose.position);
+        let goal = to_v3(ep.route().reference_end());
+        let off = goal - p;
+        let dh = (off.x * off.x + off.y * off.y).sqrt();
+        let turn = Self::hint_turn(ep.hint());
+        if turn != 0.0 && dh > 3.0 {
+            return Ok(Decision::from_action(&Action { forward_m: 0.0, down_m: 0.0, yaw_rad: turn }, false)?);
+        }
+        let bearing = wrap_angle(off.y.atan2(off.x) - pose.yaw_rad);
+        let track_up = if dh < REACTIVE_APPROACH_RANGE_M { off.z.clamp(-5.0, 5.0) } else { 0.0 };
+        let (world, objects) = (ep.world(), ep.objects());
+        let limit = YAW_TRANSLATE_THRESHOLD_RAD - 0.01;
+        let mut best: Option<(f32, Action)> = None;
+        for steer in [0.0f32, -0.1, 0.1, -0.2, 0.2] {
+            let yaw = (bearing + steer).clamp(-limit, limit);
+            let heading = pose.yaw_rad + yaw;
+            for forward in [5.0f32, 3.5, 2.0, 1.0] {
+                for up in [track_up * (forward / 5.0).max(0.4), 0.0, 2.5, 5.0] {
+                    let end = p + V3::new(forward * heading.cos(), forward * heading.sin(), up);
+                    if world.sweep(p, end, REACTIVE_SWEEP_RADIUS_M, objects).is_some() {
+                        continue;
+                    }
+                    let clearance = world.clearance(end, REACTIVE_CLEARANCE_M + 2.0);
+                    let score = (goal - p).length() - (goal - end).length()
+                        - 2.0 * (REACTIVE_CLEARANCE_M - clearance).max(0.0).powi(2)
+                        - 0.15 * up.max(0.0)
+                        - 0.5 * steer.abs();
+                    if best.as_ref().is_none_or(|(s, _)| score > *s) {
+                        best = Some((score, Action { forward_m: forward, down_m: -up, yaw_rad: yaw }));
+                    }
+                }
+            }
+        }
+        if let Some((score, a)) = best {
+            if score > 0.3 {
+                return Ok(Decision::from_action(&a, false)?);
+            }
+        }
+        let up = p + V3::new(0.0, 0.0, 5.0);
+        if p.z + 5.0 < REACTIVE_CEILING_M && world.sweep(p, up, REACTIVE_SWEEP_RADIUS_M, objects).is_none() {
+            return Ok(Decision::from_action(&Action { forward_m: 0.0, down_m: -5.0, yaw_rad: 0.0 }, false)?);
+        }
+        Ok(Decision::from_action(&Action { forward_m: 0.0, down_m: 0.0, yaw_rad: 0.6 }, false)?)
     }
 }
 

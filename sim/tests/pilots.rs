@@ -2,8 +2,11 @@
 //! figures come from `aerodpo-sim fly`), and of expert decisions from perturbed
 //! states.
 
-use aerodpo_core::{Axis, Decision, Ned};
-use aerodpo_sim::{evaluate, Catalog, EndReason, Episode, Expert, GreedyDirection, OracleStop, Pilot, Split};
+use aerodpo_core::{Action, Axis, Decision, Ned};
+use aerodpo_sim::pilot::EXPERT_LAND_RADIUS_M;
+use aerodpo_sim::{
+    evaluate, Catalog, EndReason, Episode, Expert, GreedyDirection, OracleStop, Pilot, ReactiveExpert, Split,
+};
 
 #[test]
 fn expert_flies_every_test_split_without_collision() {
@@ -113,4 +116,49 @@ fn the_oracle_stop_lands_close_and_nowhere_else() {
     for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
         assert!(OracleStop::new(&mut GreedyDirection, bad).is_err(), "{bad}");
     }
+}
+
+#[test]
+fn the_reactive_expert_flies_without_collision_and_turns_by_the_hint_alone() {
+    let cat = Catalog::new();
+    let mut turns = 0;
+    for split in Split::TEST {
+        let mut flown = Vec::new();
+        for i in 0..8 {
+            let route = cat.route(split, i).unwrap();
+            let mut ep = Episode::new(cat.world(route.map), route.clone());
+            let mut pilot = ReactiveExpert;
+            while !ep.is_done() {
+                let d = pilot.decide(&ep).unwrap();
+                assert_eq!(pilot.decide(&ep).unwrap(), d, "a function of the state");
+                let p = ep.pose().position;
+                let goal = route.reference_end();
+                let dh = ((goal.north - p.north).powi(2) + (goal.east - p.east).powi(2)).sqrt();
+                let turn = ReactiveExpert::hint_turn(ep.hint());
+                if turn != 0.0 && dh > 3.0 && ep.distance_to_target() > EXPERT_LAND_RADIUS_M {
+                    let want = Action { forward_m: 0.0, down_m: 0.0, yaw_rad: turn };
+                    assert_eq!(d, Decision::from_action(&want, false).unwrap(), "{split} {i}: {:?}", ep.hint());
+                    turns += 1;
+                } else if !d.is_stop() {
+                    assert!(d.action().yaw_rad.abs() < 0.25 || d.action().forward_m == 0.0, "{d:?}");
+                }
+                ep.step(&d);
+            }
+            flown.push(ep.result());
+        }
+        let r = aerodpo_sim::metrics::EvalReport::from_results(split, &flown);
+        assert_eq!(r.cr, 0.0, "{split}: {flown:?}");
+        assert!(r.sr >= 0.875, "{split}: {r:?}");
+    }
+    assert!(turns > 20, "the hint turns were exercised ({turns})");
+    // From a knocked-about state it still gets there: it has no plan to lose.
+    let route = cat.route(Split::Seen, 11).unwrap();
+    let mut ep = Episode::new(cat.world(route.map), route);
+    for _ in 0..4 {
+        let d = ReactiveExpert.decide(&ep).unwrap();
+        ep.step(&d);
+    }
+    ep.perturb(Ned::new(3.0, -4.0, -2.0), 2.0).unwrap();
+    let r = aerodpo_sim::metrics::fly_episode(&mut ep, &mut ReactiveExpert).unwrap();
+    assert_eq!(r.end, Some(EndReason::Success), "{r:?}");
 }

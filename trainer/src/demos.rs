@@ -39,7 +39,7 @@
 
 use aerodpo_core::{Decision, DirectionHint, Ned, UserTurn};
 use aerodpo_sim::pilot::EXPERT_LAND_RADIUS_M;
-use aerodpo_sim::{Catalog, EndReason, Episode, Expert, Pilot, Split, Status, LAND};
+use aerodpo_sim::{Catalog, EndReason, Episode, Expert, Pilot, ReactiveExpert, Split, Status, LAND};
 use arrow_array::{
     Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, RecordBatch, StringArray, StructArray, UInt32Array,
     UInt8Array,
@@ -141,6 +141,54 @@ pub struct DemoOptions {
     /// labelled ` LAND`, m. The expert's own flight keeps its own landing radius.
     #[serde(default = "default_land_radius")]
     pub land_radius_m: f32,
+    /// Who labels the states (and flies [`Flight::Expert`]).
+    #[serde(default)]
+    pub teacher: Teacher,
+}
+
+/// The privileged pilot whose decisions are the labels.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Teacher {
+    /// [`Expert`]: A* over the inflated occupancy grid, global detours.
+    #[default]
+    Planner,
+    /// [`ReactiveExpert`]: hint turns and a local field, what is ahead decides.
+    Reactive,
+}
+
+impl std::str::FromStr for Teacher {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "planner" => Ok(Teacher::Planner),
+            "reactive" => Ok(Teacher::Reactive),
+            _ => Err(format!("unknown teacher {s:?}: expected planner or reactive")),
+        }
+    }
+}
+
+/// A [`Teacher`] as a pilot (cloned for the relabelled states).
+#[derive(Debug, Clone)]
+enum Labeller {
+    Planner(Expert),
+    Reactive(ReactiveExpert),
+}
+
+impl Labeller {
+    fn new(t: Teacher) -> Self {
+        match t {
+            Teacher::Planner => Labeller::Planner(Expert::new()),
+            Teacher::Reactive => Labeller::Reactive(ReactiveExpert),
+        }
+    }
+
+    fn pilot(&mut self) -> &mut dyn Pilot {
+        match self {
+            Labeller::Planner(e) => e,
+            Labeller::Reactive(r) => r,
+        }
+    }
 }
 
 fn default_near_target_max() -> f32 {
@@ -194,6 +242,7 @@ impl Default for DemoOptions {
             near_target: 0,
             near_target_max_m: default_near_target_max(),
             land_radius_m: default_land_radius(),
+            teacher: Teacher::Planner,
         }
     }
 }
@@ -432,11 +481,11 @@ use image::ImageEncoder;
 
 /// The expert's label of a relabelled state: ` LAND` within `land_radius_m`, else
 /// what `expert` does there.
-fn label(expert: &mut Expert, ep: &Episode, opts: &DemoOptions) -> anyhow::Result<Decision> {
+fn label(expert: &mut Labeller, ep: &Episode, opts: &DemoOptions) -> anyhow::Result<Decision> {
     if ep.distance_to_target() <= opts.land_radius_m {
         return Ok(LAND);
     }
-    expert.decide(ep)
+    expert.pilot().decide(ep)
 }
 
 /// Records the samples of one route flown by the expert (see [`record_route_with`]).
@@ -455,8 +504,8 @@ pub fn record_route_with<'p>(
     let err = |m: String| DataError::Route { split: opts.split, route: index, message: m };
     let route = catalog.route(opts.split, index).map_err(|e| err(e.to_string()))?;
     let mut ep = Episode::new(catalog.world(route.map), route);
-    let mut expert = Expert::new();
-    expert.reset(&ep);
+    let mut expert = Labeller::new(opts.teacher);
+    expert.pilot().reset(&ep);
     // One stream per route: shards are independent of each other and of order.
     let route_seed = opts.seed ^ (index as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
     let mut rng = ChaCha8Rng::seed_from_u64(route_seed);
@@ -503,7 +552,7 @@ pub fn record_route_with<'p>(
             let yaw = aerodpo_core::wrap_angle(bearing + look - pose.yaw_rad);
             if ep.perturb(at - pose.position, yaw).is_ok() {
                 // A fresh expert plans from this pose.
-                let mut e2 = Expert::new();
+                let mut e2 = Labeller::new(opts.teacher);
                 let d = label(&mut e2, &ep, opts).map_err(|e| err(format!("expert near the target: {e:#}")))?;
                 push(&ep, &d, true, &mut rgb)?;
             }
@@ -521,7 +570,7 @@ pub fn record_route_with<'p>(
     };
     while !ep.is_done() {
         let d = if learner.is_none() {
-            expert.decide(&ep).map_err(|e| err(format!("expert: {e:#}")))?
+            expert.pilot().decide(&ep).map_err(|e| err(format!("expert: {e:#}")))?
         } else {
             label(&mut expert, &ep, opts).map_err(|e| err(format!("expert on a learner state: {e:#}")))?
         };
@@ -536,7 +585,7 @@ pub fn record_route_with<'p>(
             let snap = ep.snapshot();
             if ep.perturb(off, yaw).is_ok() {
                 let mut e2 = expert.clone();
-                let d2 = e2.decide(&ep).map_err(|e| err(format!("expert on a perturbed state: {e:#}")))?;
+                let d2 = e2.pilot().decide(&ep).map_err(|e| err(format!("expert on a perturbed state: {e:#}")))?;
                 push(&ep, &d2, true, &mut rgb)?;
             }
             ep.restore(&snap).map_err(|e| err(e.to_string()))?;

@@ -429,3 +429,31 @@ fn sft_cli_learns_exports_and_eval_prints_the_fly_report_shape() {
         .unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown split"));
 }
+
+#[test]
+fn the_reactive_teacher_labels_turns_by_the_hint_and_pins_its_directory() {
+    let t = tempfile::tempdir().unwrap();
+    let a = t.path().join("a");
+    let o = DemoOptions { teacher: demos::Teacher::Reactive, ..opts(2, 3) };
+    let s = demos::record(&a, &o, |_| {}).unwrap();
+    assert!(s.perturbed > 0 && s.stops == 2, "one landing per route: {s:?}");
+    let samples = demos::read_dir(&a).unwrap();
+    let mut turns = 0;
+    for x in &samples {
+        let [f, r, _] = x.target_frd_m.expect("target offset recorded");
+        let turn = aerodpo_sim::ReactiveExpert::hint_turn(x.hint);
+        if turn != 0.0 && f.hypot(r) > 3.0 && !x.action.ends_with("LAND") {
+            let want = aerodpo_core::Action { forward_m: 0.0, down_m: 0.0, yaw_rad: turn };
+            let want = aerodpo_core::Decision::from_action(&want, false).unwrap().to_string();
+            assert_eq!(x.action, want, "{:?} at {f} {r}", x.hint);
+            turns += 1;
+        }
+    }
+    assert!(turns > 0, "perturbed states need turns");
+    // Not the planner's labels; and a directory keeps the teacher it was recorded with.
+    let p = t.path().join("p");
+    demos::record(&p, &opts(2, 3), |_| {}).unwrap();
+    assert_ne!(demos::read_dir(&p).unwrap(), samples);
+    assert!(matches!(demos::record(&a, &opts(2, 3), |_| {}), Err(DataError::OptionsMismatch { .. })));
+    assert!("reactive".parse::<demos::Teacher>().is_ok() && "astar".parse::<demos::Teacher>().is_err());
+}

@@ -6,7 +6,7 @@
 use aerodpo_core::{Decision, FrameLayout};
 use aerodpo_sim::plot::{save_png, TopDown};
 use aerodpo_sim::{
-    evaluate_parallel, Catalog, Difficulty, Episode, EpisodeResult, Expert, GreedyDirection, Pilot, Split,
+    evaluate_parallel, Catalog, Difficulty, Episode, EpisodeResult, Expert, GreedyDirection, Pilot, ReactiveExpert, Split,
 };
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -111,12 +111,15 @@ enum PolicyName {
     Expert,
     /// Turn to the fuzzy direction, fly forward, land within 20 m.
     GreedyDirection,
+    /// The privileged reactive expert: hint turns, a local field over the exact geometry.
+    Reactive,
 }
 
 fn make_pilot(p: PolicyName) -> Box<dyn Pilot + Send> {
     match p {
         PolicyName::Expert => Box::new(Expert::new()),
         PolicyName::GreedyDirection => Box::new(GreedyDirection),
+        PolicyName::Reactive => Box::new(ReactiveExpert),
     }
 }
 

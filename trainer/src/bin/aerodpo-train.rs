@@ -205,6 +205,10 @@ enum Cmd {
         /// target are labelled LAND, m (the expert's own flight lands at 8 m).
         #[arg(long, default_value_t = 8.0)]
         land_radius: f32,
+        /// Who labels the states: planner (A* with global detours) or reactive (hint
+        /// turns and a local field over the geometry ahead: what a policy can see).
+        #[arg(long, default_value = "planner")]
+        teacher: demos::Teacher,
         /// Print a JSON summary on stdout.
         #[arg(long)]
         json: bool,
@@ -324,7 +328,7 @@ enum Cmd {
         /// Model directory (model.gguf, mmproj.gguf, optional config.toml).
         #[arg(long, required_unless_present = "baseline")]
         model: Option<PathBuf>,
-        /// Fly a non-learning baseline instead of a model: greedy-direction or expert.
+        /// Fly a non-learning baseline instead of a model: greedy-direction, expert or reactive.
         #[arg(long, conflicts_with = "model")]
         baseline: Option<String>,
         /// Split: seen, unseen-object, unseen-map (or train).
@@ -586,6 +590,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             near_target,
             near_target_max,
             land_radius,
+            teacher,
             json,
         } => {
             let split: Split = split.parse()?;
@@ -617,6 +622,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 near_target,
                 near_target_max_m: near_target_max,
                 land_radius_m: land_radius,
+                teacher,
             };
             let bar = progress(routes as u64, "demos");
             let l = pilot.as_mut().map(|p| p as &mut dyn Pilot);
@@ -799,7 +805,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
             }
             let mut llama_pilot = None;
-            let (mut greedy, mut expert) = (aerodpo_sim::GreedyDirection, aerodpo_sim::Expert::new());
+            let (mut greedy, mut expert, mut reactive) =
+                (aerodpo_sim::GreedyDirection, aerodpo_sim::Expert::new(), aerodpo_sim::ReactiveExpert);
             let pilot: &mut dyn Pilot = match (&model, baseline.as_deref()) {
                 (Some(model), _) => {
                     let view = match view_size {
@@ -817,7 +824,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 }
                 (None, Some("greedy-direction")) => &mut greedy,
                 (None, Some("expert")) => &mut expert,
-                (None, Some(b)) => anyhow::bail!("unknown --baseline {b:?}: expected greedy-direction or expert"),
+                (None, Some("reactive")) => &mut reactive,
+                (None, Some(b)) => {
+                    anyhow::bail!("unknown --baseline {b:?}: expected greedy-direction, expert or reactive")
+                }
                 (None, None) => anyhow::bail!("give --model DIR or --baseline NAME"),
             };
             let mut oracle = None;
