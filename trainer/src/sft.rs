@@ -90,6 +90,11 @@ pub struct SftOptions {
     /// before the image ([`crate::train::PrefixGroups`]).
     #[serde(default)]
     pub text_first: bool,
+    /// After [`SftOptions::land_repeat`], repeat the moves of each direction hint
+    /// until that hint's share of stops is no larger than the whole mix's: the
+    /// stop must not be predictable from the hint alone (see [`balance_stops_by_hint`]).
+    #[serde(default)]
+    pub balance_hints: bool,
 }
 
 fn one() -> usize {
@@ -119,6 +124,7 @@ impl Default for SftOptions {
             freeze_vision: false,
             stop_probe: 0.0,
             text_first: false,
+            balance_hints: false,
         }
     }
 }
@@ -422,7 +428,54 @@ pub fn split_samples(samples: Vec<Sample>, o: &SftOptions) -> (Vec<Sample>, Vec<
             train.extend(lands.iter().cloned());
         }
     }
+    if o.balance_hints {
+        let before = train.len();
+        let factor = balance_stops_by_hint(&mut train);
+        tracing::info!(?factor, before, after = train.len(), "moves repeated per direction hint");
+    }
     (train, val)
+}
+
+/// Repeats the moves (non-stop samples) of every direction hint whose share of
+/// stops is above the whole set's, by the whole number of times that brings it
+/// down to about that share.
+///
+/// Stops happen at the target, where the hint points anywhere; moves with a side
+/// or rear hint are rare (a few turns at a route's start and after an
+/// overshoot). Repeated stops ([`SftOptions::land_repeat`]) then make "to your
+/// left rear" mean "land", and a policy stops at its first step. Returns the
+/// repeat factor per hint (in [`DirectionHint::ALL`] order).
+pub fn balance_stops_by_hint(train: &mut Vec<Sample>) -> [usize; 8] {
+    use aerodpo_core::DirectionHint;
+    let is_stop = |s: &Sample| s.action.ends_with("LAND");
+    let idx = |h: DirectionHint| DirectionHint::ALL.iter().position(|&x| x == h).unwrap_or(0);
+    let (mut stops, mut moves) = ([0usize; 8], [0usize; 8]);
+    for s in train.iter() {
+        if is_stop(s) {
+            stops[idx(s.hint)] += 1;
+        } else {
+            moves[idx(s.hint)] += 1;
+        }
+    }
+    let (total_stops, total_moves): (usize, usize) = (stops.iter().sum(), moves.iter().sum());
+    let mut factor = [1usize; 8];
+    if total_stops == 0 || total_moves == 0 {
+        return factor;
+    }
+    let ratio = total_stops as f64 / total_moves as f64;
+    for h in 0..8 {
+        if moves[h] > 0 {
+            let want = stops[h] as f64 / ratio;
+            factor[h] = ((want / moves[h] as f64).round() as usize).max(1);
+        }
+    }
+    let extra: Vec<Sample> = train
+        .iter()
+        .filter(|s| !is_stop(s) && factor[idx(s.hint)] > 1)
+        .flat_map(|s| std::iter::repeat_n(s.clone(), factor[idx(s.hint)] - 1))
+        .collect();
+    train.extend(extra);
+    factor
 }
 
 /// Sample indices of step `step`: positions `step·B..(step+1)·B` of the seeded
@@ -965,6 +1018,38 @@ mod tests {
         assert_eq!(train.iter().filter(|s| s.action.ends_with("LAND")).count(), 3);
         let (train, val) = split_samples(data, &SftOptions { val_every_route: 0, land_repeat: 2, ..o });
         assert_eq!((train.len(), val.len()), (6, 0));
+    }
+
+    #[test]
+    fn hint_balance_makes_no_hint_predict_the_stop() {
+        use aerodpo_core::DirectionHint::{Left, StraightAhead};
+        let mk = |hint, action: &str| Sample {
+            png: vec![],
+            hint,
+            description: "x".into(),
+            action: action.into(),
+            split: "train".into(),
+            route: 0,
+            step: 0,
+            perturbed: false,
+            target_frd_m: None,
+        };
+        // 2 stops and 18 moves straight ahead, 2 stops and 2 turns to the left:
+        // alone, "to your left" is a coin toss between landing and turning.
+        let mut data: Vec<Sample> = (0..18).map(|_| mk(StraightAhead, "50 49 49")).collect();
+        data.extend([mk(StraightAhead, "00 49 49 LAND"), mk(StraightAhead, "00 49 49 LAND")]);
+        data.extend([mk(Left, "00 49 00"), mk(Left, "00 49 00"), mk(Left, "00 49 49 LAND"), mk(Left, "00 49 49 LAND")]);
+        let f = balance_stops_by_hint(&mut data);
+        let i = |h| aerodpo_core::DirectionHint::ALL.iter().position(|&x| x == h).unwrap();
+        // The mix stops on 4 of 20 moves (0.2); "left" needs 2 / 0.2 = 10 moves: 5× its 2.
+        assert_eq!((f[i(StraightAhead)], f[i(Left)]), (1, 5));
+        let left = data.iter().filter(|s| s.hint == Left).count();
+        assert_eq!((data.len(), left), (24 + 8, 12));
+        assert_eq!(data.iter().filter(|s| s.action.ends_with("LAND")).count(), 4, "stops are not repeated");
+        // Nothing to balance without stops.
+        let mut moves = vec![mk(Left, "00 49 00")];
+        assert_eq!(balance_stops_by_hint(&mut moves), [1; 8]);
+        assert_eq!(moves.len(), 1);
     }
 
     #[test]

@@ -294,6 +294,11 @@ enum Cmd {
         /// so the exported model is for offline scoring only.
         #[arg(long)]
         text_first: bool,
+        /// After --land-repeat, repeat each direction hint's moves until no hint
+        /// predicts a stop more than the whole mix does (stops happen at the
+        /// target with any hint; side and rear moves are rare).
+        #[arg(long)]
+        balance_hints: bool,
         /// Storage of the exported GGUF matrices: f32 or f16.
         #[arg(long, default_value = "f16")]
         dtype: ExportDType,
@@ -665,6 +670,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             freeze_vision,
             stop_probe,
             text_first,
+            balance_hints,
             dtype,
             json,
         } => {
@@ -699,6 +705,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 freeze_vision,
                 stop_probe,
                 text_first,
+                balance_hints,
                 ..Default::default()
             };
             let bar = progress(steps, "sft");
