@@ -95,6 +95,12 @@ pub struct SftOptions {
     /// stop must not be predictable from the hint alone (see [`balance_stops_by_hint`]).
     #[serde(default)]
     pub balance_hints: bool,
+    /// [`SftOptions::land_repeat`] for relabelled stops (`perturbed`: learner,
+    /// near-target and perturbed states) instead of the expert's own landings;
+    /// `None`: the same. A learner hovering near a target collects many stop
+    /// labels in poses the expert never lands from.
+    #[serde(default)]
+    pub relabelled_land_repeat: Option<usize>,
 }
 
 fn one() -> usize {
@@ -125,6 +131,7 @@ impl Default for SftOptions {
             stop_probe: 0.0,
             text_first: false,
             balance_hints: false,
+            relabelled_land_repeat: None,
         }
     }
 }
@@ -422,11 +429,17 @@ pub fn split_samples(samples: Vec<Sample>, o: &SftOptions) -> (Vec<Sample>, Vec<
     } else {
         (train, val)
     };
-    if o.land_repeat > 1 {
-        let lands: Vec<Sample> = train.iter().filter(|s| s.action.ends_with("LAND")).cloned().collect();
-        for _ in 1..o.land_repeat {
-            train.extend(lands.iter().cloned());
-        }
+    let relabelled = o.relabelled_land_repeat.unwrap_or(o.land_repeat).max(1);
+    if o.land_repeat > 1 || relabelled > 1 {
+        let extra: Vec<Sample> = train
+            .iter()
+            .filter(|s| s.action.ends_with("LAND"))
+            .flat_map(|s| {
+                let k = if s.perturbed { relabelled } else { o.land_repeat.max(1) };
+                std::iter::repeat_n(s.clone(), k - 1)
+            })
+            .collect();
+        train.extend(extra);
     }
     if o.balance_hints {
         let before = train.len();
@@ -1016,8 +1029,15 @@ mod tests {
         assert!(val.iter().all(|s| s.route == 1));
         assert_eq!(train.len(), 4);
         assert_eq!(train.iter().filter(|s| s.action.ends_with("LAND")).count(), 3);
-        let (train, val) = split_samples(data, &SftOptions { val_every_route: 0, land_repeat: 2, ..o });
+        let (train, val) = split_samples(data.clone(), &SftOptions { val_every_route: 0, land_repeat: 2, ..o.clone() });
         assert_eq!((train.len(), val.len()), (6, 0));
+        // Relabelled stops can be repeated differently from the expert's own.
+        let mut data = data;
+        data[3].perturbed = true;
+        let o2 = SftOptions { val_every_route: 0, land_repeat: 4, relabelled_land_repeat: Some(1), ..o };
+        let (train, _) = split_samples(data, &o2);
+        let stops = |p: bool| train.iter().filter(|s| s.action.ends_with("LAND") && s.perturbed == p).count();
+        assert_eq!((stops(false), stops(true)), (4, 1));
     }
 
     #[test]

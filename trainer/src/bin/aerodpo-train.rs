@@ -299,6 +299,10 @@ enum Cmd {
         /// target with any hint; side and rear moves are rare).
         #[arg(long)]
         balance_hints: bool,
+        /// --land-repeat for relabelled stops (learner, near-target and perturbed
+        /// states); default: the same as --land-repeat.
+        #[arg(long)]
+        relabelled_land_repeat: Option<usize>,
         /// Storage of the exported GGUF matrices: f32 or f16.
         #[arg(long, default_value = "f16")]
         dtype: ExportDType,
@@ -671,6 +675,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             stop_probe,
             text_first,
             balance_hints,
+            relabelled_land_repeat,
             dtype,
             json,
         } => {
@@ -706,6 +711,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 stop_probe,
                 text_first,
                 balance_hints,
+                relabelled_land_repeat,
                 ..Default::default()
             };
             let bar = progress(steps, "sft");
