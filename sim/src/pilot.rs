@@ -7,7 +7,8 @@ use crate::geometry::{to_v3, V3};
 use crate::planner;
 use crate::routes::Split;
 use aerodpo_core::{
-    wrap_angle, Action, ActionBins, Decision, DirectionHint, MotionPrimitive, SUCCESS_RADIUS_M, YAW_TRANSLATE_THRESHOLD_RAD,
+    wrap_angle, Action, ActionBins, Decision, DirectionHint, MotionPrimitive, SUCCESS_RADIUS_M,
+    YAW_TRANSLATE_THRESHOLD_RAD,
 };
 
 /// A decision maker flying episodes.
@@ -258,7 +259,8 @@ impl Pilot for ReactiveExpert {
                         continue;
                     }
                     let clearance = world.clearance(end, REACTIVE_CLEARANCE_M + 2.0);
-                    let score = (goal - p).length() - (goal - end).length()
+                    let score = (goal - p).length()
+                        - (goal - end).length()
                         - 2.0 * (REACTIVE_CLEARANCE_M - clearance).max(0.0).powi(2)
                         - 0.15 * up.max(0.0)
                         - 0.5 * steer.abs();

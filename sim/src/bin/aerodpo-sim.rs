@@ -6,7 +6,8 @@
 use aerodpo_core::{Decision, FrameLayout};
 use aerodpo_sim::plot::{save_png, TopDown};
 use aerodpo_sim::{
-    evaluate_parallel, Catalog, Difficulty, Episode, EpisodeResult, Expert, GreedyDirection, Pilot, ReactiveExpert, Split,
+    evaluate_parallel, Catalog, Difficulty, Episode, EpisodeResult, Expert, GreedyDirection, Pilot, ReactiveExpert,
+    Split,
 };
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
