@@ -14,7 +14,9 @@ fn sim(args: &[&str]) -> (i32, String, String) {
 
 #[test]
 fn two_processes_give_identical_observations_and_metrics() {
-    for (split, route, policy) in [("seen", "2", "expert"), ("unseen-map", "5", "greedy-direction")] {
+    for (split, route, policy) in
+        [("seen", "2", "expert"), ("unseen-map", "5", "greedy-direction"), ("seen", "3", "reactive")]
+    {
         let args = ["trace", "--split", split, "--route", route, "--policy", policy, "--steps", "40", "--json"];
         let (c1, a, e1) = sim(&args);
         let (c2, b, _) = sim(&args);
