@@ -1,5 +1,5 @@
 //! Where a model stops far from the target: flies it on test routes and prints,
-//! for every stop asked for more than 20 m from the target, the model's text,
+//! for every stop asked for farther than the success radius (20 m) from the target, the model's text,
 //! the reactive teacher's decision there, the hint and the distance.
 //! `cargo run -p aerodpo-trainer --example false_stops -- MODEL_DIR [ROUTES]`
 use aerodpo_sim::{Catalog, Episode, Pilot, ReactiveExpert, Split};
@@ -18,7 +18,7 @@ fn main() -> anyhow::Result<()> {
         pilot.reset(&ep);
         while !ep.is_done() {
             let d = pilot.decide(&ep)?;
-            if d.is_stop() && ep.distance_to_target() > 20.0 {
+            if d.is_stop() && ep.distance_to_target() > aerodpo_core::SUCCESS_RADIUS_M {
                 let t = ReactiveExpert.decide(&ep)?;
                 println!(
                     "route {i} step {} model {:?} teacher {} hint {:?} distance {:.1} m altitude {:.1} m",

@@ -91,6 +91,11 @@ impl Sample {
         UserTurn::new(self.hint, &self.description).map(|t| t.text()).unwrap_or_default()
     }
 
+    /// Whether the label is a landing (` LAND`).
+    pub fn is_landing(&self) -> bool {
+        self.action.ends_with(aerodpo_core::action::LAND_SUFFIX)
+    }
+
     /// Decodes the mosaic to RGB8 `(rgb, width, height)`.
     pub fn decode_rgb(&self) -> Result<(Vec<u8>, usize, usize), DataError> {
         let img = image::load_from_memory_with_format(&self.png, image::ImageFormat::Png)
@@ -316,7 +321,8 @@ pub fn schema() -> Schema {
     ])
 }
 
-fn hint_index(h: DirectionHint) -> u8 {
+/// The index of `h` in [`DirectionHint::ALL`] (the `hint` column).
+pub(crate) fn hint_index(h: DirectionHint) -> u8 {
     DirectionHint::ALL.iter().position(|&x| x == h).unwrap_or(0) as u8
 }
 
@@ -715,7 +721,7 @@ pub fn record_with<'p>(
         progress(done);
         samples += shard.len();
         perturbed += shard.iter().filter(|s| s.perturbed).count();
-        stops += shard.iter().filter(|s| s.action.ends_with(aerodpo_core::action::LAND_SUFFIX)).count();
+        stops += shard.iter().filter(|s| s.is_landing()).count();
     }
     let summary = RecordSummary { shards: n_shards, written, samples, perturbed, stops };
     let mpath = out.join(MANIFEST_FILE);

@@ -433,7 +433,7 @@ pub fn split_samples(samples: Vec<Sample>, o: &SftOptions) -> (Vec<Sample>, Vec<
     if o.land_repeat > 1 || relabelled > 1 {
         let extra: Vec<Sample> = train
             .iter()
-            .filter(|s| s.action.ends_with("LAND"))
+            .filter(|s| s.is_landing())
             .flat_map(|s| {
                 let k = if s.perturbed { relabelled } else { o.land_repeat.max(1) };
                 std::iter::repeat_n(s.clone(), k - 1)
@@ -457,14 +457,12 @@ pub fn split_samples(samples: Vec<Sample>, o: &SftOptions) -> (Vec<Sample>, Vec<
 /// or rear hint are rare (a few turns at a route's start and after an
 /// overshoot). Repeated stops ([`SftOptions::land_repeat`]) then make "to your
 /// left rear" mean "land", and a policy stops at its first step. Returns the
-/// repeat factor per hint (in [`DirectionHint::ALL`] order).
+/// repeat factor per hint (in [`aerodpo_core::DirectionHint::ALL`] order).
 pub fn balance_stops_by_hint(train: &mut Vec<Sample>) -> [usize; 8] {
-    use aerodpo_core::DirectionHint;
-    let is_stop = |s: &Sample| s.action.ends_with("LAND");
-    let idx = |h: DirectionHint| DirectionHint::ALL.iter().position(|&x| x == h).unwrap_or(0);
+    let idx = |h| usize::from(crate::demos::hint_index(h));
     let (mut stops, mut moves) = ([0usize; 8], [0usize; 8]);
     for s in train.iter() {
-        if is_stop(s) {
+        if s.is_landing() {
             stops[idx(s.hint)] += 1;
         } else {
             moves[idx(s.hint)] += 1;
@@ -484,7 +482,7 @@ pub fn balance_stops_by_hint(train: &mut Vec<Sample>) -> [usize; 8] {
     }
     let extra: Vec<Sample> = train
         .iter()
-        .filter(|s| !is_stop(s) && factor[idx(s.hint)] > 1)
+        .filter(|s| !s.is_landing() && factor[idx(s.hint)] > 1)
         .flat_map(|s| std::iter::repeat_n(s.clone(), factor[idx(s.hint)] - 1))
         .collect();
     train.extend(extra);
@@ -879,8 +877,7 @@ pub fn run(
                 let (lm, answer) = crate::train::action_loss_and_answer(&vm.model, &batch)?;
                 // The probe sees the samples shown as actions (not the auxiliary question).
                 let mask: Vec<f32> = shown.iter().map(|s| f32::from(u8::from(*s != Shown::AuxTarget))).collect();
-                let stop: Vec<f32> =
-                    idx.iter().map(|&i| f32::from(u8::from(train[i].action.ends_with("LAND")))).collect();
+                let stop: Vec<f32> = idx.iter().map(|&i| f32::from(u8::from(train[i].is_landing()))).collect();
                 (lm + (p.loss(&answer, &stop, &mask)? * o.stop_probe)?)?
             }
         };
@@ -1009,11 +1006,11 @@ mod tests {
         assert!((o.lr_at(100) - 1e-5).abs() < 1e-9);
     }
 
-    #[test]
-    fn stops_are_repeated_and_validation_is_held_out_by_route() {
-        let mk = |route: u32, action: &str| Sample {
+    /// A sample with no image: what the sample-mix functions look at.
+    fn labelled(route: u32, hint: aerodpo_core::DirectionHint, action: &str) -> Sample {
+        Sample {
             png: vec![],
-            hint: aerodpo_core::DirectionHint::Here,
+            hint,
             description: "x".into(),
             action: action.into(),
             split: "train".into(),
@@ -1021,7 +1018,12 @@ mod tests {
             step: 0,
             perturbed: false,
             target_frd_m: None,
-        };
+        }
+    }
+
+    #[test]
+    fn stops_are_repeated_and_validation_is_held_out_by_route() {
+        let mk = |route: u32, action: &str| labelled(route, aerodpo_core::DirectionHint::Here, action);
         let data = vec![mk(0, "10 49 49"), mk(0, "00 49 49 LAND"), mk(1, "10 49 49"), mk(1, "00 49 49 LAND")];
         let o = SftOptions { val_every_route: 2, land_repeat: 3, ..Default::default() };
         let (train, val) = split_samples(data.clone(), &o);
@@ -1043,17 +1045,7 @@ mod tests {
     #[test]
     fn hint_balance_makes_no_hint_predict_the_stop() {
         use aerodpo_core::DirectionHint::{Left, StraightAhead};
-        let mk = |hint, action: &str| Sample {
-            png: vec![],
-            hint,
-            description: "x".into(),
-            action: action.into(),
-            split: "train".into(),
-            route: 0,
-            step: 0,
-            perturbed: false,
-            target_frd_m: None,
-        };
+        let mk = |hint, action: &str| labelled(0, hint, action);
         // 2 stops and 18 moves straight ahead, 2 stops and 2 turns to the left:
         // alone, "to your left" is a coin toss between landing and turning.
         let mut data: Vec<Sample> = (0..18).map(|_| mk(StraightAhead, "50 49 49")).collect();
