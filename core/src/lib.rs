@@ -37,7 +37,7 @@ pub mod units;
 pub use action::{Action, ActionBins, Axis, CodecError, Decision, ParseError, BIN_COUNT, BIN_MAX};
 pub use frame::{FrameError, FrameHeader, FrameLayout, FrameView, FrameViewMut, CAMERA_SERVICE};
 pub use motion::{MotionPrimitive, YAW_TRANSLATE_THRESHOLD_RAD};
-pub use prompt::{DirectionHint, HintError, PromptError, UserTurn};
+pub use prompt::{DirectionHint, HintError, PromptError, UnknownHint, UserTurn};
 pub use units::{wrap_angle, Ned, Pose};
 
 /// At most this many actions (steps) make one episode.

@@ -140,6 +140,39 @@ impl DirectionHint {
     }
 }
 
+impl DirectionHint {
+    /// The hint's name on command lines and in reports: `straight-ahead`,
+    /// `forward-right`, `right`, `right-rear`, `forward-left`, `left`,
+    /// `left-rear` or `here`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            DirectionHint::StraightAhead => "straight-ahead",
+            DirectionHint::ForwardRight => "forward-right",
+            DirectionHint::Right => "right",
+            DirectionHint::RightRear => "right-rear",
+            DirectionHint::ForwardLeft => "forward-left",
+            DirectionHint::Left => "left",
+            DirectionHint::LeftRear => "left-rear",
+            DirectionHint::Here => "here",
+        }
+    }
+}
+
+/// A hint name that [`DirectionHint::name`] does not produce.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "unknown direction hint {0:?}; valid: straight-ahead, forward-right, right, right-rear, forward-left, left, \
+     left-rear, here"
+)]
+pub struct UnknownHint(pub String);
+
+impl std::str::FromStr for DirectionHint {
+    type Err = UnknownHint;
+    fn from_str(s: &str) -> Result<Self, UnknownHint> {
+        DirectionHint::ALL.into_iter().find(|h| h.name() == s).ok_or_else(|| UnknownHint(s.to_string()))
+    }
+}
+
 impl fmt::Display for DirectionHint {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.text())
@@ -230,6 +263,16 @@ mod tests {
 
     fn h(d: f64) -> DirectionHint {
         DirectionHint::from_bearing_deg(d).unwrap()
+    }
+
+    #[test]
+    fn names_parse_back_and_unknown_names_are_refused() {
+        for h in DirectionHint::ALL {
+            assert_eq!(h.name().parse::<DirectionHint>(), Ok(h));
+        }
+        let e = "rear".parse::<DirectionHint>().unwrap_err();
+        assert_eq!(e, UnknownHint("rear".into()));
+        assert!(e.to_string().contains("left-rear"));
     }
 
     #[test]

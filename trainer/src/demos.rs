@@ -21,6 +21,14 @@
 //! labelled ` LAND` within [`DemoOptions::land_radius_m`] (3-D) and with the
 //! expert's move otherwise: thousands of stops with negatives just outside.
 //!
+//! **Start headings** ([`DemoOptions::start_headings`]). A route that starts
+//! with the target behind looks, to a memoryless policy, like one that has just
+//! passed over it: the hint turns to the rear in both, and the expert lands
+//! after an overshoot. Per route the recorder can also turn the vehicle at its
+//! start position to seeded random headings and label each with the expert's
+//! move there (a turn towards the hint): moves, with every hint, in the states
+//! where a policy that lands by the rear hint alone would stop at its first step.
+//!
 //! **Learner flights (DAgger)** ([`Flight::Learner`]). A learned policy flies the
 //! route; every state it visits is recorded with the expert's label (same stop
 //! rule). When the learner's action would end the episode by a collision, a stop
@@ -96,6 +104,11 @@ impl Sample {
         self.action.ends_with(aerodpo_core::action::LAND_SUFFIX)
     }
 
+    /// The recorded 3-D distance to the target, m (`None` for older shards).
+    pub fn target_distance_m(&self) -> Option<f32> {
+        self.target_frd_m.map(|[f, r, d]| (f * f + r * r + d * d).sqrt())
+    }
+
     /// Decodes the mosaic to RGB8 `(rgb, width, height)`.
     pub fn decode_rgb(&self) -> Result<(Vec<u8>, usize, usize), DataError> {
         let img = image::load_from_memory_with_format(&self.png, image::ImageFormat::Png)
@@ -149,6 +162,10 @@ pub struct DemoOptions {
     /// Who labels the states (and flies [`Flight::Expert`]).
     #[serde(default)]
     pub teacher: Teacher,
+    /// Extra states per route at the start position with seeded random headings,
+    /// labelled by the teacher (see the module docs).
+    #[serde(default)]
+    pub start_headings: u32,
 }
 
 /// The privileged pilot whose decisions are the labels.
@@ -213,7 +230,7 @@ pub enum Flight {
     Expert,
     /// A learned policy flies; its states are recorded with the expert's labels.
     Learner,
-    /// Nobody flies: only near-target states are recorded.
+    /// Nobody flies: only near-target and start-heading states are recorded.
     None,
 }
 
@@ -248,6 +265,7 @@ impl Default for DemoOptions {
             near_target_max_m: default_near_target_max(),
             land_radius_m: default_land_radius(),
             teacher: Teacher::Planner,
+            start_headings: 0,
         }
     }
 }
@@ -565,6 +583,20 @@ pub fn record_route_with<'p>(
             ep.restore(&start).map_err(|e| err(e.to_string()))?;
         }
     }
+    if opts.start_headings > 0 {
+        // Their own stream too: the flight's samples stay the same.
+        let mut start_rng = ChaCha8Rng::seed_from_u64(route_seed ^ 0x7374_6172_7468_6467);
+        let start = ep.snapshot();
+        for _ in 0..opts.start_headings {
+            let yaw = start_rng.gen_range(-std::f32::consts::PI..std::f32::consts::PI);
+            if ep.perturb(Ned { north: 0.0, east: 0.0, down: 0.0 }, yaw).is_ok() {
+                let mut e2 = Labeller::new(opts.teacher);
+                let d = label(&mut e2, &ep, opts).map_err(|e| err(format!("expert at the start: {e:#}")))?;
+                push(&ep, &d, true, &mut rgb)?;
+            }
+            ep.restore(&start).map_err(|e| err(e.to_string()))?;
+        }
+    }
     let mut learner = match (opts.flight, learner) {
         (Flight::None, _) => return Ok(out),
         (Flight::Learner, None) => return Err(err("a learner flight needs a learner policy".into())),
@@ -649,8 +681,12 @@ pub fn record_with<'p>(
     if opts.flight == Flight::Learner && learner.is_none() {
         return Err(DataError::Options("a learner flight needs a learner policy (--learner DIR)".into()));
     }
-    if opts.flight == Flight::None && opts.near_target == 0 {
-        return Err(DataError::Options("--flight none records only near-target states: give --near-target N".into()));
+    if opts.flight == Flight::None && opts.near_target == 0 && opts.start_headings == 0 {
+        return Err(DataError::Options(
+            "--flight none records only near-target and start-heading states: give --near-target N or \
+             --start-headings N"
+                .into(),
+        ));
     }
     let finite_non_negative = |x: f32| x.is_finite() && x >= 0.0;
     if !finite_non_negative(opts.land_radius_m) || !finite_non_negative(opts.near_target_max_m) {

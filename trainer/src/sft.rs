@@ -24,6 +24,7 @@ use crate::config::ModelConfig;
 use crate::demos::{DataError, Sample};
 use crate::llama::{Observation, Tokenizer};
 use crate::train::{action_loss, ActionBatch};
+use aerodpo_core::DirectionHint;
 use candle_core::{DType, Device, Tensor, Var};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -101,6 +102,19 @@ pub struct SftOptions {
     /// labels in poses the expert never lands from.
     #[serde(default)]
     pub relabelled_land_repeat: Option<usize>,
+    /// Leave out relabelled samples (`perturbed`: learner, near-target and
+    /// perturbed states) closer than this to the target (3-D, from the recorded
+    /// target offset; samples without one are kept), m. 0: keep all. A learner's
+    /// flight then corrects its moves far from the target without moving the
+    /// stop, which stays the expert's own landings.
+    #[serde(default)]
+    pub relabelled_min_target_m: f32,
+    /// Keep only the stops recorded with one of these hints (`None`: all). At
+    /// the target the hint points anywhere: an expert passing just beside it
+    /// lands with a rear hint, and a hint rare among the moves then predicts a
+    /// stop (a policy lands at its first step when the target is behind it).
+    #[serde(default)]
+    pub stop_hints: Option<Vec<DirectionHint>>,
 }
 
 fn one() -> usize {
@@ -132,6 +146,8 @@ impl Default for SftOptions {
             text_first: false,
             balance_hints: false,
             relabelled_land_repeat: None,
+            relabelled_min_target_m: 0.0,
+            stop_hints: None,
         }
     }
 }
@@ -166,6 +182,12 @@ impl SftOptions {
         }
         if !(self.stop_probe >= 0.0 && self.stop_probe.is_finite()) {
             return bad("--stop-probe must be a finite weight ≥ 0");
+        }
+        if self.stop_hints.as_ref().is_some_and(|h| h.is_empty()) {
+            return bad("--stop-hints needs at least one hint (a policy that never stops cannot succeed)");
+        }
+        if !(self.relabelled_min_target_m >= 0.0 && self.relabelled_min_target_m.is_finite()) {
+            return bad("--relabelled-min-target must be a finite distance ≥ 0");
         }
         if self.text_first && self.stop_probe > 0.0 {
             return bad("--stop-probe is not available with --text-first");
@@ -414,7 +436,17 @@ impl StopProbe {
 }
 
 /// Splits samples into (train, validation) by route (see [`SftOptions::val_every_route`]).
-pub fn split_samples(samples: Vec<Sample>, o: &SftOptions) -> (Vec<Sample>, Vec<Sample>) {
+pub fn split_samples(mut samples: Vec<Sample>, o: &SftOptions) -> (Vec<Sample>, Vec<Sample>) {
+    if o.relabelled_min_target_m > 0.0 {
+        let before = samples.len();
+        samples.retain(|s| !s.perturbed || s.target_distance_m().is_none_or(|d| d >= o.relabelled_min_target_m));
+        tracing::info!(before, after = samples.len(), "relabelled samples near the target left out");
+    }
+    if let Some(keep) = &o.stop_hints {
+        let before = samples.len();
+        samples.retain(|s| !s.is_landing() || keep.contains(&s.hint));
+        tracing::info!(before, after = samples.len(), "stops with other hints left out");
+    }
     let n = o.val_every_route;
     let (mut val, train): (Vec<Sample>, Vec<Sample>) = samples.into_iter().partition(|s| n > 0 && s.route % n == n - 1);
     // Validation on the expert's own states only, a fixed spread-out subset.
@@ -1040,6 +1072,59 @@ mod tests {
         let (train, _) = split_samples(data, &o2);
         let stops = |p: bool| train.iter().filter(|s| s.action.ends_with("LAND") && s.perturbed == p).count();
         assert_eq!((stops(false), stops(true)), (4, 1));
+    }
+
+    #[test]
+    fn relabelled_samples_near_the_target_can_be_left_out() {
+        let at = |perturbed: bool, frd: Option<[f32; 3]>, action: &str| Sample {
+            perturbed,
+            target_frd_m: frd,
+            ..labelled(0, aerodpo_core::DirectionHint::StraightAhead, action)
+        };
+        let data = vec![
+            at(false, Some([3.0, 0.0, 4.0]), "00 49 49 LAND"), // the expert's own landing, 5 m: kept
+            at(true, Some([3.0, 0.0, 4.0]), "00 49 49 LAND"),  // relabelled, 5 m: out
+            at(true, Some([0.0, 24.0, 7.0]), "40 49 49"),      // relabelled, 25 m: kept (not closer)
+            at(true, Some([20.0, 0.0, 0.0]), "40 49 49"),      // relabelled, 20 m: out
+            at(true, None, "00 49 49 LAND"),                   // no recorded offset: kept
+        ];
+        let o = SftOptions { val_every_route: 0, relabelled_min_target_m: 25.0, ..Default::default() };
+        let (train, _) = split_samples(data.clone(), &o);
+        let kept: Vec<_> = train.iter().map(|s| (s.perturbed, s.target_distance_m())).collect();
+        assert_eq!(kept, vec![(false, Some(5.0)), (true, Some(25.0)), (true, None)]);
+        let (all, _) = split_samples(data, &SftOptions { relabelled_min_target_m: 0.0, ..o.clone() });
+        assert_eq!(all.len(), 5);
+        let bad = SftOptions { relabelled_min_target_m: f32::NAN, ..o };
+        assert!(bad.validate().unwrap_err().to_string().contains("--relabelled-min-target"));
+    }
+
+    #[test]
+    fn stops_with_other_hints_can_be_left_out() {
+        use aerodpo_core::DirectionHint::{ForwardLeft, RightRear, StraightAhead};
+        let mk = |hint, action: &str| labelled(0, hint, action);
+        let data = vec![
+            mk(StraightAhead, "00 49 49 LAND"),
+            mk(RightRear, "00 49 49 LAND"),
+            mk(RightRear, "00 49 98"),
+            mk(ForwardLeft, "00 49 49 LAND"),
+        ];
+        let keep = Some(vec![StraightAhead, ForwardLeft]);
+        let o = SftOptions { val_every_route: 0, stop_hints: keep, land_repeat: 2, ..Default::default() };
+        let (train, _) = split_samples(data, &o);
+        let got: Vec<_> = train.iter().map(|s| (s.hint, s.is_landing())).collect();
+        // The right-rear stop is gone (its move stays); the kept stops are repeated.
+        assert_eq!(
+            got,
+            vec![
+                (StraightAhead, true),
+                (RightRear, false),
+                (ForwardLeft, true),
+                (StraightAhead, true),
+                (ForwardLeft, true)
+            ]
+        );
+        let none = SftOptions { stop_hints: Some(vec![]), ..o };
+        assert!(none.validate().unwrap_err().to_string().contains("--stop-hints"));
     }
 
     #[test]

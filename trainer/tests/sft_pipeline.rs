@@ -457,3 +457,37 @@ fn the_reactive_teacher_labels_turns_by_the_hint_and_pins_its_directory() {
     assert!(matches!(demos::record(&a, &opts(2, 3), |_| {}), Err(DataError::OptionsMismatch { .. })));
     assert!("reactive".parse::<demos::Teacher>().is_ok() && "astar".parse::<demos::Teacher>().is_err());
 }
+
+#[test]
+fn start_headings_are_the_teachers_turns_at_the_start_and_leave_the_flight_alone() {
+    let t = tempfile::tempdir().unwrap();
+    let base = DemoOptions { teacher: demos::Teacher::Reactive, ..opts(2, 3) };
+    let o = DemoOptions { start_headings: 6, ..base.clone() };
+    let with = demos::record_route(&Catalog::new(), &o, 1).unwrap();
+    let without = demos::record_route(&Catalog::new(), &base, 1).unwrap();
+    // The start states come first, then exactly the flight recorded without them.
+    let (start, flight) = with.split_at(6);
+    assert_eq!(flight, &without[..]);
+    let d0 = start[0].target_distance_m().unwrap();
+    let mut hints = std::collections::BTreeSet::new();
+    for x in start {
+        assert!(x.perturbed && x.step == 0, "relabelled start states");
+        assert!((x.target_distance_m().unwrap() - d0).abs() < 1e-3, "same position, other headings");
+        let turn = aerodpo_sim::ReactiveExpert::hint_turn(x.hint);
+        if turn != 0.0 {
+            let want = aerodpo_core::Action { forward_m: 0.0, down_m: 0.0, yaw_rad: turn };
+            assert_eq!(x.action, aerodpo_core::Decision::from_action(&want, false).unwrap().to_string());
+        }
+        assert!(!x.is_landing(), "the start is far from the target");
+        hints.insert(x.hint.name());
+    }
+    assert!(hints.len() >= 3, "random headings give several hints: {hints:?}");
+    // Alone (no flight), and deterministic for a seed.
+    let a = t.path().join("a");
+    let only = DemoOptions { flight: demos::Flight::None, ..o.clone() };
+    let s = demos::record(&a, &only, |_| {}).unwrap();
+    assert_eq!((s.samples, s.perturbed, s.stops), (2 * 6, 2 * 6, 0));
+    assert_eq!(demos::read_dir(&a).unwrap()[6..], start[..]);
+    let none = DemoOptions { start_headings: 0, ..only };
+    assert!(matches!(demos::record(&t.path().join("b"), &none, |_| {}), Err(DataError::Options(_))));
+}

@@ -209,6 +209,11 @@ enum Cmd {
         /// turns and a local field over the geometry ahead: what a policy can see).
         #[arg(long, default_value = "planner")]
         teacher: demos::Teacher,
+        /// Extra states per route at the start position, turned to seeded random
+        /// headings and labelled by the teacher: a start with the target behind
+        /// looks like a state just past it, where the expert lands.
+        #[arg(long, default_value_t = 0)]
+        start_headings: u32,
         /// Print a JSON summary on stdout.
         #[arg(long)]
         json: bool,
@@ -303,6 +308,17 @@ enum Cmd {
         /// states); default: the same as --land-repeat.
         #[arg(long)]
         relabelled_land_repeat: Option<usize>,
+        /// Leave out relabelled samples (learner, near-target and perturbed
+        /// states) closer than this to the target, m (0: keep all): a learner's
+        /// flight then corrects the moves without moving the stop.
+        #[arg(long, default_value_t = 0.0)]
+        relabelled_min_target: f32,
+        /// Keep only the stops recorded with one of these direction hints
+        /// (comma-separated: straight-ahead, forward-right, right, right-rear,
+        /// forward-left, left, left-rear, here; default: all). At the target the
+        /// hint points anywhere, and a hint rare among the moves then predicts a stop.
+        #[arg(long, value_delimiter = ',')]
+        stop_hints: Option<Vec<aerodpo_core::DirectionHint>>,
         /// Storage of the exported GGUF matrices: f32 or f16.
         #[arg(long, default_value = "f16")]
         dtype: ExportDType,
@@ -600,6 +616,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             near_target_max,
             land_radius,
             teacher,
+            start_headings,
             json,
         } => {
             let split: Split = split.parse()?;
@@ -632,6 +649,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 near_target_max_m: near_target_max,
                 land_radius_m: land_radius,
                 teacher,
+                start_headings,
             };
             let bar = progress(routes as u64, "demos");
             let l = pilot.as_mut().map(|p| p as &mut dyn Pilot);
@@ -676,6 +694,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             text_first,
             balance_hints,
             relabelled_land_repeat,
+            relabelled_min_target,
+            stop_hints,
             dtype,
             json,
         } => {
@@ -712,6 +732,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 text_first,
                 balance_hints,
                 relabelled_land_repeat,
+                relabelled_min_target_m: relabelled_min_target,
+                stop_hints,
                 ..Default::default()
             };
             let bar = progress(steps, "sft");
