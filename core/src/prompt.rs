@@ -138,9 +138,7 @@ impl DirectionHint {
             DirectionHint::Here => "",
         }
     }
-}
 
-impl DirectionHint {
     /// The hint's name on command lines and in reports: `straight-ahead`,
     /// `forward-right`, `right`, `right-rear`, `forward-left`, `left`,
     /// `left-rear` or `here`.

@@ -18,7 +18,7 @@ fn main() -> anyhow::Result<()> {
         // [expert stops, relabelled stops, expert moves, relabelled moves] per hint.
         let mut n = [[0usize; 4]; DirectionHint::ALL.len()];
         for s in &samples {
-            let i = DirectionHint::ALL.iter().position(|&h| h == s.hint).unwrap_or(0);
+            let i = usize::from(demos::hint_index(s.hint));
             n[i][usize::from(!s.is_landing()) * 2 + usize::from(s.perturbed)] += 1;
         }
         println!("{d}: {} samples", samples.len());

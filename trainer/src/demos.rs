@@ -340,7 +340,7 @@ pub fn schema() -> Schema {
 }
 
 /// The index of `h` in [`DirectionHint::ALL`] (the `hint` column).
-pub(crate) fn hint_index(h: DirectionHint) -> u8 {
+pub fn hint_index(h: DirectionHint) -> u8 {
     DirectionHint::ALL.iter().position(|&x| x == h).unwrap_or(0) as u8
 }
 
@@ -554,48 +554,44 @@ pub fn record_route_with<'p>(
         });
         Ok(())
     };
-    if opts.near_target > 0 {
-        let start = ep.snapshot();
-        let target = ep.route().target;
-        for _ in 0..opts.near_target {
-            let r = near_rng.gen_range(0.0..=opts.near_target_max_m);
-            let bearing = near_rng.gen_range(-std::f32::consts::PI..std::f32::consts::PI);
-            let above = near_rng.gen_range(3.0..=12.0);
-            // Half the poses look roughly at the target (as when arriving), half anywhere.
-            let look = if near_rng.gen_bool(0.5) {
-                near_rng.gen_range(-0.6..=0.6)
-            } else {
-                near_rng.gen_range(-std::f32::consts::PI..std::f32::consts::PI)
-            };
-            let at = Ned {
-                north: target.north - r * bearing.cos(),
-                east: target.east - r * bearing.sin(),
-                down: target.down - above,
-            };
-            let pose = ep.pose();
-            let yaw = aerodpo_core::wrap_angle(bearing + look - pose.yaw_rad);
-            if ep.perturb(at - pose.position, yaw).is_ok() {
-                // A fresh expert plans from this pose.
-                let mut e2 = Labeller::new(opts.teacher);
-                let d = label(&mut e2, &ep, opts).map_err(|e| err(format!("expert near the target: {e:#}")))?;
-                push(&ep, &d, true, &mut rgb)?;
-            }
-            ep.restore(&start).map_err(|e| err(e.to_string()))?;
+    // Relabelled states beside the flight (near-target, start headings): the
+    // vehicle moved from its start by (offset, yaw) and labelled by a fresh
+    // teacher, which plans from that pose; then put back. A refused pose
+    // records nothing.
+    let start = ep.snapshot();
+    let mut relabel_moved = |ep: &mut Episode, offset: Ned, yaw: f32, what: &str| -> Result<(), DataError> {
+        if ep.perturb(offset, yaw).is_ok() {
+            let mut e2 = Labeller::new(opts.teacher);
+            let d = label(&mut e2, ep, opts).map_err(|e| err(format!("expert {what}: {e:#}")))?;
+            push(ep, &d, true, &mut rgb)?;
         }
+        ep.restore(&start).map_err(|e| err(e.to_string()))
+    };
+    let target = ep.route().target;
+    for _ in 0..opts.near_target {
+        let r = near_rng.gen_range(0.0..=opts.near_target_max_m);
+        let bearing = near_rng.gen_range(-std::f32::consts::PI..std::f32::consts::PI);
+        let above = near_rng.gen_range(3.0..=12.0);
+        // Half the poses look roughly at the target (as when arriving), half anywhere.
+        let look = if near_rng.gen_bool(0.5) {
+            near_rng.gen_range(-0.6..=0.6)
+        } else {
+            near_rng.gen_range(-std::f32::consts::PI..std::f32::consts::PI)
+        };
+        let at = Ned {
+            north: target.north - r * bearing.cos(),
+            east: target.east - r * bearing.sin(),
+            down: target.down - above,
+        };
+        let pose = ep.pose();
+        let yaw = aerodpo_core::wrap_angle(bearing + look - pose.yaw_rad);
+        relabel_moved(&mut ep, at - pose.position, yaw, "near the target")?;
     }
-    if opts.start_headings > 0 {
-        // Their own stream too: the flight's samples stay the same.
-        let mut start_rng = ChaCha8Rng::seed_from_u64(route_seed ^ 0x7374_6172_7468_6467);
-        let start = ep.snapshot();
-        for _ in 0..opts.start_headings {
-            let yaw = start_rng.gen_range(-std::f32::consts::PI..std::f32::consts::PI);
-            if ep.perturb(Ned { north: 0.0, east: 0.0, down: 0.0 }, yaw).is_ok() {
-                let mut e2 = Labeller::new(opts.teacher);
-                let d = label(&mut e2, &ep, opts).map_err(|e| err(format!("expert at the start: {e:#}")))?;
-                push(&ep, &d, true, &mut rgb)?;
-            }
-            ep.restore(&start).map_err(|e| err(e.to_string()))?;
-        }
+    // Their own stream too: the flight's samples stay the same.
+    let mut start_rng = ChaCha8Rng::seed_from_u64(route_seed ^ 0x7374_6172_7468_6467);
+    for _ in 0..opts.start_headings {
+        let yaw = start_rng.gen_range(-std::f32::consts::PI..std::f32::consts::PI);
+        relabel_moved(&mut ep, Ned::ZERO, yaw, "at the start")?;
     }
     let mut learner = match (opts.flight, learner) {
         (Flight::None, _) => return Ok(out),
