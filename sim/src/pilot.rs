@@ -210,10 +210,99 @@ const REACTIVE_CEILING_M: f32 = crate::episode::MAX_ALTITUDE_M - 10.0;
 /// what a policy can see, unlike the [`Expert`]'s global detours. Its stop
 /// still needs the privileged distance. It is also the synthesiser of preferred
 /// actions a potential-field correction needs.
+///
+/// **Look-ahead** ([`ReactiveExpert::with_lookahead`], off by default): each
+/// candidate is also charged for an obstacle on the straight line that
+/// continues it, level, up to `lookahead_m` beyond its end (never past the
+/// goal), the more the nearer the contact. Without it the expert climbs or
+/// steers only once the next 5 m are blocked — one labelled step per obstacle,
+/// which a student one step late crashes through; with it the avoidance starts
+/// while the obstacle fills the front view and spans several steps.
+///
+/// **Overhead landing** ([`ReactiveExpert::with_overhead_landing`], off by
+/// default): it also has pure vertical moves towards the goal, and lands only
+/// once within `radius_m` of the target horizontally (and [`EXPERT_LAND_RADIUS_M`]
+/// in 3-D): it stops over the target, which then fills the down view, instead of
+/// wherever the landing radius is first crossed — arriving, with the target
+/// ahead, or just after passing it, with the target behind.
 #[derive(Debug, Default, Clone, Copy)]
-pub struct ReactiveExpert;
+pub struct ReactiveExpert {
+    lookahead_m: f32,
+    overhead_m: f32,
+}
+
+/// Penalty of a look-ahead contact at the candidate's end (falls linearly to 0
+/// at the look-ahead's end), in metres of progress.
+const LOOKAHEAD_PENALTY_M: f32 = 4.0;
 
 impl ReactiveExpert {
+    /// The expert without look-ahead (what `ReactiveExpert::default()` is).
+    pub const fn new() -> Self {
+        ReactiveExpert { lookahead_m: 0.0, overhead_m: 0.0 }
+    }
+
+    /// The expert with a look-ahead of `lookahead_m` (finite, ≥ 0; 0 turns it off).
+    pub fn with_lookahead(lookahead_m: f32) -> Result<Self, String> {
+        if !(lookahead_m.is_finite() && lookahead_m >= 0.0) {
+            return Err(format!("the look-ahead must be a finite, non-negative number of metres, got {lookahead_m}"));
+        }
+        Ok(ReactiveExpert { lookahead_m, overhead_m: 0.0 })
+    }
+
+    /// This expert landing only within `radius_m` of the target horizontally
+    /// (finite, ≥ 0; 0: off, the plain landing radius).
+    pub fn with_overhead_landing(self, radius_m: f32) -> Result<Self, String> {
+        if !(radius_m.is_finite() && radius_m >= 0.0) {
+            return Err(format!(
+                "the overhead landing radius must be a finite, non-negative number of metres, got {radius_m}"
+            ));
+        }
+        Ok(ReactiveExpert { overhead_m: radius_m, ..self })
+    }
+
+    /// The overhead landing radius, m (0: off).
+    pub const fn overhead_landing_m(&self) -> f32 {
+        self.overhead_m
+    }
+
+    fn lands(&self, ep: &Episode) -> bool {
+        if ep.distance_to_target() > EXPERT_LAND_RADIUS_M {
+            return false;
+        }
+        self.overhead_m <= 0.0 || (ep.route().target - ep.pose().position).horizontal_norm() <= self.overhead_m
+    }
+
+    /// The look-ahead distance, m (0: off).
+    pub const fn lookahead_m(&self) -> f32 {
+        self.lookahead_m
+    }
+
+    /// The look-ahead charge of a candidate ending at `end` with `heading`: 0 when
+    /// the level line beyond it (up to the look-ahead, stopping 3 m short of the
+    /// goal horizontally) is free, up to [`LOOKAHEAD_PENALTY_M`] for a contact at `end`.
+    fn lookahead_cost(
+        &self,
+        world: &crate::World,
+        objects: &[crate::geometry::Primitive],
+        end: V3,
+        heading: f32,
+        goal: V3,
+    ) -> f32 {
+        if self.lookahead_m <= 0.0 {
+            return 0.0;
+        }
+        let to_goal = ((goal.x - end.x).powi(2) + (goal.y - end.y).powi(2)).sqrt();
+        let len = self.lookahead_m.min(to_goal - 3.0);
+        if len <= 0.5 {
+            return 0.0;
+        }
+        let far = end + V3::new(len * heading.cos(), len * heading.sin(), 0.0);
+        match world.sweep(end, far, REACTIVE_SWEEP_RADIUS_M, objects) {
+            Some(c) => LOOKAHEAD_PENALTY_M * (1.0 - c.fraction.clamp(0.0, 1.0)) * len / self.lookahead_m,
+            None => 0.0,
+        }
+    }
+
     /// The turn in place that answers `hint`, rad (0 for straight ahead / here).
     pub const fn hint_turn(hint: DirectionHint) -> f32 {
         match hint {
@@ -232,7 +321,7 @@ impl Pilot for ReactiveExpert {
     }
 
     fn decide(&mut self, ep: &Episode) -> anyhow::Result<Decision> {
-        if ep.distance_to_target() <= EXPERT_LAND_RADIUS_M {
+        if self.lands(ep) {
             return Ok(LAND);
         }
         let pose = ep.pose();
@@ -252,8 +341,14 @@ impl Pilot for ReactiveExpert {
         for steer in [0.0f32, -0.1, 0.1, -0.2, 0.2] {
             let yaw = (bearing + steer).clamp(-limit, limit);
             let heading = pose.yaw_rad + yaw;
-            for forward in [5.0f32, 3.5, 2.0, 1.0] {
-                for up in [track_up * (forward / 5.0).max(0.4), 0.0, 2.5, 5.0] {
+            let vertical: &[f32] =
+                if self.overhead_m > 0.0 { &[5.0, 3.5, 2.0, 1.0, 0.0] } else { &[5.0, 3.5, 2.0, 1.0] };
+            for &forward in vertical {
+                let track = if forward == 0.0 { track_up } else { track_up * (forward / 5.0).max(0.4) };
+                for up in [track, 0.0, 2.5, 5.0] {
+                    if forward == 0.0 && up == 0.0 {
+                        continue;
+                    }
                     let end = p + V3::new(forward * heading.cos(), forward * heading.sin(), up);
                     if world.sweep(p, end, REACTIVE_SWEEP_RADIUS_M, objects).is_some() {
                         continue;
@@ -263,7 +358,8 @@ impl Pilot for ReactiveExpert {
                         - (goal - end).length()
                         - 2.0 * (REACTIVE_CLEARANCE_M - clearance).max(0.0).powi(2)
                         - 0.15 * up.max(0.0)
-                        - 0.5 * steer.abs();
+                        - 0.5 * steer.abs()
+                        - self.lookahead_cost(world, objects, end, heading, goal);
                     if best.as_ref().is_none_or(|(s, _)| score > *s) {
                         best = Some((score, Action { forward_m: forward, down_m: -up, yaw_rad: yaw }));
                     }
@@ -336,6 +432,59 @@ impl Pilot for OracleStop<'_> {
         if d.is_stop() {
             self.suppressed += 1;
             return Ok(HOVER);
+        }
+        Ok(d)
+    }
+}
+
+/// A diagnostic, not a pilot to ship: another pilot whose moves are, with a
+/// seeded probability, replaced by a fixed decision — by default
+/// [`Lapses::CRUISE`], the 5 m level move a behaviour-cloned student answers
+/// with when unsure. Stops are left alone. How often a teacher's flight still
+/// crashes through such lapses says how much margin its avoidance leaves a
+/// student that copies it a step late.
+pub struct Lapses<'a> {
+    inner: &'a mut dyn Pilot,
+    p: f64,
+    instead: Decision,
+    rng: rand_chacha::ChaCha8Rng,
+    name: String,
+    /// Moves replaced so far.
+    pub replaced: u64,
+}
+
+impl<'a> Lapses<'a> {
+    /// 5 m forward, level, straight: `98 49 49`.
+    pub const CRUISE: Decision = Decision { bins: ActionBins { forward: 98, down: 49, yaw: 49 }, land: false };
+
+    /// `inner` with a share `p` (0..=1) of its moves replaced by `instead`, drawn
+    /// from a ChaCha stream seeded with `seed`.
+    pub fn new(inner: &'a mut dyn Pilot, p: f64, instead: Decision, seed: u64) -> Result<Self, String> {
+        if !(0.0..=1.0).contains(&p) {
+            return Err(format!("the lapse probability must be within 0..=1, got {p}"));
+        }
+        if instead.is_stop() {
+            return Err("a lapse replaces a move by another move, not by a stop".into());
+        }
+        let name = format!("{}+lapses({p})", inner.name());
+        Ok(Lapses { inner, p, instead, rng: rand::SeedableRng::seed_from_u64(seed), name, replaced: 0 })
+    }
+}
+
+impl Pilot for Lapses<'_> {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn reset(&mut self, episode: &Episode) {
+        self.inner.reset(episode);
+    }
+
+    fn decide(&mut self, ep: &Episode) -> anyhow::Result<Decision> {
+        let d = self.inner.decide(ep)?;
+        if !d.is_stop() && rand::Rng::gen_bool(&mut self.rng, self.p) {
+            self.replaced += 1;
+            return Ok(self.instead);
         }
         Ok(d)
     }

@@ -127,7 +127,7 @@ fn the_reactive_expert_flies_without_collision_and_turns_by_the_hint_alone() {
         for i in 0..8 {
             let route = cat.route(split, i).unwrap();
             let mut ep = Episode::new(cat.world(route.map), route.clone());
-            let mut pilot = ReactiveExpert;
+            let mut pilot = ReactiveExpert::new();
             while !ep.is_done() {
                 let d = pilot.decide(&ep).unwrap();
                 assert_eq!(pilot.decide(&ep).unwrap(), d, "a function of the state");
@@ -155,10 +155,77 @@ fn the_reactive_expert_flies_without_collision_and_turns_by_the_hint_alone() {
     let route = cat.route(Split::Seen, 11).unwrap();
     let mut ep = Episode::new(cat.world(route.map), route);
     for _ in 0..4 {
-        let d = ReactiveExpert.decide(&ep).unwrap();
+        let d = ReactiveExpert::new().decide(&ep).unwrap();
         ep.step(&d);
     }
     ep.perturb(Ned::new(3.0, -4.0, -2.0), 2.0).unwrap();
-    let r = aerodpo_sim::metrics::fly_episode(&mut ep, &mut ReactiveExpert).unwrap();
+    let r = aerodpo_sim::metrics::fly_episode(&mut ep, &mut ReactiveExpert::new()).unwrap();
     assert_eq!(r.end, Some(EndReason::Success), "{r:?}");
+}
+
+#[test]
+fn the_reactive_experts_look_ahead_leaves_a_late_student_room() {
+    let cat = Catalog::new();
+    let crashes = |lookahead: f32, lapse: f64| {
+        let mut expert = ReactiveExpert::with_lookahead(lookahead).unwrap();
+        let mut pilot = aerodpo_sim::Lapses::new(&mut expert, lapse, aerodpo_sim::Lapses::CRUISE, 7).unwrap();
+        let (report, _) = evaluate(&cat, Split::Seen, 60, &mut pilot, |_, _| {}).unwrap();
+        (report, pilot.replaced)
+    };
+    // Without lapses the look-ahead flies as cleanly as the plain expert.
+    let (clean, replaced) = crashes(15.0, 0.0);
+    assert_eq!(replaced, 0);
+    assert_eq!(clean.cr, 0.0, "{clean:?}");
+    assert!(clean.sr >= 0.95, "{clean:?}");
+    // One move in five replaced by a blind 5 m cruise: the plain expert, which
+    // avoids only once the next 5 m are blocked, crashes through far more often.
+    let (plain, r0) = crashes(0.0, 0.2);
+    let (ahead, r1) = crashes(15.0, 0.2);
+    assert!(r0 > 100 && r1 > 100, "lapses drawn: {r0}, {r1}");
+    assert!(plain.cr >= 0.2, "lapses hurt the plain expert: {plain:?}");
+    assert!(ahead.cr <= 0.7 * plain.cr, "look-ahead {ahead:?} vs plain {plain:?}");
+}
+
+#[test]
+fn bad_look_aheads_and_lapse_probabilities_are_refused() {
+    for bad in [-1.0, f32::NAN, f32::INFINITY] {
+        let e = ReactiveExpert::with_lookahead(bad).unwrap_err();
+        assert!(e.contains("look-ahead"), "{e}");
+    }
+    assert_eq!(ReactiveExpert::with_lookahead(12.0).unwrap().lookahead_m(), 12.0);
+    assert_eq!(ReactiveExpert::default().lookahead_m(), 0.0);
+    let mut expert = ReactiveExpert::new();
+    let e = aerodpo_sim::Lapses::new(&mut expert, 1.5, aerodpo_sim::Lapses::CRUISE, 0).err().unwrap();
+    assert!(e.contains("0..=1"), "{e}");
+    assert!(aerodpo_sim::Lapses::new(&mut expert, 0.1, aerodpo_sim::LAND, 0).is_err());
+}
+
+#[test]
+fn the_overhead_landing_stops_over_the_target() {
+    let cat = Catalog::new();
+    let mut landed = 0;
+    for i in 0..12 {
+        let route = cat.route(Split::Seen, i).unwrap();
+        let mut ep = Episode::new(cat.world(route.map), route.clone());
+        let mut pilot = ReactiveExpert::with_lookahead(15.0).unwrap().with_overhead_landing(3.0).unwrap();
+        while !ep.is_done() {
+            let d = pilot.decide(&ep).unwrap();
+            let horizontal = (route.target - ep.pose().position).horizontal_norm();
+            if d.is_stop() {
+                assert!(horizontal <= 3.0 && ep.distance_to_target() <= EXPERT_LAND_RADIUS_M, "route {i}");
+                landed += 1;
+            }
+            // The plain expert would land wherever it first comes within 8 m.
+            if ep.distance_to_target() <= EXPERT_LAND_RADIUS_M && horizontal > 3.0 {
+                assert!(!d.is_stop());
+                assert!(ReactiveExpert::new().decide(&ep).unwrap().is_stop());
+            }
+            ep.step(&d);
+        }
+        assert_ne!(ep.result().end, Some(EndReason::Collision), "route {i}");
+    }
+    assert!(landed >= 11, "{landed} of 12 routes landed");
+    let e = ReactiveExpert::new().with_overhead_landing(f32::NAN).unwrap_err();
+    assert!(e.contains("overhead"), "{e}");
+    assert_eq!(ReactiveExpert::new().with_overhead_landing(3.0).unwrap().overhead_landing_m(), 3.0);
 }

@@ -19,7 +19,7 @@ fn main() -> anyhow::Result<()> {
         while !ep.is_done() {
             let d = pilot.decide(&ep)?;
             if d.is_stop() && ep.distance_to_target() > aerodpo_core::SUCCESS_RADIUS_M {
-                let t = ReactiveExpert.decide(&ep)?;
+                let t = ReactiveExpert::new().decide(&ep)?;
                 println!(
                     "route {i} step {} model {:?} teacher {} hint {:?} distance {:.1} m altitude {:.1} m",
                     ep.steps(),

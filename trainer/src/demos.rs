@@ -166,6 +166,13 @@ pub struct DemoOptions {
     /// labelled by the teacher (see the module docs).
     #[serde(default)]
     pub start_headings: u32,
+    /// The reactive teacher's look-ahead, m (0: off; see [`ReactiveExpert::with_lookahead`]).
+    #[serde(default)]
+    pub lookahead_m: f32,
+    /// The reactive teacher lands only this close to the target horizontally, m
+    /// (0: off; see [`ReactiveExpert::with_overhead_landing`]).
+    #[serde(default)]
+    pub overhead_landing_m: f32,
 }
 
 /// The privileged pilot whose decisions are the labels.
@@ -190,6 +197,12 @@ impl std::str::FromStr for Teacher {
     }
 }
 
+/// The reactive teacher of `opts` (its look-ahead and overhead landing radius).
+fn reactive_teacher(opts: &DemoOptions) -> Result<ReactiveExpert, String> {
+    let e = ReactiveExpert::with_lookahead(opts.lookahead_m).map_err(|e| format!("--lookahead: {e}"))?;
+    e.with_overhead_landing(opts.overhead_landing_m).map_err(|e| format!("--overhead-landing: {e}"))
+}
+
 /// A [`Teacher`] as a pilot (cloned for the relabelled states).
 #[derive(Debug, Clone)]
 enum Labeller {
@@ -198,10 +211,11 @@ enum Labeller {
 }
 
 impl Labeller {
-    fn new(t: Teacher) -> Self {
-        match t {
+    /// The teacher of `opts` (options already checked by [`record_with`]).
+    fn new(opts: &DemoOptions) -> Self {
+        match opts.teacher {
             Teacher::Planner => Labeller::Planner(Expert::new()),
-            Teacher::Reactive => Labeller::Reactive(ReactiveExpert),
+            Teacher::Reactive => Labeller::Reactive(reactive_teacher(opts).unwrap_or_default()),
         }
     }
 
@@ -266,6 +280,8 @@ impl Default for DemoOptions {
             land_radius_m: default_land_radius(),
             teacher: Teacher::Planner,
             start_headings: 0,
+            lookahead_m: 0.0,
+            overhead_landing_m: 0.0,
         }
     }
 }
@@ -528,7 +544,7 @@ pub fn record_route_with<'p>(
     let err = |m: String| DataError::Route { split: opts.split, route: index, message: m };
     let route = catalog.route(opts.split, index).map_err(|e| err(e.to_string()))?;
     let mut ep = Episode::new(catalog.world(route.map), route);
-    let mut expert = Labeller::new(opts.teacher);
+    let mut expert = Labeller::new(opts);
     expert.pilot().reset(&ep);
     // One stream per route: shards are independent of each other and of order.
     let route_seed = opts.seed ^ (index as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
@@ -561,7 +577,7 @@ pub fn record_route_with<'p>(
     let start = ep.snapshot();
     let mut relabel_moved = |ep: &mut Episode, offset: Ned, yaw: f32, what: &str| -> Result<(), DataError> {
         if ep.perturb(offset, yaw).is_ok() {
-            let mut e2 = Labeller::new(opts.teacher);
+            let mut e2 = Labeller::new(opts);
             let d = label(&mut e2, ep, opts).map_err(|e| err(format!("expert {what}: {e:#}")))?;
             push(ep, &d, true, &mut rgb)?;
         }
@@ -687,6 +703,12 @@ pub fn record_with<'p>(
     let finite_non_negative = |x: f32| x.is_finite() && x >= 0.0;
     if !finite_non_negative(opts.land_radius_m) || !finite_non_negative(opts.near_target_max_m) {
         return Err(DataError::Options("--land-radius and --near-target-max must be finite and ≥ 0".into()));
+    }
+    reactive_teacher(opts).map_err(DataError::Options)?;
+    if (opts.lookahead_m > 0.0 || opts.overhead_landing_m > 0.0) && opts.teacher != Teacher::Reactive {
+        return Err(DataError::Options(
+            "--lookahead and --overhead-landing are the reactive teacher's: give them with --teacher reactive".into(),
+        ));
     }
     if opts.routes == 0 || opts.shard_routes == 0 {
         return Err(DataError::Options("--routes and --shard-routes must be at least 1".into()));

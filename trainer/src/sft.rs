@@ -115,6 +115,24 @@ pub struct SftOptions {
     /// stop (a policy lands at its first step when the target is behind it).
     #[serde(default)]
     pub stop_hints: Option<Vec<DirectionHint>>,
+    /// Each training move that climbs at least [`CLIMB_REPEAT_MIN_M`] is used
+    /// this many times per epoch (1: once). A cloned policy answers the state
+    /// before an obstacle with the common level cruise: its crashes are climbs it
+    /// did not take.
+    #[serde(default = "one")]
+    pub climb_repeat: usize,
+}
+
+/// The climb (m) from which a move counts for [`SftOptions::climb_repeat`].
+pub const CLIMB_REPEAT_MIN_M: f32 = 1.0;
+
+/// Whether a sample's action is a move climbing at least [`CLIMB_REPEAT_MIN_M`]
+/// (a stop or an unparsable action is not).
+pub fn is_climb(s: &Sample) -> bool {
+    match aerodpo_core::Decision::parse(&s.action) {
+        Ok(d) => !d.is_stop() && d.action().climb_m() >= CLIMB_REPEAT_MIN_M,
+        Err(_) => false,
+    }
 }
 
 fn one() -> usize {
@@ -148,6 +166,7 @@ impl Default for SftOptions {
             relabelled_land_repeat: None,
             relabelled_min_target_m: 0.0,
             stop_hints: None,
+            climb_repeat: 1,
         }
     }
 }
@@ -472,6 +491,16 @@ pub fn split_samples(mut samples: Vec<Sample>, o: &SftOptions) -> (Vec<Sample>, 
             })
             .collect();
         train.extend(extra);
+    }
+    if o.climb_repeat > 1 {
+        let before = train.len();
+        let extra: Vec<Sample> = train
+            .iter()
+            .filter(|s| is_climb(s))
+            .flat_map(|s| std::iter::repeat_n(s.clone(), o.climb_repeat - 1))
+            .collect();
+        train.extend(extra);
+        tracing::info!(before, after = train.len(), "climbing moves repeated");
     }
     if o.balance_hints {
         let before = train.len();
@@ -1051,6 +1080,23 @@ mod tests {
             perturbed: false,
             target_frd_m: None,
         }
+    }
+
+    #[test]
+    fn climbing_moves_are_repeated() {
+        let mk = |action: &str| labelled(0, aerodpo_core::DirectionHint::StraightAhead, action);
+        // Down bins: 00 = 5 m up, 39 ≈ 1 m up, 44 ≈ 0.5 m up, 49 level, 98 = 5 m down.
+        let data = vec![mk("98 00 49"), mk("00 00 49"), mk("98 39 49"), mk("98 44 49"), mk("98 49 49"), mk("98 98 49")];
+        let climbs: Vec<bool> = data.iter().map(is_climb).collect();
+        assert_eq!(climbs, [true, true, true, false, false, false]);
+        assert!(!is_climb(&mk("00 00 49 LAND")) && !is_climb(&mk("not an action")));
+        let o = SftOptions { val_every_route: 0, climb_repeat: 3, ..Default::default() };
+        let (train, _) = split_samples(data.clone(), &o);
+        assert_eq!(train.len(), 6 + 3 * 2);
+        assert_eq!(train.iter().filter(|s| s.action == "98 00 49").count(), 3);
+        assert_eq!(train.iter().filter(|s| s.action == "98 49 49").count(), 1);
+        let (once, _) = split_samples(data, &SftOptions { climb_repeat: 1, ..o });
+        assert_eq!(once.len(), 6);
     }
 
     #[test]

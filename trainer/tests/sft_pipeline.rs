@@ -491,3 +491,37 @@ fn start_headings_are_the_teachers_turns_at_the_start_and_leave_the_flight_alone
     let none = DemoOptions { start_headings: 0, ..only };
     assert!(matches!(demos::record(&t.path().join("b"), &none, |_| {}), Err(DataError::Options(_))));
 }
+
+#[test]
+fn the_look_ahead_and_the_overhead_landing_change_the_reactive_labels_and_are_refused_elsewhere() {
+    let t = tempfile::tempdir().unwrap();
+    let base = DemoOptions { teacher: demos::Teacher::Reactive, perturb_prob: 0.0, ..opts(1, 3) };
+    let ahead = DemoOptions { lookahead_m: 15.0, ..base.clone() };
+    let cat = Catalog::new();
+    let plain = demos::record_route(&cat, &base, 3).unwrap();
+    let early = demos::record_route(&cat, &ahead, 3).unwrap();
+    assert!(plain.last().unwrap().is_landing() && early.last().unwrap().is_landing(), "both land");
+    assert_ne!(plain, early, "the look-ahead flies another path");
+    // A directory keeps its look-ahead.
+    let a = t.path().join("a");
+    demos::record(&a, &ahead, |_| {}).unwrap();
+    assert!(matches!(demos::record(&a, &base, |_| {}), Err(DataError::OptionsMismatch { .. })));
+    // Only the reactive teacher has one, and it is a distance.
+    let planner = DemoOptions { lookahead_m: 15.0, ..opts(1, 3) };
+    let e = demos::record(&t.path().join("p"), &planner, |_| {}).unwrap_err();
+    assert!(matches!(e, DataError::Options(ref m) if m.contains("--lookahead")), "{e}");
+    let nan = DemoOptions { lookahead_m: f32::NAN, ..base.clone() };
+    assert!(matches!(demos::record(&t.path().join("n"), &nan, |_| {}), Err(DataError::Options(_))));
+    // With the overhead landing every stop, the expert's and the relabelled ones,
+    // is over the target.
+    let over = DemoOptions { overhead_landing_m: 3.0, perturb_prob: 0.4, ..ahead };
+    let samples = demos::record_route(&cat, &over, 3).unwrap();
+    let stops: Vec<_> = samples.iter().filter(|s| s.is_landing()).collect();
+    assert!(!stops.is_empty());
+    for s in stops {
+        let [f, r, _] = s.target_frd_m.unwrap();
+        assert!(f.hypot(r) <= 3.0 + 1e-3, "a stop {f} m ahead, {r} m right");
+    }
+    let planner = DemoOptions { overhead_landing_m: 3.0, ..opts(1, 3) };
+    assert!(matches!(demos::record(&t.path().join("q"), &planner, |_| {}), Err(DataError::Options(_))));
+}

@@ -9,7 +9,7 @@ use aerodpo_sim::{
     evaluate_parallel, Catalog, Difficulty, Episode, EpisodeResult, Expert, GreedyDirection, Pilot, ReactiveExpert,
     Split,
 };
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
@@ -73,6 +73,13 @@ enum Cmd {
         /// Write a top-down trajectory PNG per episode into this directory.
         #[arg(long)]
         plot: Option<PathBuf>,
+        /// The reactive expert's look-ahead, m (0: off; only with `--policy reactive`).
+        #[arg(long, default_value_t = 0.0)]
+        lookahead: f32,
+        /// The reactive expert lands only within this horizontal distance of the
+        /// target, over it, m (0: off; only with `--policy reactive`).
+        #[arg(long, default_value_t = 0.0)]
+        overhead_landing: f32,
     },
     /// Fly one route and print each step's decision, pose and observation hash.
     Trace {
@@ -116,11 +123,18 @@ enum PolicyName {
     Reactive,
 }
 
-fn make_pilot(p: PolicyName) -> Box<dyn Pilot + Send> {
+/// The reactive expert's options (look-ahead, overhead landing radius), m.
+fn reactive(lookahead_m: f32, overhead_m: f32) -> Result<ReactiveExpert> {
+    let e = ReactiveExpert::with_lookahead(lookahead_m).map_err(|e| anyhow!("--lookahead: {e}"))?;
+    e.with_overhead_landing(overhead_m).map_err(|e| anyhow!("--overhead-landing: {e}"))
+}
+
+fn make_pilot(p: PolicyName, reactive_opts: (f32, f32)) -> Box<dyn Pilot + Send> {
     match p {
         PolicyName::Expert => Box::new(Expert::new()),
         PolicyName::GreedyDirection => Box::new(GreedyDirection),
-        PolicyName::Reactive => Box::new(ReactiveExpert),
+        // Checked by `fly` before any pilot is made.
+        PolicyName::Reactive => Box::new(reactive(reactive_opts.0, reactive_opts.1).unwrap_or_default()),
     }
 }
 
@@ -171,7 +185,9 @@ fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Splits { json, split } => splits(json, &split),
         Cmd::Render { split, route, size, out, steps } => render(parse_split(&split)?, route, size, &out, steps),
-        Cmd::Fly { policy, split, episodes, json, plot } => fly(policy, parse_split(&split)?, episodes, json, plot),
+        Cmd::Fly { policy, split, episodes, json, plot, lookahead, overhead_landing } => {
+            fly(policy, parse_split(&split)?, episodes, json, plot, (lookahead, overhead_landing))
+        }
         Cmd::Trace { split, route, policy, steps, size, json } => {
             trace(parse_split(&split)?, route, policy, steps, size, json)
         }
@@ -304,22 +320,33 @@ fn render(split: Split, route: u32, size: u32, out: &Path, steps: u32) -> Result
     Ok(())
 }
 
-fn fly(policy: PolicyName, split: Split, episodes: u32, json: bool, plot: Option<PathBuf>) -> Result<()> {
+fn fly(
+    policy: PolicyName,
+    split: Split,
+    episodes: u32,
+    json: bool,
+    plot: Option<PathBuf>,
+    reactive_opts: (f32, f32),
+) -> Result<()> {
     if episodes == 0 {
         bail!("--episodes must be at least 1");
+    }
+    reactive(reactive_opts.0, reactive_opts.1)?;
+    if (reactive_opts.0 > 0.0 || reactive_opts.1 > 0.0) && policy != PolicyName::Reactive {
+        bail!("--lookahead and --overhead-landing are the reactive expert's: give them with --policy reactive");
     }
     if let Some(d) = &plot {
         ensure_dir(d)?;
     }
     let n = episodes.min(split.len());
     let cat = Catalog::new();
-    let pb = bar(n as u64, &format!("{} on {}", make_pilot(policy).name(), split));
+    let pb = bar(n as u64, &format!("{} on {}", make_pilot(policy, reactive_opts).name(), split));
     let plot_errors = Mutex::new(Vec::<String>::new());
     let (report, results) = evaluate_parallel(
         &cat,
         split,
         n,
-        || Boxed(make_pilot(policy)),
+        || Boxed(make_pilot(policy, reactive_opts)),
         |ep, res| {
             pb.inc(1);
             if let Some(dir) = &plot {
@@ -339,7 +366,7 @@ fn fly(policy: PolicyName, split: Split, episodes: u32, json: bool, plot: Option
     } else {
         println!(
             "{} on {} ({} episodes): {}",
-            make_pilot(policy).name(),
+            make_pilot(policy, reactive_opts).name(),
             split,
             report.episodes,
             report.summary_line()
@@ -368,7 +395,7 @@ fn trace(split: Split, route: u32, policy: PolicyName, steps: u32, size: u32, js
     let cat = Catalog::new();
     let r = cat.route(split, route)?;
     let mut ep = Episode::new(cat.world(r.map), r);
-    let mut pilot = make_pilot(policy);
+    let mut pilot = make_pilot(policy, (0.0, 0.0));
     pilot.reset(&ep);
     let layout = FrameLayout::mosaic(size, true)?;
     let mut rgb = vec![0u8; layout.rgb_len()];

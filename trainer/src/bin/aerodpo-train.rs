@@ -214,6 +214,16 @@ enum Cmd {
         /// looks like a state just past it, where the expert lands.
         #[arg(long, default_value_t = 0)]
         start_headings: u32,
+        /// The reactive teacher's look-ahead, m (0: off): it also charges each move
+        /// for an obstacle on the level line beyond it, so it climbs or steers while
+        /// the obstacle is still ahead rather than once the next 5 m are blocked.
+        #[arg(long, default_value_t = 0.0)]
+        lookahead: f32,
+        /// The reactive teacher lands only within this horizontal distance of the
+        /// target, over it (it also has pure vertical moves), m (0: off): its stop
+        /// is then where the target fills the down view.
+        #[arg(long, default_value_t = 0.0)]
+        overhead_landing: f32,
         /// Print a JSON summary on stdout.
         #[arg(long)]
         json: bool,
@@ -313,6 +323,10 @@ enum Cmd {
         /// flight then corrects the moves without moving the stop.
         #[arg(long, default_value_t = 0.0)]
         relabelled_min_target: f32,
+        /// Use every training move that climbs at least 1 m this many times per
+        /// epoch: a cloned policy's crashes are climbs it answered with a level cruise.
+        #[arg(long, default_value_t = 1)]
+        climb_repeat: usize,
         /// Keep only the stops recorded with one of these direction hints
         /// (comma-separated: straight-ahead, forward-right, right, right-rear,
         /// forward-left, left, left-rear, here; default: all). At the target the
@@ -617,6 +631,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             land_radius,
             teacher,
             start_headings,
+            lookahead,
+            overhead_landing,
             json,
         } => {
             let split: Split = split.parse()?;
@@ -650,6 +666,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 land_radius_m: land_radius,
                 teacher,
                 start_headings,
+                lookahead_m: lookahead,
+                overhead_landing_m: overhead_landing,
             };
             let bar = progress(routes as u64, "demos");
             let l = pilot.as_mut().map(|p| p as &mut dyn Pilot);
@@ -696,6 +714,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             relabelled_land_repeat,
             relabelled_min_target,
             stop_hints,
+            climb_repeat,
             dtype,
             json,
         } => {
@@ -734,6 +753,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 relabelled_land_repeat,
                 relabelled_min_target_m: relabelled_min_target,
                 stop_hints,
+                climb_repeat: climb_repeat.max(1),
                 ..Default::default()
             };
             let bar = progress(steps, "sft");
@@ -841,7 +861,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             let mut llama_pilot = None;
             let (mut greedy, mut expert, mut reactive) =
-                (aerodpo_sim::GreedyDirection, aerodpo_sim::Expert::new(), aerodpo_sim::ReactiveExpert);
+                (aerodpo_sim::GreedyDirection, aerodpo_sim::Expert::new(), aerodpo_sim::ReactiveExpert::new());
             let pilot: &mut dyn Pilot = match (&model, baseline.as_deref()) {
                 (Some(model), _) => {
                     let view = match view_size {
