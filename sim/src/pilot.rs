@@ -236,7 +236,7 @@ pub struct ReactiveExpert {
 const LOOKAHEAD_PENALTY_M: f32 = 4.0;
 
 impl ReactiveExpert {
-    /// The expert without look-ahead (what `ReactiveExpert::default()` is).
+    /// The plain expert: no look-ahead, no overhead landing (what `ReactiveExpert::default()` is).
     pub const fn new() -> Self {
         ReactiveExpert { lookahead_m: 0.0, overhead_m: 0.0 }
     }
@@ -438,7 +438,7 @@ impl Pilot for OracleStop<'_> {
 }
 
 /// A diagnostic, not a pilot to ship: another pilot whose moves are, with a
-/// seeded probability, replaced by a fixed decision — by default
+/// seeded probability, replaced by a fixed decision — typically
 /// [`Lapses::CRUISE`], the 5 m level move a behaviour-cloned student answers
 /// with when unsure. Stops are left alone. How often a teacher's flight still
 /// crashes through such lapses says how much margin its avoidance leaves a

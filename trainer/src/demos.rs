@@ -211,12 +211,12 @@ enum Labeller {
 }
 
 impl Labeller {
-    /// The teacher of `opts` (options already checked by [`record_with`]).
-    fn new(opts: &DemoOptions) -> Self {
-        match opts.teacher {
+    /// The teacher of `opts`; a bad look-ahead or overhead landing radius is refused.
+    fn new(opts: &DemoOptions) -> Result<Self, DataError> {
+        Ok(match opts.teacher {
             Teacher::Planner => Labeller::Planner(Expert::new()),
-            Teacher::Reactive => Labeller::Reactive(reactive_teacher(opts).unwrap_or_default()),
-        }
+            Teacher::Reactive => Labeller::Reactive(reactive_teacher(opts).map_err(DataError::Options)?),
+        })
     }
 
     fn pilot(&mut self) -> &mut dyn Pilot {
@@ -544,7 +544,7 @@ pub fn record_route_with<'p>(
     let err = |m: String| DataError::Route { split: opts.split, route: index, message: m };
     let route = catalog.route(opts.split, index).map_err(|e| err(e.to_string()))?;
     let mut ep = Episode::new(catalog.world(route.map), route);
-    let mut expert = Labeller::new(opts);
+    let mut expert = Labeller::new(opts)?;
     expert.pilot().reset(&ep);
     // One stream per route: shards are independent of each other and of order.
     let route_seed = opts.seed ^ (index as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
@@ -577,7 +577,7 @@ pub fn record_route_with<'p>(
     let start = ep.snapshot();
     let mut relabel_moved = |ep: &mut Episode, offset: Ned, yaw: f32, what: &str| -> Result<(), DataError> {
         if ep.perturb(offset, yaw).is_ok() {
-            let mut e2 = Labeller::new(opts);
+            let mut e2 = Labeller::new(opts)?;
             let d = label(&mut e2, ep, opts).map_err(|e| err(format!("expert {what}: {e:#}")))?;
             push(ep, &d, true, &mut rgb)?;
         }

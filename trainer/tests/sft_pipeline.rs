@@ -512,6 +512,8 @@ fn the_look_ahead_and_the_overhead_landing_change_the_reactive_labels_and_are_re
     assert!(matches!(e, DataError::Options(ref m) if m.contains("--lookahead")), "{e}");
     let nan = DemoOptions { lookahead_m: f32::NAN, ..base.clone() };
     assert!(matches!(demos::record(&t.path().join("n"), &nan, |_| {}), Err(DataError::Options(_))));
+    let e = demos::record_route(&cat, &DemoOptions { overhead_landing_m: -1.0, ..base.clone() }, 3).unwrap_err();
+    assert!(matches!(e, DataError::Options(ref m) if m.contains("--overhead-landing")), "{e}");
     // With the overhead landing every stop, the expert's and the relabelled ones,
     // is over the target.
     let over = DemoOptions { overhead_landing_m: 3.0, perturb_prob: 0.4, ..ahead };
