@@ -338,12 +338,12 @@ impl Pilot for ReactiveExpert {
         let (world, objects) = (ep.world(), ep.objects());
         let limit = YAW_TRANSLATE_THRESHOLD_RAD - 0.01;
         let mut best: Option<(f32, Action)> = None;
+        // Forward distances; the overhead landing adds pure vertical moves (0 m).
+        let forwards: &[f32] = if self.overhead_m > 0.0 { &[5.0, 3.5, 2.0, 1.0, 0.0] } else { &[5.0, 3.5, 2.0, 1.0] };
         for steer in [0.0f32, -0.1, 0.1, -0.2, 0.2] {
             let yaw = (bearing + steer).clamp(-limit, limit);
             let heading = pose.yaw_rad + yaw;
-            let vertical: &[f32] =
-                if self.overhead_m > 0.0 { &[5.0, 3.5, 2.0, 1.0, 0.0] } else { &[5.0, 3.5, 2.0, 1.0] };
-            for &forward in vertical {
+            for &forward in forwards {
                 let track = if forward == 0.0 { track_up } else { track_up * (forward / 5.0).max(0.4) };
                 for up in [track, 0.0, 2.5, 5.0] {
                     if forward == 0.0 && up == 0.0 {

@@ -129,12 +129,12 @@ fn reactive(lookahead_m: f32, overhead_m: f32) -> Result<ReactiveExpert> {
     e.with_overhead_landing(overhead_m).map_err(|e| anyhow!("--overhead-landing: {e}"))
 }
 
-fn make_pilot(p: PolicyName, reactive_opts: (f32, f32)) -> Box<dyn Pilot + Send> {
+/// The pilot `p`; `reactive` is what flies for [`PolicyName::Reactive`].
+fn make_pilot(p: PolicyName, reactive: ReactiveExpert) -> Box<dyn Pilot + Send> {
     match p {
         PolicyName::Expert => Box::new(Expert::new()),
         PolicyName::GreedyDirection => Box::new(GreedyDirection),
-        // Checked by `fly` before any pilot is made.
-        PolicyName::Reactive => Box::new(reactive(reactive_opts.0, reactive_opts.1).unwrap_or_default()),
+        PolicyName::Reactive => Box::new(reactive),
     }
 }
 
@@ -331,7 +331,7 @@ fn fly(
     if episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    reactive(reactive_opts.0, reactive_opts.1)?;
+    let expert = reactive(reactive_opts.0, reactive_opts.1)?;
     if (reactive_opts.0 > 0.0 || reactive_opts.1 > 0.0) && policy != PolicyName::Reactive {
         bail!("--lookahead and --overhead-landing are the reactive expert's: give them with --policy reactive");
     }
@@ -340,13 +340,13 @@ fn fly(
     }
     let n = episodes.min(split.len());
     let cat = Catalog::new();
-    let pb = bar(n as u64, &format!("{} on {}", make_pilot(policy, reactive_opts).name(), split));
+    let pb = bar(n as u64, &format!("{} on {}", make_pilot(policy, expert).name(), split));
     let plot_errors = Mutex::new(Vec::<String>::new());
     let (report, results) = evaluate_parallel(
         &cat,
         split,
         n,
-        || Boxed(make_pilot(policy, reactive_opts)),
+        || Boxed(make_pilot(policy, expert)),
         |ep, res| {
             pb.inc(1);
             if let Some(dir) = &plot {
@@ -366,7 +366,7 @@ fn fly(
     } else {
         println!(
             "{} on {} ({} episodes): {}",
-            make_pilot(policy, reactive_opts).name(),
+            make_pilot(policy, expert).name(),
             split,
             report.episodes,
             report.summary_line()
@@ -395,7 +395,7 @@ fn trace(split: Split, route: u32, policy: PolicyName, steps: u32, size: u32, js
     let cat = Catalog::new();
     let r = cat.route(split, route)?;
     let mut ep = Episode::new(cat.world(r.map), r);
-    let mut pilot = make_pilot(policy, (0.0, 0.0));
+    let mut pilot = make_pilot(policy, ReactiveExpert::new());
     pilot.reset(&ep);
     let layout = FrameLayout::mosaic(size, true)?;
     let mut rgb = vec![0u8; layout.rgb_len()];
