@@ -51,7 +51,9 @@ pub use episode::{
 };
 pub use mapgen::{MapFamily, MapId};
 pub use metrics::{evaluate, evaluate_parallel, fly_episode, EvalError, EvalReport, NcfBreakdown, Rates};
-pub use pilot::{Expert, GreedyDirection, Lapses, OracleStop, Pilot, ReactiveExpert, HOVER, LAND};
+pub use pilot::{
+    Expert, GreedyDirection, Lapses, OracleStop, Pilot, ReactiveExpert, HOVER, LAND, REACTIVE_APPROACH_RANGE_M,
+};
 pub use record::{expert_observations, RecordError, RecordedObservation};
 pub use render::{back_project, render_mosaic, RenderError, View, FAR_M};
 pub use routes::{Catalog, Difficulty, Route, RouteError, Split, UnknownSplit, HARD_THRESHOLD_M};

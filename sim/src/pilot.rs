@@ -181,7 +181,8 @@ pub const REACTIVE_SWEEP_RADIUS_M: f32 = 0.9;
 /// Below this clearance at a motion's end the [`ReactiveExpert`]'s field repels, m.
 pub const REACTIVE_CLEARANCE_M: f32 = 3.0;
 /// Within this horizontal distance of the goal the [`ReactiveExpert`] descends (or
-/// climbs) towards it; farther away it keeps its altitude unless blocked, m.
+/// climbs) towards it; farther away it keeps its altitude unless blocked, m (the
+/// default of [`ReactiveExpert::with_approach_range`]).
 pub const REACTIVE_APPROACH_RANGE_M: f32 = 40.0;
 /// The [`ReactiveExpert`] never climbs above this altitude, m.
 const REACTIVE_CEILING_M: f32 = crate::episode::MAX_ALTITUDE_M - 10.0;
@@ -225,10 +226,24 @@ const REACTIVE_CEILING_M: f32 = crate::episode::MAX_ALTITUDE_M - 10.0;
 /// in 3-D): it stops over the target, which then fills the down view, instead of
 /// wherever the landing radius is first crossed — arriving, with the target
 /// ahead, or just after passing it, with the target behind.
-#[derive(Debug, Default, Clone, Copy)]
+///
+/// **Approach range** ([`ReactiveExpert::with_approach_range`], default
+/// [`REACTIVE_APPROACH_RANGE_M`]): how far from the goal horizontally it starts
+/// tracking the goal's altitude. Within 40 m its descents are cued by a distance
+/// no camera shows; a range beyond the map makes it track that altitude all the
+/// way, so it descends whenever it is above the goal and the way down is free —
+/// after every climb over an obstacle — and arrives at the target's height.
+#[derive(Debug, Clone, Copy)]
 pub struct ReactiveExpert {
     lookahead_m: f32,
     overhead_m: f32,
+    approach_m: f32,
+}
+
+impl Default for ReactiveExpert {
+    fn default() -> Self {
+        Self::new()
+    }
 }
 
 /// Penalty of a look-ahead contact at the candidate's end (falls linearly to 0
@@ -236,9 +251,10 @@ pub struct ReactiveExpert {
 const LOOKAHEAD_PENALTY_M: f32 = 4.0;
 
 impl ReactiveExpert {
-    /// The plain expert: no look-ahead, no overhead landing (what `ReactiveExpert::default()` is).
+    /// The plain expert: no look-ahead, no overhead landing, the default approach
+    /// range (what `ReactiveExpert::default()` is).
     pub const fn new() -> Self {
-        ReactiveExpert { lookahead_m: 0.0, overhead_m: 0.0 }
+        ReactiveExpert { lookahead_m: 0.0, overhead_m: 0.0, approach_m: REACTIVE_APPROACH_RANGE_M }
     }
 
     /// The expert with a look-ahead of `lookahead_m` (finite, ≥ 0; 0 turns it off).
@@ -246,7 +262,22 @@ impl ReactiveExpert {
         if !(lookahead_m.is_finite() && lookahead_m >= 0.0) {
             return Err(format!("the look-ahead must be a finite, non-negative number of metres, got {lookahead_m}"));
         }
-        Ok(ReactiveExpert { lookahead_m, overhead_m: 0.0 })
+        Ok(ReactiveExpert { lookahead_m, ..Self::new() })
+    }
+
+    /// This expert tracking the goal's altitude within `range_m` of it horizontally
+    /// (finite, > 0; [`REACTIVE_APPROACH_RANGE_M`] by default, more than the map's
+    /// size: always).
+    pub fn with_approach_range(self, range_m: f32) -> Result<Self, String> {
+        if !(range_m.is_finite() && range_m > 0.0) {
+            return Err(format!("the approach range must be a finite, positive number of metres, got {range_m}"));
+        }
+        Ok(ReactiveExpert { approach_m: range_m, ..self })
+    }
+
+    /// The approach range, m.
+    pub const fn approach_range_m(&self) -> f32 {
+        self.approach_m
     }
 
     /// This expert landing only within `radius_m` of the target horizontally
@@ -334,7 +365,7 @@ impl Pilot for ReactiveExpert {
             return Ok(Decision::from_action(&Action { forward_m: 0.0, down_m: 0.0, yaw_rad: turn }, false)?);
         }
         let bearing = wrap_angle(off.y.atan2(off.x) - pose.yaw_rad);
-        let track_up = if dh < REACTIVE_APPROACH_RANGE_M { off.z.clamp(-5.0, 5.0) } else { 0.0 };
+        let track_up = if dh < self.approach_m { off.z.clamp(-5.0, 5.0) } else { 0.0 };
         let (world, objects) = (ep.world(), ep.objects());
         let limit = YAW_TRANSLATE_THRESHOLD_RAD - 0.01;
         let mut best: Option<(f32, Action)> = None;

@@ -6,6 +6,7 @@ use aerodpo_core::{Action, Axis, Decision, Ned};
 use aerodpo_sim::pilot::EXPERT_LAND_RADIUS_M;
 use aerodpo_sim::{
     evaluate, Catalog, EndReason, Episode, Expert, GreedyDirection, OracleStop, Pilot, ReactiveExpert, Split,
+    REACTIVE_APPROACH_RANGE_M,
 };
 
 #[test]
@@ -228,4 +229,47 @@ fn the_overhead_landing_stops_over_the_target() {
     let e = ReactiveExpert::new().with_overhead_landing(f32::NAN).unwrap_err();
     assert!(e.contains("overhead"), "{e}");
     assert_eq!(ReactiveExpert::new().with_overhead_landing(3.0).unwrap().overhead_landing_m(), 3.0);
+}
+
+#[test]
+fn an_approach_range_beyond_the_map_arrives_at_the_goals_height() {
+    let cat = Catalog::new();
+    // The height error above the goal where the expert first comes within the
+    // default approach range of it, summed over routes, and the routes landed.
+    let fly = |expert: ReactiveExpert| {
+        let (mut error, mut entered, mut landed) = (0.0f32, 0, 0);
+        for i in 0..12 {
+            let route = cat.route(Split::Seen, i).unwrap();
+            let goal = route.reference_end();
+            let mut ep = Episode::new(cat.world(route.map), route.clone());
+            let mut pilot = expert;
+            pilot.reset(&ep);
+            let mut first = None;
+            while !ep.is_done() {
+                let pos = ep.pose().position;
+                if first.is_none() && (goal - pos).horizontal_norm() < REACTIVE_APPROACH_RANGE_M {
+                    first = Some((goal.down - pos.down).abs());
+                }
+                let d = pilot.decide(&ep).unwrap();
+                ep.step(&d);
+            }
+            let end = ep.result().end;
+            assert_ne!(end, Some(EndReason::Collision), "route {i}");
+            landed += usize::from(end == Some(EndReason::Success));
+            if let Some(e) = first {
+                error += e;
+                entered += 1;
+            }
+        }
+        (error / entered.max(1) as f32, landed)
+    };
+    let (plain, plain_landed) = fly(ReactiveExpert::new());
+    let (always, always_landed) = fly(ReactiveExpert::new().with_approach_range(1000.0).unwrap());
+    assert!(plain_landed >= 11 && always_landed >= 11, "landed {plain_landed}, {always_landed} of 12");
+    assert!(always < 0.5 * plain, "height error entering the approach: {always} m against {plain} m");
+    for bad in [0.0, -5.0, f32::NAN, f32::INFINITY] {
+        let e = ReactiveExpert::new().with_approach_range(bad).unwrap_err();
+        assert!(e.contains("approach range"), "{e}");
+    }
+    assert_eq!(ReactiveExpert::default().approach_range_m(), REACTIVE_APPROACH_RANGE_M);
 }

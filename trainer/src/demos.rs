@@ -173,6 +173,14 @@ pub struct DemoOptions {
     /// (0: off; see [`ReactiveExpert::with_overhead_landing`]).
     #[serde(default)]
     pub overhead_landing_m: f32,
+    /// The reactive teacher tracks the goal's altitude within this horizontal
+    /// distance of it, m (see [`ReactiveExpert::with_approach_range`]).
+    #[serde(default = "default_approach_range")]
+    pub approach_range_m: f32,
+}
+
+fn default_approach_range() -> f32 {
+    aerodpo_sim::REACTIVE_APPROACH_RANGE_M
 }
 
 /// The privileged pilot whose decisions are the labels.
@@ -200,7 +208,8 @@ impl std::str::FromStr for Teacher {
 /// The reactive teacher of `opts` (its look-ahead and overhead landing radius).
 fn reactive_teacher(opts: &DemoOptions) -> Result<ReactiveExpert, String> {
     let e = ReactiveExpert::with_lookahead(opts.lookahead_m).map_err(|e| format!("--lookahead: {e}"))?;
-    e.with_overhead_landing(opts.overhead_landing_m).map_err(|e| format!("--overhead-landing: {e}"))
+    let e = e.with_overhead_landing(opts.overhead_landing_m).map_err(|e| format!("--overhead-landing: {e}"))?;
+    e.with_approach_range(opts.approach_range_m).map_err(|e| format!("--approach-range: {e}"))
 }
 
 /// A [`Teacher`] as a pilot (cloned for the relabelled states).
@@ -282,6 +291,7 @@ impl Default for DemoOptions {
             start_headings: 0,
             lookahead_m: 0.0,
             overhead_landing_m: 0.0,
+            approach_range_m: default_approach_range(),
         }
     }
 }
@@ -705,9 +715,13 @@ pub fn record_with<'p>(
         return Err(DataError::Options("--land-radius and --near-target-max must be finite and ≥ 0".into()));
     }
     reactive_teacher(opts).map_err(DataError::Options)?;
-    if (opts.lookahead_m > 0.0 || opts.overhead_landing_m > 0.0) && opts.teacher != Teacher::Reactive {
+    let reactive_only = opts.lookahead_m > 0.0
+        || opts.overhead_landing_m > 0.0
+        || opts.approach_range_m != aerodpo_sim::REACTIVE_APPROACH_RANGE_M;
+    if reactive_only && opts.teacher != Teacher::Reactive {
         return Err(DataError::Options(
-            "--lookahead and --overhead-landing are the reactive teacher's: give them with --teacher reactive".into(),
+            "--lookahead, --overhead-landing and --approach-range are the reactive teacher's: give them with --teacher reactive"
+                .into(),
         ));
     }
     if opts.routes == 0 || opts.shard_routes == 0 {

@@ -5,7 +5,7 @@
 mod common;
 
 use aerodpo_sim::{Catalog, GreedyDirection, Split};
-use aerodpo_trainer::demos::{self, DataError, DemoOptions, Flight};
+use aerodpo_trainer::demos::{self, DataError, DemoOptions, Flight, Sample};
 use aerodpo_trainer::sft::{self, SftError, SftOptions};
 use aerodpo_trainer::ModelConfig;
 use candle_core::Device;
@@ -526,4 +526,31 @@ fn the_look_ahead_and_the_overhead_landing_change_the_reactive_labels_and_are_re
     }
     let planner = DemoOptions { overhead_landing_m: 3.0, ..opts(1, 3) };
     assert!(matches!(demos::record(&t.path().join("q"), &planner, |_| {}), Err(DataError::Options(_))));
+}
+
+#[test]
+fn an_approach_range_beyond_the_map_labels_descents_far_from_the_target() {
+    let base = DemoOptions { teacher: demos::Teacher::Reactive, perturb_prob: 0.0, ..opts(1, 3) };
+    let cat = Catalog::new();
+    // Descending labels (the down bin above level) farther than the default range.
+    let far_descents = |o: &DemoOptions| {
+        let samples = demos::record_route(&cat, o, 3).unwrap();
+        assert!(samples.last().unwrap().is_landing());
+        let far = |s: &&Sample| {
+            s.target_frd_m.is_some_and(|[f, r, _]| f.hypot(r) > aerodpo_sim::REACTIVE_APPROACH_RANGE_M + 5.0)
+        };
+        let down = |s: &&Sample| s.action.split(' ').nth(1).and_then(|d| d.parse::<u32>().ok()).is_some_and(|d| d > 49);
+        samples.iter().filter(far).filter(down).count()
+    };
+    assert_eq!(far_descents(&base), 0, "the default expert holds its altitude far from the goal");
+    let always = DemoOptions { approach_range_m: 1000.0, ..base.clone() };
+    assert!(far_descents(&always) > 0, "all the way, it descends towards the goal's height");
+    for bad in [0.0, f32::NAN] {
+        let e = demos::record_route(&cat, &DemoOptions { approach_range_m: bad, ..base.clone() }, 3).unwrap_err();
+        assert!(matches!(e, DataError::Options(ref m) if m.contains("--approach-range")), "{e}");
+    }
+    let t = tempfile::tempdir().unwrap();
+    let planner = DemoOptions { approach_range_m: 1000.0, ..opts(1, 3) };
+    let e = demos::record(&t.path().join("p"), &planner, |_| {}).unwrap_err();
+    assert!(matches!(e, DataError::Options(ref m) if m.contains("--approach-range")), "{e}");
 }

@@ -73,13 +73,9 @@ enum Cmd {
         /// Write a top-down trajectory PNG per episode into this directory.
         #[arg(long)]
         plot: Option<PathBuf>,
-        /// The reactive expert's look-ahead, m (0: off; only with `--policy reactive`).
-        #[arg(long, default_value_t = 0.0)]
-        lookahead: f32,
-        /// The reactive expert lands only within this horizontal distance of the
-        /// target, over it, m (0: off; only with `--policy reactive`).
-        #[arg(long, default_value_t = 0.0)]
-        overhead_landing: f32,
+        /// The reactive expert's options (only with `--policy reactive`).
+        #[command(flatten)]
+        reactive: ReactiveOpts,
     },
     /// Fly one route and print each step's decision, pose and observation hash.
     Trace {
@@ -123,10 +119,37 @@ enum PolicyName {
     Reactive,
 }
 
-/// The reactive expert's options (look-ahead, overhead landing radius), m.
-fn reactive(lookahead_m: f32, overhead_m: f32) -> Result<ReactiveExpert> {
-    let e = ReactiveExpert::with_lookahead(lookahead_m).map_err(|e| anyhow!("--lookahead: {e}"))?;
-    e.with_overhead_landing(overhead_m).map_err(|e| anyhow!("--overhead-landing: {e}"))
+/// The reactive expert's options, m.
+#[derive(clap::Args, Debug, Clone, Copy)]
+struct ReactiveOpts {
+    /// The reactive expert's look-ahead, m (0: off; only with `--policy reactive`).
+    #[arg(long, default_value_t = 0.0)]
+    lookahead: f32,
+    /// The reactive expert lands only within this horizontal distance of the
+    /// target, over it, m (0: off; only with `--policy reactive`).
+    #[arg(long, default_value_t = 0.0)]
+    overhead_landing: f32,
+    /// The reactive expert tracks the goal's altitude within this horizontal
+    /// distance of it, m (default 40; more than the map: always; only with `--policy reactive`).
+    #[arg(long)]
+    approach_range: Option<f32>,
+}
+
+impl ReactiveOpts {
+    /// Whether any option differs from the plain expert's.
+    fn any(&self) -> bool {
+        self.lookahead > 0.0 || self.overhead_landing > 0.0 || self.approach_range.is_some()
+    }
+
+    /// The reactive expert these options describe.
+    fn expert(&self) -> Result<ReactiveExpert> {
+        let e = ReactiveExpert::with_lookahead(self.lookahead).map_err(|e| anyhow!("--lookahead: {e}"))?;
+        let e = e.with_overhead_landing(self.overhead_landing).map_err(|e| anyhow!("--overhead-landing: {e}"))?;
+        match self.approach_range {
+            Some(r) => e.with_approach_range(r).map_err(|e| anyhow!("--approach-range: {e}")),
+            None => Ok(e),
+        }
+    }
 }
 
 /// The pilot `p`; `reactive` is what flies for [`PolicyName::Reactive`].
@@ -185,8 +208,8 @@ fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Splits { json, split } => splits(json, &split),
         Cmd::Render { split, route, size, out, steps } => render(parse_split(&split)?, route, size, &out, steps),
-        Cmd::Fly { policy, split, episodes, json, plot, lookahead, overhead_landing } => {
-            fly(policy, parse_split(&split)?, episodes, json, plot, (lookahead, overhead_landing))
+        Cmd::Fly { policy, split, episodes, json, plot, reactive } => {
+            fly(policy, parse_split(&split)?, episodes, json, plot, reactive)
         }
         Cmd::Trace { split, route, policy, steps, size, json } => {
             trace(parse_split(&split)?, route, policy, steps, size, json)
@@ -326,14 +349,16 @@ fn fly(
     episodes: u32,
     json: bool,
     plot: Option<PathBuf>,
-    reactive_opts: (f32, f32),
+    reactive_opts: ReactiveOpts,
 ) -> Result<()> {
     if episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    let expert = reactive(reactive_opts.0, reactive_opts.1)?;
-    if (reactive_opts.0 > 0.0 || reactive_opts.1 > 0.0) && policy != PolicyName::Reactive {
-        bail!("--lookahead and --overhead-landing are the reactive expert's: give them with --policy reactive");
+    let expert = reactive_opts.expert()?;
+    if reactive_opts.any() && policy != PolicyName::Reactive {
+        bail!(
+            "--lookahead, --overhead-landing and --approach-range are the reactive expert's: give them with --policy reactive"
+        );
     }
     if let Some(d) = &plot {
         ensure_dir(d)?;

@@ -224,6 +224,11 @@ enum Cmd {
         /// is then where the target fills the down view.
         #[arg(long, default_value_t = 0.0)]
         overhead_landing: f32,
+        /// The reactive teacher tracks the goal's altitude within this horizontal
+        /// distance of the goal, m: 40 by default (its descents then depend on a
+        /// distance no camera shows); more than the map's size: all the way.
+        #[arg(long, default_value_t = aerodpo_sim::REACTIVE_APPROACH_RANGE_M)]
+        approach_range: f32,
         /// Print a JSON summary on stdout.
         #[arg(long)]
         json: bool,
@@ -633,6 +638,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             start_headings,
             lookahead,
             overhead_landing,
+            approach_range,
             json,
         } => {
             let split: Split = split.parse()?;
@@ -668,6 +674,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 start_headings,
                 lookahead_m: lookahead,
                 overhead_landing_m: overhead_landing,
+                approach_range_m: approach_range,
             };
             let bar = progress(routes as u64, "demos");
             let l = pilot.as_mut().map(|p| p as &mut dyn Pilot);
