@@ -1,15 +1,18 @@
-//! Where the stop is lost: linear probes of a checkpoint's features against the
-//! stop label. For every sample: the image embeddings (projector output)
-//! averaged over the image tokens, the same averaged per view (front, down),
-//! and the decoder's final hidden state at the position that predicts the first
-//! action token (what the answer is read from). A ridge regression on each
-//! feature set is fitted on `TRAIN_DIR`'s samples (its strength chosen on the
-//! last fifth of them) and scored by ROC AUC on `EVAL_DIR`, beside the model's
-//! own score (the log-probability of the stop `00 49 49 LAND`).
+//! Where a label is lost: linear probes of a checkpoint's features against the
+//! stop label (`stop`, the default) or against "the teacher climbs" (`climb`:
+//! a move climbing at least 1 m, [`sft::is_climb`]). For every sample: the image
+//! embeddings (projector output) averaged over the image tokens, the same
+//! averaged per view (front, down), the front view's embeddings pooled over a
+//! 3 × 3 grid (where in the view a wall is), and the decoder's final hidden state
+//! at the position that predicts the first action token (what the answer is read
+//! from). A ridge regression on each feature set is fitted on `TRAIN_DIR`'s
+//! samples (its strength chosen on the last fifth of them) and scored by ROC AUC
+//! on `EVAL_DIR`, beside the model's own score (the log-probability of the stop
+//! `00 49 49 LAND`, or of the 5 m climb forward `98 00 49`).
 //!
 //! A checkpoint trained with `sft --stop-probe` also gets its own probe scored.
 //!
-//! `cargo run -p aerodpo-trainer --example hidden_probe -- CKPT TRAIN_DIR EVAL_DIR [MAX_TRAIN]`
+//! `cargo run -p aerodpo-trainer --example hidden_probe -- CKPT TRAIN_DIR EVAL_DIR [MAX_TRAIN] [stop|climb]`
 use aerodpo_trainer::{checkpoint, demos, llama::Tokenizer, obs::Observation, sft, sft::Shown, train, TinyVla};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, IndexOp, Tensor};
@@ -19,11 +22,19 @@ fn auc(score: &[f64], label: &[bool]) -> f64 {
     aerodpo_trainer::eval::roc_auc(&score.iter().copied().zip(label.iter().copied()).collect::<Vec<_>>())
 }
 
-/// Features of one batch: (mean image embedding, front mean ‖ down mean, answer-position hidden), and the model's stop log-probability.
-type Feats = (Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<f64>);
+/// Features of the samples: (mean image embedding, front mean ‖ down mean,
+/// front pooled 3 × 3, answer-position hidden), and the model's log-probability of `own_action`.
+type Feats = (Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<f64>);
 
-fn features(model: &TinyVla, tok: &Tokenizer, samples: &[demos::Sample], dev: &Device) -> Result<Feats> {
-    let (mut img, mut views, mut hid, mut own) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+fn features(
+    model: &TinyVla,
+    tok: &Tokenizer,
+    samples: &[demos::Sample],
+    own_action: &str,
+    dev: &Device,
+) -> Result<Feats> {
+    let (mut img, mut views, mut grid3, mut hid, mut own) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let cfg = model.config().clone();
     let grid = cfg.vision.image_size / cfg.vision.patch_size;
     for chunk in samples.chunks(16) {
@@ -31,7 +42,7 @@ fn features(model: &TinyVla, tok: &Tokenizer, samples: &[demos::Sample], dev: &D
             .iter()
             .map(|s| Ok(sft::shown_sample(s, Shown::AsRecorded)?.0))
             .collect::<Result<Vec<Observation>>>()?;
-        let acts = vec!["00 49 49 LAND".to_string(); chunk.len()];
+        let acts = vec![own_action.to_string(); chunk.len()];
         let b = train::ActionBatch::new(model, tok, &obs, &acts, dev)?;
         own.extend(train::action_logps(model, &b)?.to_vec1::<f32>()?.into_iter().map(f64::from));
         // Image embeddings (B, N, D): the 96 × 192 mosaic padded to a square is
@@ -43,6 +54,15 @@ fn features(model: &TinyVla, tok: &Tokenizer, samples: &[demos::Sample], dev: &D
         let front = e4.i((.., ..grid / 2, c0..c1, ..))?.mean((1, 2))?;
         let down = e4.i((.., grid / 2.., c0..c1, ..))?.mean((1, 2))?;
         let mean = e.mean(1)?;
+        // The front view's (grid/2)² tokens pooled over a 3 × 3 grid of regions.
+        let fv = e4.i((.., ..grid / 2, c0..c1, ..))?;
+        let cell = (grid / 2) / 3;
+        let mut regions = Vec::with_capacity(9);
+        for r in 0..3 {
+            for c in 0..3 {
+                regions.push(fv.i((.., r * cell..(r + 1) * cell, c * cell..(c + 1) * cell, ..))?.mean((1, 2))?);
+            }
+        }
         let h = model.hidden(&b.pixels, &b.prefix, &b.suffix)?;
         let (_, l, dh) = h.dims3()?;
         let at = h.reshape((bsz * l, dh))?.index_select(&b.answer_rows, 0)?;
@@ -51,9 +71,10 @@ fn features(model: &TinyVla, tok: &Tokenizer, samples: &[demos::Sample], dev: &D
         };
         img.extend(rows2(&mean)?);
         views.extend(rows2(&Tensor::cat(&[front, down], 1)?)?);
+        grid3.extend(rows2(&Tensor::cat(&regions, 1)?)?);
         hid.extend(rows2(&at)?);
     }
-    Ok((img, views, hid, own))
+    Ok((img, views, grid3, hid, own))
 }
 
 /// Solves `a x = b` (a: n × n, row-major) by Gaussian elimination with partial pivoting.
@@ -143,8 +164,13 @@ fn probe(train: &[Vec<f64>], ytr: &[bool], eval: &[Vec<f64>], yev: &[bool]) -> R
 fn main() -> Result<()> {
     let a: Vec<String> = std::env::args().collect();
     if a.len() < 4 {
-        bail!("usage: hidden_probe CHECKPOINT TRAIN_DIR EVAL_DIR [MAX_TRAIN]");
+        bail!("usage: hidden_probe CHECKPOINT TRAIN_DIR EVAL_DIR [MAX_TRAIN] [stop|climb]");
     }
+    let (label, own_action): (fn(&demos::Sample) -> bool, &str) = match a.get(5).map(String::as_str) {
+        None | Some("stop") => (|s| s.action.ends_with("LAND"), "00 49 49 LAND"),
+        Some("climb") => (sft::is_climb, "98 00 49"),
+        Some(other) => bail!("unknown label {other:?}: expected stop or climb"),
+    };
     let dev = Device::Cpu;
     let (cfg, vm) = checkpoint::load(std::path::Path::new(&a[1]), &dev)?;
     let tok = Tokenizer::for_config(&cfg)?;
@@ -154,12 +180,12 @@ fn main() -> Result<()> {
     let step = (tr.len() / max.max(1)).max(1);
     tr = tr.into_iter().step_by(step).take(max).collect();
     let ev = demos::read_dir(std::path::Path::new(&a[3]))?;
-    let ytr: Vec<bool> = tr.iter().map(|s| s.action.ends_with("LAND")).collect();
-    let yev: Vec<bool> = ev.iter().map(|s| s.action.ends_with("LAND")).collect();
-    let (ti, tv, th, _) = features(&vm.model, &tok, &tr, &dev)?;
-    let (ei, evw, eh, own) = features(&vm.model, &tok, &ev, &dev)?;
+    let ytr: Vec<bool> = tr.iter().map(label).collect();
+    let yev: Vec<bool> = ev.iter().map(label).collect();
+    let (ti, tv, tg, th, _) = features(&vm.model, &tok, &tr, own_action, &dev)?;
+    let (ei, evw, eg, eh, own) = features(&vm.model, &tok, &ev, own_action, &dev)?;
     println!(
-        "train {} ({} stops), eval {} ({} stops); model's own stop score AUC {:.3}",
+        "train {} ({} positive), eval {} ({} positive); model's own score ({own_action}) AUC {:.3}",
         tr.len(),
         ytr.iter().filter(|y| **y).count(),
         ev.len(),
@@ -167,7 +193,7 @@ fn main() -> Result<()> {
         auc(&own, &yev)
     );
     let probe_file = std::path::Path::new(&a[1]).join(sft::STOP_PROBE_FILE);
-    if probe_file.is_file() {
+    if own_action.ends_with("LAND") && probe_file.is_file() {
         let p = sft::StopProbe::from_file(&probe_file, cfg.text.hidden_size, &dev).map_err(anyhow::Error::msg)?;
         let rows: Vec<f32> = eh.iter().flatten().map(|&x| x as f32).collect();
         let h = Tensor::from_vec(rows, (eh.len(), cfg.text.hidden_size), &dev)?;
@@ -177,6 +203,7 @@ fn main() -> Result<()> {
     for (name, t, e) in [
         ("image embeddings, mean", &ti, &ei),
         ("image embeddings, front | down means", &tv, &evw),
+        ("image embeddings, front 3 x 3 regions", &tg, &eg),
         ("decoder hidden at the answer", &th, &eh),
     ] {
         let (a_ev, lambda, a_val) = probe(t, &ytr, e, &yev)?;
