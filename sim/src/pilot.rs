@@ -280,6 +280,12 @@ impl ReactiveExpert {
         self.approach_m
     }
 
+    /// Whether this is the plain expert ([`ReactiveExpert::new`]): no look-ahead,
+    /// no overhead landing, the default approach range.
+    pub fn is_plain(&self) -> bool {
+        self.lookahead_m == 0.0 && self.overhead_m == 0.0 && self.approach_m == REACTIVE_APPROACH_RANGE_M
+    }
+
     /// This expert landing only within `radius_m` of the target horizontally
     /// (finite, ≥ 0; 0: off, the plain landing radius).
     pub fn with_overhead_landing(self, radius_m: f32) -> Result<Self, String> {

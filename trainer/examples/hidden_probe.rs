@@ -51,11 +51,11 @@ fn features(
         let (bsz, _, d) = e.dims3()?;
         let e4 = e.reshape((bsz, grid, grid, d))?;
         let (c0, c1) = (grid / 4, grid - grid / 4);
-        let front = e4.i((.., ..grid / 2, c0..c1, ..))?.mean((1, 2))?;
+        let fv = e4.i((.., ..grid / 2, c0..c1, ..))?;
+        let front = fv.mean((1, 2))?;
         let down = e4.i((.., grid / 2.., c0..c1, ..))?.mean((1, 2))?;
         let mean = e.mean(1)?;
         // The front view's (grid/2)² tokens pooled over a 3 × 3 grid of regions.
-        let fv = e4.i((.., ..grid / 2, c0..c1, ..))?;
         let cell = (grid / 2) / 3;
         let mut regions = Vec::with_capacity(9);
         for r in 0..3 {

@@ -205,7 +205,7 @@ impl std::str::FromStr for Teacher {
     }
 }
 
-/// The reactive teacher of `opts` (its look-ahead and overhead landing radius).
+/// The reactive teacher of `opts` (its look-ahead, overhead landing radius and approach range).
 fn reactive_teacher(opts: &DemoOptions) -> Result<ReactiveExpert, String> {
     let e = ReactiveExpert::with_lookahead(opts.lookahead_m).map_err(|e| format!("--lookahead: {e}"))?;
     let e = e.with_overhead_landing(opts.overhead_landing_m).map_err(|e| format!("--overhead-landing: {e}"))?;
@@ -714,11 +714,8 @@ pub fn record_with<'p>(
     if !finite_non_negative(opts.land_radius_m) || !finite_non_negative(opts.near_target_max_m) {
         return Err(DataError::Options("--land-radius and --near-target-max must be finite and ≥ 0".into()));
     }
-    reactive_teacher(opts).map_err(DataError::Options)?;
-    let reactive_only = opts.lookahead_m > 0.0
-        || opts.overhead_landing_m > 0.0
-        || opts.approach_range_m != aerodpo_sim::REACTIVE_APPROACH_RANGE_M;
-    if reactive_only && opts.teacher != Teacher::Reactive {
+    let reactive = reactive_teacher(opts).map_err(DataError::Options)?;
+    if !reactive.is_plain() && opts.teacher != Teacher::Reactive {
         return Err(DataError::Options(
             "--lookahead, --overhead-landing and --approach-range are the reactive teacher's: give them with --teacher reactive"
                 .into(),

@@ -130,25 +130,17 @@ struct ReactiveOpts {
     #[arg(long, default_value_t = 0.0)]
     overhead_landing: f32,
     /// The reactive expert tracks the goal's altitude within this horizontal
-    /// distance of it, m (default 40; more than the map: always; only with `--policy reactive`).
-    #[arg(long)]
-    approach_range: Option<f32>,
+    /// distance of it, m (more than the map: always; only with `--policy reactive`).
+    #[arg(long, default_value_t = aerodpo_sim::REACTIVE_APPROACH_RANGE_M)]
+    approach_range: f32,
 }
 
 impl ReactiveOpts {
-    /// Whether any option differs from the plain expert's.
-    fn any(&self) -> bool {
-        self.lookahead > 0.0 || self.overhead_landing > 0.0 || self.approach_range.is_some()
-    }
-
     /// The reactive expert these options describe.
     fn expert(&self) -> Result<ReactiveExpert> {
         let e = ReactiveExpert::with_lookahead(self.lookahead).map_err(|e| anyhow!("--lookahead: {e}"))?;
         let e = e.with_overhead_landing(self.overhead_landing).map_err(|e| anyhow!("--overhead-landing: {e}"))?;
-        match self.approach_range {
-            Some(r) => e.with_approach_range(r).map_err(|e| anyhow!("--approach-range: {e}")),
-            None => Ok(e),
-        }
+        e.with_approach_range(self.approach_range).map_err(|e| anyhow!("--approach-range: {e}"))
     }
 }
 
@@ -355,7 +347,7 @@ fn fly(
         bail!("--episodes must be at least 1");
     }
     let expert = reactive_opts.expert()?;
-    if reactive_opts.any() && policy != PolicyName::Reactive {
+    if !expert.is_plain() && policy != PolicyName::Reactive {
         bail!(
             "--lookahead, --overhead-landing and --approach-range are the reactive expert's: give them with --policy reactive"
         );
