@@ -406,6 +406,27 @@ impl Episode {
         render::render_mosaic(&self.world, &self.route.objects, &self.pose(), view_size, rgb, depth)
     }
 
+    /// [`Episode::render`], and in `objects` which route object each pixel shows
+    /// (`i + 1` for [`Episode::objects`]`[i]`, so 1 is the target; 0 for
+    /// anything else): privileged labels for training, never a camera's.
+    pub fn render_labelled(
+        &self,
+        view_size: u32,
+        rgb: &mut [u8],
+        depth: Option<&mut [f32]>,
+        objects: &mut [u16],
+    ) -> Result<(), RenderError> {
+        render::render_mosaic_labelled(
+            &self.world,
+            &self.route.objects,
+            &self.pose(),
+            view_size,
+            rgb,
+            depth,
+            Some(objects),
+        )
+    }
+
     /// Executes one decision: a stop ends the episode where it is; anything else
     /// runs its motion primitive to completion (or a collision). A no-op once ended.
     pub fn step(&mut self, decision: &Decision) -> StepOutcome {

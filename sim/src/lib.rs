@@ -55,7 +55,7 @@ pub use pilot::{
     Expert, GreedyDirection, Lapses, OracleStop, Pilot, ReactiveExpert, HOVER, LAND, REACTIVE_APPROACH_RANGE_M,
 };
 pub use record::{expert_observations, RecordError, RecordedObservation};
-pub use render::{back_project, render_mosaic, RenderError, View, FAR_M};
+pub use render::{back_project, render_mosaic, render_mosaic_labelled, RenderError, View, FAR_M};
 pub use routes::{Catalog, Difficulty, Route, RouteError, Split, UnknownSplit, HARD_THRESHOLD_M};
 pub use vehicle::{PrimitiveTracker, Setpoint, TrackPhase, VehicleParams, VehicleState};
 pub use world::{Contact, ContactKind, Palette, Streets, World};

@@ -40,6 +40,16 @@ pub enum RenderError {
         /// Values needed.
         need: usize,
     },
+    /// The label buffer of [`render_mosaic_labelled`] has the wrong length.
+    #[error("label buffer holds {got} values, the {size}-px mosaic needs {need}")]
+    LabelLen {
+        /// View size.
+        size: u32,
+        /// Values given.
+        got: usize,
+        /// Values needed.
+        need: usize,
+    },
 }
 
 #[derive(Clone, Copy)]
@@ -105,44 +115,71 @@ pub fn render_mosaic(
     rgb: &mut [u8],
     depth: Option<&mut [f32]>,
 ) -> Result<(), RenderError> {
+    render_mosaic_labelled(world, extras, pose, view_size, rgb, depth, None)
+}
+
+/// [`render_mosaic`], and in `extra` (one value per pixel, the layout of the
+/// depth plane) which of `extras` each pixel shows: `i + 1` for `extras[i]`, 0
+/// for the world, the ground or the sky. A privileged label (e.g. where the
+/// route's target is in view), never part of what a camera gives.
+pub fn render_mosaic_labelled(
+    world: &World,
+    extras: &[Primitive],
+    pose: &Pose,
+    view_size: u32,
+    rgb: &mut [u8],
+    depth: Option<&mut [f32]>,
+    extra: Option<&mut [u16]>,
+) -> Result<(), RenderError> {
     let layout = FrameLayout::mosaic(view_size, depth.is_some())?;
     if rgb.len() != layout.rgb_len() {
         return Err(RenderError::RgbLen { size: view_size, got: rgb.len(), need: layout.rgb_len() });
     }
-    if let Some(d) = &depth {
-        if d.len() != layout.pixels() {
-            return Err(RenderError::DepthLen { size: view_size, got: d.len(), need: layout.pixels() });
-        }
+    let need = layout.pixels();
+    if let Some(got) = depth.as_ref().map(|d| d.len()).filter(|&n| n != need) {
+        return Err(RenderError::DepthLen { size: view_size, got, need });
+    }
+    if let Some(got) = extra.as_ref().map(|e| e.len()).filter(|&n| n != need) {
+        return Err(RenderError::LabelLen { size: view_size, got, need });
     }
     let s = view_size as usize;
     let cams = cameras(pose);
-    let row = |y: usize, rgb_row: &mut [u8], depth_row: Option<&mut [f32]>| {
+    let row = |y: usize, rgb_row: &mut [u8], mut depth_row: Option<&mut [f32]>, mut extra_row: Option<&mut [u16]>| {
         let (cam, vy) = if y < s { (&cams[0], y) } else { (&cams[1], y - s) };
         let b = 1.0 - (vy as f32 + 0.5) * 2.0 / s as f32;
-        let mut depth_row = depth_row;
         for x in 0..s {
             let a = (x as f32 + 0.5) * 2.0 / s as f32 - 1.0;
             let d = cam.axis + cam.right * a + cam.up * b;
-            let (c, t) = shade_ray(world, extras, cam.o, d);
+            let (c, t, what) = shade_ray(world, extras, cam.o, d);
             rgb_row[x * 3..x * 3 + 3].copy_from_slice(&c);
             if let Some(dr) = depth_row.as_deref_mut() {
                 dr[x] = t;
             }
+            if let Some(er) = extra_row.as_deref_mut() {
+                er[x] = match what {
+                    What::Extra(i) => (i + 1).min(u16::MAX as u32) as u16,
+                    _ => 0,
+                };
+            }
         }
     };
-    match depth {
-        Some(dep) => {
-            rgb.par_chunks_mut(s * 3).zip(dep.par_chunks_mut(s)).enumerate().for_each(|(y, (r, d))| row(y, r, Some(d)))
-        }
-        None => rgb.par_chunks_mut(s * 3).enumerate().for_each(|(y, r)| row(y, r, None)),
+    let rows = rgb.par_chunks_mut(s * 3).enumerate();
+    match (depth, extra) {
+        (Some(dep), Some(ext)) => rows
+            .zip(dep.par_chunks_mut(s))
+            .zip(ext.par_chunks_mut(s))
+            .for_each(|(((y, r), d), e)| row(y, r, Some(d), Some(e))),
+        (Some(dep), None) => rows.zip(dep.par_chunks_mut(s)).for_each(|((y, r), d)| row(y, r, Some(d), None)),
+        (None, Some(ext)) => rows.zip(ext.par_chunks_mut(s)).for_each(|((y, r), e)| row(y, r, None, Some(e))),
+        (None, None) => rows.for_each(|(y, r)| row(y, r, None, None)),
     }
     Ok(())
 }
 
 /// Casts one ray (`d` has unit component along the optical axis, so `t` is planar
-/// depth) and returns its colour and depth.
+/// depth) and returns its colour, its depth and what it hit.
 #[inline]
-pub(crate) fn shade_ray(world: &World, extras: &[Primitive], o: V3, d: V3) -> ([u8; 3], f32) {
+fn shade_ray(world: &World, extras: &[Primitive], o: V3, d: V3) -> ([u8; 3], f32, What) {
     let (t, n, what) = trace(world, extras, o, d, FAR_M);
     let pal = world.palette();
     let dist = t * d.length();
@@ -150,7 +187,7 @@ pub(crate) fn shade_ray(world: &World, extras: &[Primitive], o: V3, d: V3) -> ([
     if let What::Sky = what {
         let e = (d.z / d.length()).max(0.0);
         let c = lerp3(horizon, rgbf(pal.sky_zenith), e.sqrt());
-        return (to_u8(c), FAR_M);
+        return (to_u8(c), FAR_M, what);
     }
     let p = o + d * t;
     let (base, tex, nrm) = match what {
@@ -169,7 +206,7 @@ pub(crate) fn shade_ray(world: &World, extras: &[Primitive], o: V3, d: V3) -> ([
     let light = 0.42 + 0.58 * nrm.dot(sun).max(0.0);
     let c = base * (light * tex);
     let f = (-dist / pal.fog_m).exp();
-    (to_u8(c * f + horizon * (1.0 - f)), t)
+    (to_u8(c * f + horizon * (1.0 - f)), t, what)
 }
 
 #[inline]
@@ -401,6 +438,44 @@ mod tests {
             fog_m: 1e9,
             sun: [0.0, 0.0, 1.0],
         }
+    }
+
+    #[test]
+    fn labels_mark_the_extras_and_leave_the_image_unchanged() {
+        // A post 15 m ahead (extra 1 of 2), another far to the left out of view.
+        let post = |x: f32, y: f32| Primitive {
+            shape: Shape::boxed(x - 1.0, y - 1.0, 0.0, x + 1.0, y + 1.0, 12.0),
+            color: [255, 0, 0],
+            texture: Texture::Plain,
+            kind: Kind::Target,
+        };
+        let extras = [post(-40.0, -40.0), post(15.0, 0.0)];
+        let w = World::from_primitives(60.0, vec![], pal(), Streets::Paved);
+        let s = 32u32;
+        let layout = FrameLayout::mosaic(s, true).unwrap();
+        let pose = Pose { position: Ned::new(0.0, 0.0, -10.0), yaw_rad: 0.0 };
+        let (mut rgb, mut rgb2) = (vec![0u8; layout.rgb_len()], vec![0u8; layout.rgb_len()]);
+        let mut depth = vec![0f32; layout.pixels()];
+        let mut labels = vec![9u16; layout.pixels()];
+        render_mosaic(&w, &extras, &pose, s, &mut rgb, None).unwrap();
+        render_mosaic_labelled(&w, &extras, &pose, s, &mut rgb2, Some(&mut depth), Some(&mut labels)).unwrap();
+        assert_eq!(rgb, rgb2, "labels change nothing in the image");
+        let n = s as usize;
+        // The post fills the middle of the front view, at its planar depth (14 m to its face).
+        let mid = (n / 2) * n + n / 2;
+        assert_eq!(labels[mid], 2);
+        assert!((depth[mid] - 14.0).abs() < 1e-3, "{}", depth[mid]);
+        // The front view's corners (sky, ground) and the whole down view are not the post.
+        assert_eq!(labels[0], 0);
+        assert_eq!(labels[(n - 1) * n], 0);
+        assert!(labels[n * n..].iter().all(|&l| l == 0));
+        assert!(!labels.contains(&1), "the other extra is out of view");
+        let on_post = labels[..n * n].iter().filter(|&&l| l == 2).count();
+        assert!(on_post > 8 && on_post < n * n / 2, "{on_post}");
+        // A wrong-sized label buffer is refused by name.
+        let mut short = vec![0u16; 3];
+        let e = render_mosaic_labelled(&w, &extras, &pose, s, &mut rgb2, None, Some(&mut short)).unwrap_err();
+        assert!(matches!(e, RenderError::LabelLen { got: 3, .. }), "{e}");
     }
 
     #[test]

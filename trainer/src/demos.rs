@@ -49,8 +49,8 @@ use aerodpo_core::{Decision, DirectionHint, Ned, UserTurn};
 use aerodpo_sim::pilot::EXPERT_LAND_RADIUS_M;
 use aerodpo_sim::{Catalog, EndReason, Episode, Expert, Pilot, ReactiveExpert, Split, Status, LAND};
 use arrow_array::{
-    Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, RecordBatch, StringArray, StructArray, UInt32Array,
-    UInt8Array,
+    Array, ArrayRef, BinaryArray, BooleanArray, Float32Array, ListArray, RecordBatch, StringArray, StructArray,
+    UInt32Array, UInt8Array,
 };
 use arrow_schema::{DataType, Field, Fields, Schema};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -91,6 +91,61 @@ pub struct Sample {
     /// right and down (privileged; for auxiliary training tasks). `None` in
     /// shards recorded before these columns existed.
     pub target_frd_m: Option<[f32; 3]>,
+    /// What the mosaic shows, cell by cell (privileged; for auxiliary training
+    /// tasks): recorded with [`DemoOptions::scene_cells`], `None` otherwise.
+    pub scene: Option<SceneCells>,
+}
+
+/// Side of a [`SceneCells`] cell, px.
+pub const SCENE_CELL_PX: u32 = 8;
+
+/// Planar depth is clamped to at least this before it is inverted, m.
+pub const SCENE_MIN_DEPTH_M: f32 = 0.5;
+
+/// Privileged per-cell labels of a mosaic: the mosaic cut into
+/// [`SCENE_CELL_PX`]-px square cells, row-major (`view / 8` wide, `2·view / 8`
+/// tall, the front view's cells first). They say what a camera cannot: how far
+/// each part of the image is and where the described object is.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneCells {
+    /// Mean inverse planar depth of the cell's pixels, 1/m (depth clamped to at
+    /// least [`SCENE_MIN_DEPTH_M`]; sky counts as [`aerodpo_sim::FAR_M`]).
+    pub inv_depth: Vec<f32>,
+    /// Share of the cell's pixels that show the route's target, 0..1.
+    pub target: Vec<f32>,
+}
+
+impl SceneCells {
+    /// Pools per-pixel planar depth (m) and route-object labels (1: the target)
+    /// of a `view × 2·view` mosaic into cells; `view` must be a multiple of
+    /// [`SCENE_CELL_PX`].
+    pub fn pool(view: u32, depth: &[f32], objects: &[u16]) -> Result<Self, String> {
+        let (c, w, h) = (SCENE_CELL_PX as usize, view as usize, 2 * view as usize);
+        if view == 0 || view % SCENE_CELL_PX != 0 {
+            return Err(format!("scene cells need a view size that is a multiple of {SCENE_CELL_PX} px, got {view}"));
+        }
+        if depth.len() != w * h || objects.len() != w * h {
+            return Err(format!("{} depth and {} label values for a {w} x {h} mosaic", depth.len(), objects.len()));
+        }
+        let (cw, ch) = (w / c, h / c);
+        let mut inv_depth = vec![0f32; cw * ch];
+        let mut target = vec![0f32; cw * ch];
+        for y in 0..h {
+            for x in 0..w {
+                let k = (y / c) * cw + x / c;
+                inv_depth[k] += 1.0 / depth[y * w + x].max(SCENE_MIN_DEPTH_M);
+                target[k] += f32::from(u8::from(objects[y * w + x] == 1));
+            }
+        }
+        let n = (c * c) as f32;
+        inv_depth.iter_mut().chain(target.iter_mut()).for_each(|v| *v /= n);
+        Ok(SceneCells { inv_depth, target })
+    }
+
+    /// Cells across and down for a `view`-px view size.
+    pub fn grid(view: u32) -> (usize, usize) {
+        ((view / SCENE_CELL_PX) as usize, (2 * view / SCENE_CELL_PX) as usize)
+    }
 }
 
 impl Sample {
@@ -177,6 +232,10 @@ pub struct DemoOptions {
     /// distance of it, m (see [`ReactiveExpert::with_approach_range`]).
     #[serde(default = "default_approach_range")]
     pub approach_range_m: f32,
+    /// Record [`SceneCells`] with every sample (privileged depth and target
+    /// labels for auxiliary training tasks).
+    #[serde(default)]
+    pub scene_cells: bool,
 }
 
 fn default_approach_range() -> f32 {
@@ -292,6 +351,7 @@ impl Default for DemoOptions {
             lookahead_m: 0.0,
             overhead_landing_m: 0.0,
             approach_range_m: default_approach_range(),
+            scene_cells: false,
         }
     }
 }
@@ -362,7 +422,21 @@ pub fn schema() -> Schema {
         Field::new("target_forward_m", DataType::Float32, true),
         Field::new("target_right_m", DataType::Float32, true),
         Field::new("target_down_m", DataType::Float32, true),
+        Field::new("scene_inv_depth", scene_list(), true),
+        Field::new("scene_target", scene_list(), true),
     ])
+}
+
+fn scene_list() -> DataType {
+    DataType::List(Arc::new(Field::new("item", DataType::Float32, false)))
+}
+
+fn scene_column(samples: &[Sample], f: impl Fn(&SceneCells) -> &[f32]) -> ListArray {
+    let rows = samples.iter().map(|s| s.scene.as_ref().map(|c| f(c).iter().map(|&v| Some(v)).collect::<Vec<_>>()));
+    let a = ListArray::from_iter_primitive::<arrow_array::types::Float32Type, _, _>(rows);
+    // `from_iter_primitive` makes nullable items; the schema's items are not.
+    let (_, offsets, values, nulls) = a.into_parts();
+    ListArray::new(Arc::new(Field::new("item", DataType::Float32, false)), offsets, values, nulls)
 }
 
 /// The index of `h` in [`DirectionHint::ALL`] (the `hint` column).
@@ -392,6 +466,8 @@ pub fn write_shard(path: &Path, samples: &[Sample]) -> Result<(), DataError> {
         Arc::new(Float32Array::from(samples.iter().map(|s| s.target_frd_m.map(|t| t[0])).collect::<Vec<_>>())),
         Arc::new(Float32Array::from(samples.iter().map(|s| s.target_frd_m.map(|t| t[1])).collect::<Vec<_>>())),
         Arc::new(Float32Array::from(samples.iter().map(|s| s.target_frd_m.map(|t| t[2])).collect::<Vec<_>>())),
+        Arc::new(scene_column(samples, |c| &c.inv_depth)),
+        Arc::new(scene_column(samples, |c| &c.target)),
     ];
     let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| io(path, e))?;
     let mut buf = Vec::new();
@@ -441,6 +517,13 @@ pub fn read_shard(path: &Path) -> Result<Vec<Sample>, DataError> {
         if tgt.iter().any(Option::is_some) && tgt.iter().any(Option::is_none) {
             return Err(corrupt("only some of the target_*_m columns are present".into()));
         }
+        let scene: Vec<Option<&ListArray>> = ["scene_inv_depth", "scene_target"]
+            .iter()
+            .map(|n| b.column_by_name(n).map(|_| column::<ListArray>(&b, n, path)).transpose())
+            .collect::<Result<_, _>>()?;
+        if scene[0].is_some() != scene[1].is_some() {
+            return Err(corrupt("only one of the scene_* columns is present".into()));
+        }
         for i in 0..b.num_rows() {
             if bytes.is_null(i) {
                 return Err(corrupt(format!("row {i} has no image bytes")));
@@ -460,6 +543,7 @@ pub fn read_shard(path: &Path) -> Result<Vec<Sample>, DataError> {
                 step: step.value(i),
                 perturbed: pert.value(i),
                 target_frd_m: target_of(&tgt, i).map_err(|m| corrupt(format!("row {i}: {m}")))?,
+                scene: scene_of(&scene, i).map_err(|m| corrupt(format!("row {i}: {m}")))?,
             });
         }
     }
@@ -491,6 +575,32 @@ fn target_of(cols: &[Option<&Float32Array>], i: usize) -> Result<Option<[f32; 3]
         3 => Ok(None),
         _ => Err("target offset is partly null".into()),
     }
+}
+
+fn scene_of(cols: &[Option<&ListArray>], i: usize) -> Result<Option<SceneCells>, String> {
+    let (Some(d), Some(t)) = (cols[0], cols[1]) else { return Ok(None) };
+    match (d.is_null(i), t.is_null(i)) {
+        (true, true) => return Ok(None),
+        (false, false) => {}
+        _ => return Err("scene cells are partly null".into()),
+    }
+    let values = |a: &ListArray, name: &str| -> Result<Vec<f32>, String> {
+        let v = a.value(i);
+        let v = v.as_any().downcast_ref::<Float32Array>().ok_or(format!("{name} items are not f32"))?;
+        if v.null_count() > 0 {
+            return Err(format!("{name} has null items"));
+        }
+        Ok(v.values().to_vec())
+    };
+    let (inv_depth, target) = (values(d, "scene_inv_depth")?, values(t, "scene_target")?);
+    if inv_depth.len() != target.len() || inv_depth.is_empty() {
+        return Err(format!("scene cells: {} depth and {} target values", inv_depth.len(), target.len()));
+    }
+    let bad = |v: &[f32], hi: f32| v.iter().any(|x| !(0.0..=hi).contains(x));
+    if bad(&inv_depth, 1.0 / SCENE_MIN_DEPTH_M) || bad(&target, 1.0) {
+        return Err("scene cell values out of range".into());
+    }
+    Ok(Some(SceneCells { inv_depth, target }))
 }
 
 /// The shard files of a directory, sorted by name.
@@ -564,9 +674,16 @@ pub fn record_route_with<'p>(
     let mut near_rng = ChaCha8Rng::seed_from_u64(route_seed ^ 0x6E65_6172_7461_7267);
     let v = opts.view_size;
     let mut rgb = vec![0u8; (v * 2 * v * 3) as usize];
+    let (mut depth, mut objects) = (vec![0f32; (v * 2 * v) as usize], vec![0u16; (v * 2 * v) as usize]);
     let mut out = Vec::new();
     let mut push = |ep: &Episode, d: &Decision, perturbed: bool, rgb: &mut [u8]| -> Result<(), DataError> {
-        ep.render(v, rgb, None).map_err(|e| err(e.to_string()))?;
+        let scene = if opts.scene_cells {
+            ep.render_labelled(v, rgb, Some(&mut depth), &mut objects).map_err(|e| err(e.to_string()))?;
+            Some(SceneCells::pool(v, &depth, &objects).map_err(err)?)
+        } else {
+            ep.render(v, rgb, None).map_err(|e| err(e.to_string()))?;
+            None
+        };
         out.push(Sample {
             png: png_of(rgb, v, 2 * v).map_err(err)?,
             hint: ep.hint(),
@@ -577,6 +694,7 @@ pub fn record_route_with<'p>(
             step: ep.steps(),
             perturbed,
             target_frd_m: Some(target_frd(ep)),
+            scene,
         });
         Ok(())
     };
@@ -736,6 +854,12 @@ pub fn record_with<'p>(
     if !(0.0..=1.0).contains(&opts.perturb_prob) || opts.view_size == 0 {
         return Err(DataError::Options("--perturb-prob must be in 0..1 and --view-size ≥ 1".into()));
     }
+    if opts.scene_cells && opts.view_size % SCENE_CELL_PX != 0 {
+        return Err(DataError::Options(format!(
+            "--scene-cells needs a --view-size that is a multiple of {SCENE_CELL_PX} px, got {}",
+            opts.view_size
+        )));
+    }
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     // The options file pins a directory to one recording: resuming with other
     // options would mix two datasets.
@@ -810,6 +934,7 @@ mod tests {
             step: i + 1,
             perturbed: i.is_multiple_of(2),
             target_frd_m: target,
+            scene: None,
         }
     }
 

@@ -17,6 +17,7 @@
 //!   logits in candle, the mirror of the runtime's decoding.
 //! * [`obs`] — seeded synthetic observations (parity checks, benches).
 //! * [`demos`] — expert demonstrations from the world as Parquet shards (resumable).
+//! * [`scene`] — training-only heads (the stop probe's layer, the privileged scene task).
 //! * [`sft`] — behaviour cloning on them: AdamW, warmup + cosine, clipping, checkpoints, resume.
 //! * [`eval`] — closed-loop evaluation of an exported model through the runtime's `LlamaPolicy`.
 #![warn(missing_docs)]
@@ -35,6 +36,7 @@ pub mod model;
 pub mod mosaic;
 pub mod obs;
 pub mod parity;
+pub mod scene;
 pub mod sft;
 pub mod train;
 pub mod vocab;

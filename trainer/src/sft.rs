@@ -25,7 +25,7 @@ use crate::demos::{DataError, Sample};
 use crate::llama::{Observation, Tokenizer};
 use crate::train::{action_loss, ActionBatch};
 use aerodpo_core::DirectionHint;
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -121,6 +121,11 @@ pub struct SftOptions {
     /// did not take.
     #[serde(default = "one")]
     pub climb_repeat: usize,
+    /// Weight of the scene task on the image embeddings (see
+    /// [`crate::scene::SceneHead`]: nearness and the target's share per patch,
+    /// from demos recorded with `--scene-cells`); 0: off.
+    #[serde(default)]
+    pub scene_aux: f64,
 }
 
 /// The climb (m) from which a move counts for [`SftOptions::climb_repeat`].
@@ -167,6 +172,7 @@ impl Default for SftOptions {
             relabelled_min_target_m: 0.0,
             stop_hints: None,
             climb_repeat: 1,
+            scene_aux: 0.0,
         }
     }
 }
@@ -208,8 +214,11 @@ impl SftOptions {
         if !(self.relabelled_min_target_m >= 0.0 && self.relabelled_min_target_m.is_finite()) {
             return bad("--relabelled-min-target must be a finite distance ≥ 0");
         }
-        if self.text_first && self.stop_probe > 0.0 {
-            return bad("--stop-probe is not available with --text-first");
+        if !(self.scene_aux >= 0.0 && self.scene_aux.is_finite()) {
+            return bad("--scene-aux must be a finite weight ≥ 0");
+        }
+        if self.text_first && (self.stop_probe > 0.0 || self.scene_aux > 0.0) {
+            return bad("--stop-probe and --scene-aux are not available with --text-first");
         }
         Ok(())
     }
@@ -291,6 +300,9 @@ pub struct RunState {
     pub val_losses: Vec<(u64, f32)>,
     /// Wall seconds spent in steps so far (for reports only; it never steers training).
     pub train_seconds: f64,
+    /// The scene task's loss at every step (with [`SftOptions::scene_aux`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub scene_losses: Vec<crate::scene::SceneLoss>,
 }
 
 /// AdamW with its moments, keyed by variable name.
@@ -396,21 +408,13 @@ pub const STOP_PROBE_FILE: &str = "stop_probe.safetensors";
 /// is read from; the probe itself is not part of the model or its export
 /// (it is saved in the checkpoint, [`STOP_PROBE_FILE`], for `--resume`).
 pub struct StopProbe {
-    varmap: candle_nn::VarMap,
-    w: Tensor,
-    b: Tensor,
-    opt: AdamW,
+    head: crate::scene::LinearHead,
 }
 
 impl StopProbe {
     /// A zero probe over `hidden`-wide states.
     pub fn new(hidden: usize, dev: &Device) -> candle_core::Result<Self> {
-        let varmap = candle_nn::VarMap::new();
-        let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, dev);
-        let w = vb.get_with_hints((hidden, 1), "stop_probe.weight", candle_nn::Init::Const(0.0))?;
-        let b = vb.get_with_hints(1, "stop_probe.bias", candle_nn::Init::Const(0.0))?;
-        let opt = AdamW::new(&varmap)?;
-        Ok(StopProbe { varmap, w, b, opt })
+        Ok(StopProbe { head: crate::scene::LinearHead::new("stop_probe", hidden, 1, dev)? })
     }
 
     /// Mean binary cross-entropy of the probe on `answer` `(B, D)` against
@@ -420,38 +424,27 @@ impl StopProbe {
         let z = self.logits(answer)?;
         let y = Tensor::new(stop, dev)?;
         let m = Tensor::new(mask, dev)?;
-        // log(1 + e^z) − y·z, computed stably.
-        let softplus = (z.relu()? + ((z.abs()?.neg()?.exp()? + 1.0)?.log()?))?;
-        let l = (softplus - (&y * &z)?)?;
+        let l = (softplus(&z)? - (&y * &z)?)?;
         let n = mask.iter().sum::<f32>().max(1.0) as f64;
         (l * m)?.sum_all()? / n
     }
 
     /// Probe logits `(B,)` of `answer` `(B, D)`.
     pub fn logits(&self, answer: &Tensor) -> candle_core::Result<Tensor> {
-        answer.matmul(&self.w)?.squeeze(1)?.broadcast_add(&self.b)
-    }
-
-    fn save(&self, path: &Path) -> Result<(), SftError> {
-        let mut named: Vec<(String, Tensor)> = {
-            let data = self.varmap.data().lock().expect("varmap lock");
-            data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()
-        };
-        named.extend(self.opt.state());
-        write_tensors(path, &named)
+        self.head.forward(answer)?.squeeze(1)
     }
 
     /// The probe saved in a checkpoint's [`STOP_PROBE_FILE`] (weights and moments).
     pub fn from_file(path: &Path, hidden: usize, dev: &Device) -> Result<Self, String> {
         let mut p = StopProbe::new(hidden, dev).map_err(|e| e.to_string())?;
-        p.load(path, dev)?;
+        p.head.load(path, dev)?;
         Ok(p)
     }
+}
 
-    fn load(&mut self, path: &Path, dev: &Device) -> Result<(), String> {
-        self.varmap.load(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        self.opt.load_state(path, dev)
-    }
+/// `log(1 + e^z)`, computed stably (with `−y·z`, the binary cross-entropy of logit `z`).
+pub fn softplus(z: &Tensor) -> candle_core::Result<Tensor> {
+    z.relu()? + ((z.abs()?.neg()?.exp()? + 1.0)?.log()?)
 }
 
 /// Splits samples into (train, validation) by route (see [`SftOptions::val_every_route`]).
@@ -756,7 +749,7 @@ pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
 }
 
 /// Writes named tensors as one safetensors file (atomically).
-fn write_tensors(path: &Path, named: &[(String, Tensor)]) -> Result<(), SftError> {
+pub(crate) fn write_tensors(path: &Path, named: &[(String, Tensor)]) -> Result<(), SftError> {
     let bytes = safetensors::serialize(named.iter().map(|(k, v)| (k.as_str(), v)), None).map_err(|e| io(path, e))?;
     crate::fsutil::write_atomic(path, &bytes).map_err(|e| io(path, e))
 }
@@ -766,14 +759,14 @@ fn save_checkpoint(
     cfg: &ModelConfig,
     varmap: &candle_nn::VarMap,
     opt: &AdamW,
-    probe: Option<&StopProbe>,
+    heads: &[(&str, &crate::scene::LinearHead)],
     state: &RunState,
 ) -> Result<(), SftError> {
     let tmp = out.join(CKPT_TMP);
     let _ = std::fs::remove_dir_all(&tmp);
     checkpoint::save(&tmp, cfg, varmap)?;
-    if let Some(p) = probe {
-        p.save(&tmp.join(STOP_PROBE_FILE))?;
+    for (file, h) in heads {
+        h.save(&tmp.join(file))?;
     }
     write_tensors(&tmp.join(OPTIM_FILE), &opt.state())?;
     let spath = tmp.join(STATE_FILE);
@@ -903,20 +896,38 @@ pub fn run(
                 losses: Vec::new(),
                 val_losses: Vec::new(),
                 train_seconds: 0.0,
+                scene_losses: Vec::new(),
             };
             (vm, opt, st)
         }
     };
     vm.model.vision.set_frozen(o.freeze_vision);
+    // Training-only heads, restored from the checkpoint on a resume.
+    let resume_head = |h: &mut crate::scene::LinearHead, file: &str| -> Result<(), SftError> {
+        match latest_checkpoint(out) {
+            Some(ck) if state.step > 0 => {
+                h.load(&ck.join(file), dev).map_err(|message| SftError::Resume { path: ck.clone(), message })
+            }
+            _ => Ok(()),
+        }
+    };
     let mut probe = if o.stop_probe > 0.0 {
         let mut p = StopProbe::new(cfg.text.hidden_size, dev)?;
-        if state.step > 0 {
-            if let Some(ck) = latest_checkpoint(out) {
-                p.load(&ck.join(STOP_PROBE_FILE), dev)
-                    .map_err(|message| SftError::Resume { path: ck.clone(), message })?;
-            }
-        }
+        resume_head(&mut p.head, STOP_PROBE_FILE)?;
         Some(p)
+    } else {
+        None
+    };
+    let mut scene = if o.scene_aux > 0.0 {
+        if !train.iter().any(|s| s.scene.is_some()) {
+            return Err(SftError::Options(
+                "--scene-aux needs demonstrations recorded with `demos --scene-cells`: no training sample has scene cells"
+                    .into(),
+            ));
+        }
+        let mut h = crate::scene::SceneHead::new(cfg.text.hidden_size, dev)?;
+        resume_head(&mut h.head, crate::scene::SCENE_HEAD_FILE)?;
+        Some(h)
     } else {
         None
     };
@@ -928,19 +939,35 @@ pub fn run(
         let t0 = std::time::Instant::now();
         let idx = batch_indices(train.len(), o.batch_size, o.seed, state.step);
         let shown = shown_at(idx.len(), o.seed, state.step, o.hint_dropout, o.aux_target);
-        let loss = match &probe {
-            None if o.text_first => {
+        let loss = if probe.is_none() && scene.is_none() {
+            if o.text_first {
                 make_groups_shown(&vm.model, &tok, &train, &idx, &shown, dev)?.action_loss(&vm.model)?
+            } else {
+                action_loss(&vm.model, &make_batch_shown(&vm.model, &tok, &train, &idx, &shown, dev)?)?
             }
-            None => action_loss(&vm.model, &make_batch_shown(&vm.model, &tok, &train, &idx, &shown, dev)?)?,
-            Some(p) => {
-                let batch = make_batch_shown(&vm.model, &tok, &train, &idx, &shown, dev)?;
-                let (lm, answer) = crate::train::action_loss_and_answer(&vm.model, &batch)?;
+        } else {
+            let batch = make_batch_shown(&vm.model, &tok, &train, &idx, &shown, dev)?;
+            let parts = crate::train::action_loss_parts(&vm.model, &batch)?;
+            let mut loss = parts.loss;
+            if let Some(p) = &probe {
                 // The probe sees the samples shown as actions (not the auxiliary question).
                 let mask: Vec<f32> = shown.iter().map(|s| f32::from(u8::from(*s != Shown::AuxTarget))).collect();
                 let stop: Vec<f32> = idx.iter().map(|&i| f32::from(u8::from(train[i].is_landing()))).collect();
-                (lm + (p.loss(&answer, &stop, &mask)? * o.stop_probe)?)?
+                loss = (loss + (p.loss(&parts.answer, &stop, &mask)? * o.stop_probe)?)?;
             }
+            if let Some(h) = &scene {
+                let targets = crate::scene::scene_targets(cfg, &train, &idx, dev).map_err(|message| {
+                    SftError::Sample { index: idx[0], route: train[idx[0]].route, step: train[idx[0]].step, message }
+                })?;
+                let mut sl = crate::scene::SceneLoss::default();
+                if let Some(t) = targets {
+                    let (l, p) = h.loss(&parts.image, &t)?;
+                    sl = p;
+                    loss = (loss + (l * o.scene_aux)?)?;
+                }
+                state.scene_losses.push(sl);
+            }
+            loss
         };
         let lv = loss.to_scalar::<f32>()?;
         if !lv.is_finite() {
@@ -950,7 +977,10 @@ pub fn run(
         let lr = o.lr_at(state.step);
         let grad_norm = opt.step(&grads, o, lr, state.step + 1)?;
         if let Some(p) = probe.as_mut() {
-            p.opt.step(&grads, o, lr, state.step + 1)?;
+            p.head.step(&grads, o, lr, state.step + 1)?;
+        }
+        if let Some(h) = scene.as_mut() {
+            h.head.step(&grads, o, lr, state.step + 1)?;
         }
         state.step += 1;
         state.losses.push(lv);
@@ -962,7 +992,14 @@ pub fn run(
                 let vl = mean_loss(&vm.model, &tok, &val, o.batch_size, dev)?;
                 state.val_losses.push((state.step, vl));
             }
-            save_checkpoint(out, cfg, &vm.varmap, &opt, probe.as_ref(), &state)?;
+            let mut heads = Vec::new();
+            if let Some(p) = &probe {
+                heads.push((STOP_PROBE_FILE, &p.head));
+            }
+            if let Some(h) = &scene {
+                heads.push((crate::scene::SCENE_HEAD_FILE, &h.head));
+            }
+            save_checkpoint(out, cfg, &vm.varmap, &opt, &heads, &state)?;
         }
         if !go_on {
             break;
@@ -1056,6 +1093,7 @@ pub fn plot_losses(path: &Path, losses: &[f32], val: &[(u64, f32)]) -> Result<()
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::DType;
 
     #[test]
     fn schedule_warms_up_then_decays() {
@@ -1079,6 +1117,7 @@ mod tests {
             step: 0,
             perturbed: false,
             target_frd_m: None,
+            scene: None,
         }
     }
 
@@ -1125,6 +1164,7 @@ mod tests {
         let at = |perturbed: bool, frd: Option<[f32; 3]>, action: &str| Sample {
             perturbed,
             target_frd_m: frd,
+            scene: None,
             ..labelled(0, aerodpo_core::DirectionHint::StraightAhead, action)
         };
         let data = vec![

@@ -195,14 +195,23 @@ fn nll(logits: &Tensor, targets: &Tensor) -> candle_core::Result<Tensor> {
     logp.gather(&targets.unsqueeze(1)?, 1)?.mean_all()?.neg()
 }
 
-/// [`action_loss`] and, from the same forward pass, the decoder's final hidden
-/// state at each sample's answer position, `(B, D)` (differentiable).
-pub fn action_loss_and_answer(model: &TinyVla, batch: &ActionBatch) -> candle_core::Result<(Tensor, Tensor)> {
-    let h = model.hidden(&batch.pixels, &batch.prefix, &batch.suffix)?;
+/// What one forward pass of a batch gives the training-only heads.
+pub struct LossParts {
+    /// [`action_loss`].
+    pub loss: Tensor,
+    /// The decoder's final hidden state at each sample's answer position, `(B, D)`.
+    pub answer: Tensor,
+    /// The image embeddings the decoder read, `(B, N, D)`.
+    pub image: Tensor,
+}
+
+/// [`action_loss`], the answer states and the image embeddings of one forward pass (differentiable).
+pub fn action_loss_parts(model: &TinyVla, batch: &ActionBatch) -> candle_core::Result<LossParts> {
+    let (h, image) = model.hidden_and_image(&batch.pixels, &batch.prefix, &batch.suffix)?;
     let (b, l, d) = h.dims3()?;
     let flat = h.reshape((b * l, d))?;
     let loss = nll(&model.text.logits(&flat.index_select(&batch.rows, 0)?)?, &batch.targets)?;
-    Ok((loss, flat.index_select(&batch.answer_rows, 0)?))
+    Ok(LossParts { loss, answer: flat.index_select(&batch.answer_rows, 0)?, image })
 }
 
 /// Summed log-probability of each sample's action tokens, `(B,)` (differentiable):

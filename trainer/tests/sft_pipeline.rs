@@ -299,6 +299,74 @@ fn the_stop_probe_trains_beside_the_model_resumes_exactly_and_is_not_exported() 
     assert!(matches!(e, SftError::Resume { .. }) && e.to_string().contains(sft::STOP_PROBE_FILE), "{e}");
 }
 
+#[test]
+fn scene_cells_are_recorded_and_the_scene_task_trains_resumes_and_is_not_exported() {
+    let t = tempfile::tempdir().unwrap();
+    let (data, plain_data) = (t.path().join("scene"), t.path().join("plain-data"));
+    let with = DemoOptions { scene_cells: true, ..opts(1, 2) };
+    demos::record(&data, &with, |_| {}).unwrap();
+    demos::record(&plain_data, &opts(1, 2), |_| {}).unwrap();
+    let samples = demos::read_dir(&data).unwrap();
+    let plain = demos::read_dir(&plain_data).unwrap();
+    // The labels change nothing else: the same states, images and actions.
+    assert_eq!(samples.len(), plain.len());
+    for (a, b) in samples.iter().zip(&plain) {
+        assert!(b.scene.is_none());
+        assert_eq!(Sample { scene: None, ..a.clone() }, *b);
+    }
+    // 8-px cells of the 96 x 192 mosaic, inverse depths within (1/300 m, 1/0.5 m], shares in 0..1.
+    for s in &samples {
+        let c = s.scene.as_ref().expect("every sample has scene cells");
+        assert_eq!((c.inv_depth.len(), c.target.len()), (288, 288));
+        assert!(c.inv_depth.iter().all(|&v| v >= 1.0 / 300.0 - 1e-6 && v <= 2.0), "{:?}", c.inv_depth);
+        assert!(c.target.iter().all(|&v| (0.0..=1.0).contains(&v)));
+        // The down view (cells 144..) sees the ground or something above it: nothing is sky.
+        assert!(c.inv_depth[144..].iter().all(|&v| v > 1.0 / 300.0 + 1e-6));
+    }
+    // The expert lands at the target: the last states see it, the first (far) do not fill a cell with it.
+    let last = samples.iter().filter(|s| !s.perturbed).next_back().unwrap();
+    assert!(last.is_landing());
+    assert!(last.scene.as_ref().unwrap().target.iter().sum::<f32>() > 1.0, "the target is in view at the landing");
+    // A view size that is not made of whole cells is refused by name.
+    let bad = DemoOptions { view_size: 20, ..with.clone() };
+    let e = demos::record(&t.path().join("bad"), &bad, |_| {}).unwrap_err();
+    assert!(e.to_string().contains("--scene-cells"), "{e}");
+
+    let cfg = fixture_cfg();
+    let dev = Device::Cpu;
+    let o = SftOptions { scene_aux: 1.0, ..small_opts(6) };
+    let base = t.path().join("base");
+    let (rp, _) = sft::run(&cfg, samples.clone(), &base, &small_opts(6), None, false, &dev, |_| true).unwrap();
+    assert!(rp.state.scene_losses.is_empty());
+    let straight = t.path().join("straight");
+    let (r, _) = sft::run(&cfg, samples.clone(), &straight, &o, None, false, &dev, |_| true).unwrap();
+    // The scene term adds to the loss (a zero head starts at ln 2 for the target's share) and falls.
+    assert_eq!(r.state.scene_losses.len(), 6);
+    let first = r.state.scene_losses[0];
+    assert!((first.object_bce - std::f32::consts::LN_2).abs() < 1e-4, "{first:?}");
+    assert!(r.state.losses[0] > rp.state.losses[0] + 0.5, "{} vs {}", r.state.losses[0], rp.state.losses[0]);
+    let total = |l: &aerodpo_trainer::scene::SceneLoss| l.near_mse + l.object_bce;
+    assert!(total(&r.state.scene_losses[5]) < total(&first), "{:?}", r.state.scene_losses);
+    assert!(weights(&straight) != weights(&base), "the task moves the model's weights");
+    let head = straight.join(sft::CKPT_DIR).join(aerodpo_trainer::scene::SCENE_HEAD_FILE);
+    assert!(head.is_file(), "the checkpoint keeps the head for --resume");
+    assert!(!String::from_utf8_lossy(&weights(&straight)).contains("scene_head"), "the head is not the model's");
+    // Interrupted after step 3 and resumed: the same losses, weights and head.
+    let split = t.path().join("split");
+    sft::run(&cfg, samples.clone(), &split, &o, None, false, &dev, |s| s.step < 3).unwrap();
+    let (r2, _) = sft::run(&cfg, samples.clone(), &split, &o, None, true, &dev, |_| true).unwrap();
+    assert_eq!(r2.state.losses, r.state.losses);
+    assert_eq!(r2.state.scene_losses, r.state.scene_losses);
+    assert!(weights(&split) == weights(&straight));
+    assert_eq!(
+        std::fs::read(split.join(sft::CKPT_DIR).join(aerodpo_trainer::scene::SCENE_HEAD_FILE)).unwrap(),
+        std::fs::read(&head).unwrap()
+    );
+    // Demonstrations without scene cells cannot feed the task.
+    let e = sft::run(&cfg, plain, &t.path().join("none"), &o, None, false, &dev, |_| true).unwrap_err();
+    assert!(matches!(e, SftError::Options(_)) && e.to_string().contains("--scene-cells"), "{e}");
+}
+
 fn named(vm: &candle_nn::VarMap) -> std::collections::BTreeMap<String, Vec<f32>> {
     let data = vm.data().lock().unwrap();
     data.iter().map(|(k, v)| (k.clone(), v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect()

@@ -229,6 +229,11 @@ enum Cmd {
         /// distance no camera shows); more than the map's size: all the way.
         #[arg(long, default_value_t = aerodpo_sim::REACTIVE_APPROACH_RANGE_M)]
         approach_range: f32,
+        /// Also record, with every sample, privileged labels of what its mosaic
+        /// shows in 8-px cells: mean inverse depth and the target's share of the
+        /// cell (for `sft --scene-aux`; the view size must be a multiple of 8).
+        #[arg(long)]
+        scene_cells: bool,
         /// Print a JSON summary on stdout.
         #[arg(long)]
         json: bool,
@@ -309,6 +314,12 @@ enum Cmd {
         /// action is a stop"); the probe is not exported. 0: off.
         #[arg(long, default_value_t = 0.0)]
         stop_probe: f64,
+        /// Weight of a training-only scene task on the image embeddings: a
+        /// linear head per patch predicts how near its surfaces are and how much
+        /// of it is the target, from demos recorded with `demos --scene-cells`
+        /// (samples without them are left out of it); the head is not exported. 0: off.
+        #[arg(long, default_value_t = 0.0)]
+        scene_aux: f64,
         /// Experiment: put the instruction before the image in the training
         /// prompt. The runtime builds image-first prompts (the model contract),
         /// so the exported model is for offline scoring only.
@@ -639,6 +650,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             lookahead,
             overhead_landing,
             approach_range,
+            scene_cells,
             json,
         } => {
             let split: Split = split.parse()?;
@@ -675,6 +687,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 lookahead_m: lookahead,
                 overhead_landing_m: overhead_landing,
                 approach_range_m: approach_range,
+                scene_cells,
             };
             let bar = progress(routes as u64, "demos");
             let l = pilot.as_mut().map(|p| p as &mut dyn Pilot);
@@ -716,6 +729,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             aux_target,
             freeze_vision,
             stop_probe,
+            scene_aux,
             text_first,
             balance_hints,
             relabelled_land_repeat,
@@ -755,6 +769,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 aux_target,
                 freeze_vision,
                 stop_probe,
+                scene_aux,
                 text_first,
                 balance_hints,
                 relabelled_land_repeat,

@@ -47,17 +47,22 @@ impl TinyVla {
     /// `pixels`: `(B, 3, S, S)` from [`crate::mosaic::preprocess`]; `prefix`:
     /// `(B, Lp)` u32; `suffix`: `(B, Ls)` u32 (pad at the end: the mask is causal).
     pub fn hidden(&self, pixels: &Tensor, prefix: &Tensor, suffix: &Tensor) -> Result<Tensor> {
+        Ok(self.hidden_and_image(pixels, prefix, suffix)?.0)
+    }
+
+    /// [`TinyVla::hidden`] and the image embeddings `(B, N, D)` it read.
+    pub fn hidden_and_image(&self, pixels: &Tensor, prefix: &Tensor, suffix: &Tensor) -> Result<(Tensor, Tensor)> {
         let img = self.vision.forward(pixels)?;
         let mut parts = Vec::with_capacity(3);
         if prefix.dim(1)? > 0 {
             parts.push(self.text.embed(prefix)?);
         }
-        parts.push(img);
+        parts.push(img.clone());
         if suffix.dim(1)? > 0 {
             parts.push(self.text.embed(suffix)?);
         }
         let x = Tensor::cat(&parts, 1)?;
-        self.text.forward_embeds(&x)
+        Ok((self.text.forward_embeds(&x)?, img))
     }
 
     /// Logits `(B, L, V)` at every position (see [`TinyVla::hidden`]).
