@@ -121,7 +121,7 @@ impl SceneCells {
     /// [`SCENE_CELL_PX`].
     pub fn pool(view: u32, depth: &[f32], objects: &[u16]) -> Result<Self, String> {
         let (c, w, h) = (SCENE_CELL_PX as usize, view as usize, 2 * view as usize);
-        if view == 0 || view % SCENE_CELL_PX != 0 {
+        if view == 0 || !view.is_multiple_of(SCENE_CELL_PX) {
             return Err(format!("scene cells need a view size that is a multiple of {SCENE_CELL_PX} px, got {view}"));
         }
         if depth.len() != w * h || objects.len() != w * h {
@@ -854,7 +854,7 @@ pub fn record_with<'p>(
     if !(0.0..=1.0).contains(&opts.perturb_prob) || opts.view_size == 0 {
         return Err(DataError::Options("--perturb-prob must be in 0..1 and --view-size ≥ 1".into()));
     }
-    if opts.scene_cells && opts.view_size % SCENE_CELL_PX != 0 {
+    if opts.scene_cells && !opts.view_size.is_multiple_of(SCENE_CELL_PX) {
         return Err(DataError::Options(format!(
             "--scene-cells needs a --view-size that is a multiple of {SCENE_CELL_PX} px, got {}",
             opts.view_size

@@ -101,9 +101,14 @@ pub struct SceneTargets {
     pub count: usize,
 }
 
+/// `(cells across, cells down)`.
+type CellGrid = (usize, usize);
+/// For each image token, the cells it covers.
+type PatchCells = Vec<Vec<usize>>;
+
 /// The patch grid's relation to the cells: for each image token, the cells it
 /// covers (empty: padding, outside the mosaic).
-pub fn patch_cells(cfg: &ModelConfig, grid: (usize, usize)) -> Result<Vec<Vec<usize>>, String> {
+pub fn patch_cells(cfg: &ModelConfig, grid: CellGrid) -> Result<PatchCells, String> {
     let (cw, ch) = grid;
     let c = SCENE_CELL_PX as usize;
     let (s, p) = (cfg.vision.image_size, cfg.vision.patch_size);
@@ -145,7 +150,8 @@ pub fn scene_targets(
     let (mut near, mut object, mut mask) =
         (vec![0f32; idx.len() * n], vec![0f32; idx.len() * n], vec![0f32; idx.len() * n]);
     let mut count = 0;
-    let mut map: Option<((usize, usize), Vec<Vec<usize>>)> = None;
+    // The patch → cells map of the last grid seen (one grid per dataset in practice).
+    let mut map: Option<(CellGrid, PatchCells)> = None;
     for (j, &i) in idx.iter().enumerate() {
         let Some(sc) = &samples[i].scene else { continue };
         let grid = cells_grid(sc).ok_or_else(|| {
@@ -179,7 +185,7 @@ pub fn scene_targets(
 }
 
 /// `(cells across, cells down)` of a `view × 2·view` mosaic's cells.
-fn cells_grid(sc: &SceneCells) -> Option<(usize, usize)> {
+fn cells_grid(sc: &SceneCells) -> Option<CellGrid> {
     let n = sc.inv_depth.len();
     let cw = ((n / 2) as f64).sqrt().round() as usize;
     (cw > 0 && 2 * cw * cw == n && sc.target.len() == n).then_some((cw, 2 * cw))

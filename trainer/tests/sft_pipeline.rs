@@ -318,13 +318,13 @@ fn scene_cells_are_recorded_and_the_scene_task_trains_resumes_and_is_not_exporte
     for s in &samples {
         let c = s.scene.as_ref().expect("every sample has scene cells");
         assert_eq!((c.inv_depth.len(), c.target.len()), (288, 288));
-        assert!(c.inv_depth.iter().all(|&v| v >= 1.0 / 300.0 - 1e-6 && v <= 2.0), "{:?}", c.inv_depth);
+        assert!(c.inv_depth.iter().all(|v| (1.0 / 300.0 - 1e-6..=2.0).contains(v)), "{:?}", c.inv_depth);
         assert!(c.target.iter().all(|&v| (0.0..=1.0).contains(&v)));
         // The down view (cells 144..) sees the ground or something above it: nothing is sky.
         assert!(c.inv_depth[144..].iter().all(|&v| v > 1.0 / 300.0 + 1e-6));
     }
     // The expert lands at the target: the last states see it, the first (far) do not fill a cell with it.
-    let last = samples.iter().filter(|s| !s.perturbed).next_back().unwrap();
+    let last = samples.iter().rfind(|s| !s.perturbed).unwrap();
     assert!(last.is_landing());
     assert!(last.scene.as_ref().unwrap().target.iter().sum::<f32>() > 1.0, "the target is in view at the landing");
     // A view size that is not made of whole cells is refused by name.
