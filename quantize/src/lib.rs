@@ -326,6 +326,11 @@ pub fn quantize_file(
     // Fail early, with the OS's words, when the directory is not writable.
     std::fs::File::create(&tmp).map_err(|e| QuantizeError::Output { path: tmp.clone(), source: e })?;
 
+    // llama.cpp has one process-wide log hook. The runtime's backend points it
+    // at `tracing` once, on first use; were that to happen while this call holds
+    // the hook (a policy loaded on another thread), the quantizer's fallback
+    // warnings would go there instead of into the report. Let it happen first.
+    let _ = aerodpo_runtime::llama::backend();
     let (rc, log) = {
         let _g = QUANTIZE_LOCK.lock().unwrap_or_else(|p| p.into_inner());
         *LOG.lock().unwrap_or_else(|p| p.into_inner()) = Some(String::new());
