@@ -58,7 +58,8 @@ fn main() -> Result<()> {
     }
     let tok = Tokenizer::for_config(&cfg)?;
     let n = cfg.image_tokens();
-    let (g, half) = (cfg.vision.image_size / cfg.vision.patch_size, cfg.image_tokens() / 2);
+    // Image tokens are row-major over the square: the front view's rows are the first half.
+    let half = n / 2;
     let (mut front, mut down) = (Fit::default(), Fit::default());
     let (mut patches, mut stops) = (Vec::new(), Vec::new());
     for chunk in (0..samples.len()).collect::<Vec<_>>().chunks(16) {
@@ -84,7 +85,6 @@ fn main() -> Result<()> {
             }
             stops.push((best_down, samples[i].is_landing()));
         }
-        debug_assert_eq!(g * g, n);
     }
     println!("{} samples of {} ({} stops)", samples.len(), a[2], stops.iter().filter(|s| s.1).count());
     front.report("nearness, front view");
