@@ -19,6 +19,7 @@
 //! renames, so a kill at any moment leaves a whole checkpoint (`ckpt/`, or
 //! `ckpt.old/` during the swap).
 
+use crate::augment::{jitter_at, ColourJitter};
 use crate::checkpoint;
 use crate::config::ModelConfig;
 use crate::demos::{DataError, Sample};
@@ -126,6 +127,11 @@ pub struct SftOptions {
     /// from demos recorded with `--scene-cells`); 0: off.
     #[serde(default)]
     pub scene_aux: f64,
+    /// Strength of the photometric augmentation of training mosaics (see
+    /// [`crate::augment`]: channel order, gains, contrast, brightness, grey);
+    /// 0: off. Validation samples are shown as recorded.
+    #[serde(default)]
+    pub colour_jitter: f64,
 }
 
 /// The climb (m) from which a move counts for [`SftOptions::climb_repeat`].
@@ -173,6 +179,7 @@ impl Default for SftOptions {
             stop_hints: None,
             climb_repeat: 1,
             scene_aux: 0.0,
+            colour_jitter: 0.0,
         }
     }
 }
@@ -216,6 +223,9 @@ impl SftOptions {
         }
         if !(self.scene_aux >= 0.0 && self.scene_aux.is_finite()) {
             return bad("--scene-aux must be a finite weight ≥ 0");
+        }
+        if !(0.0..=1.0).contains(&self.colour_jitter) {
+            return bad("--colour-jitter must be a strength in [0, 1]");
         }
         if self.text_first && (self.stop_probe > 0.0 || self.scene_aux > 0.0) {
             return bad("--stop-probe and --scene-aux are not available with --text-first");
@@ -652,20 +662,21 @@ pub fn make_batch(
     idx: &[usize],
     dev: &Device,
 ) -> Result<ActionBatch, SftError> {
-    make_batch_shown(model, tok, samples, idx, &[], dev)
+    make_batch_shown(model, tok, samples, idx, &[], &[], dev)
 }
 
 /// [`make_batch`] where `shown[j]` (missing: as recorded) says how the `j`-th
-/// sample is shown.
+/// sample is shown and `jitter[j]` (missing: none) how its colours are changed.
 pub fn make_batch_shown(
     model: &crate::TinyVla,
     tok: &Tokenizer,
     samples: &[Sample],
     idx: &[usize],
     shown: &[Shown],
+    jitter: &[ColourJitter],
     dev: &Device,
 ) -> Result<ActionBatch, SftError> {
-    let (obs, acts) = shown_inputs(samples, idx, shown)?;
+    let (obs, acts) = shown_inputs(samples, idx, shown, jitter)?;
     ActionBatch::new(model, tok, &obs, &acts, dev).map_err(|e| batch_error(e, samples, idx))
 }
 
@@ -677,9 +688,10 @@ pub fn make_groups_shown(
     samples: &[Sample],
     idx: &[usize],
     shown: &[Shown],
+    jitter: &[ColourJitter],
     dev: &Device,
 ) -> Result<crate::train::PrefixGroups, SftError> {
-    let (obs, acts) = shown_inputs(samples, idx, shown)?;
+    let (obs, acts) = shown_inputs(samples, idx, shown, jitter)?;
     crate::train::PrefixGroups::new(model, tok, &obs, &acts, dev).map_err(|e| batch_error(e, samples, idx))
 }
 
@@ -687,17 +699,24 @@ fn shown_inputs(
     samples: &[Sample],
     idx: &[usize],
     shown: &[Shown],
+    jitter: &[ColourJitter],
 ) -> Result<(Vec<Observation>, Vec<String>), SftError> {
     let mut obs = Vec::with_capacity(idx.len());
     let mut acts = Vec::with_capacity(idx.len());
     for (j, &i) in idx.iter().enumerate() {
         let s = &samples[i];
-        let (o, a) = shown_sample(s, shown.get(j).copied().unwrap_or_default()).map_err(|e| SftError::Sample {
+        let (mut o, a) = shown_sample(s, shown.get(j).copied().unwrap_or_default()).map_err(|e| SftError::Sample {
             index: i,
             route: s.route,
             step: s.step,
             message: e.to_string(),
         })?;
+        if let Some(jit) = jitter.get(j) {
+            jit.apply(&mut o.rgb);
+            if !jit.keeps_hue() {
+                o.description = crate::augment::without_colour_word(&o.description);
+            }
+        }
         obs.push(o);
         acts.push(a);
     }
@@ -726,8 +745,10 @@ pub fn mean_loss(
 ) -> Result<f32, SftError> {
     let (mut sum, mut n) = (0f64, 0usize);
     for chunk in (0..samples.len()).collect::<Vec<_>>().chunks(batch.max(1)) {
-        let l =
-            make_groups_shown(model, tok, samples, chunk, &[], dev)?.action_loss(model)?.detach().to_scalar::<f32>()?;
+        let l = make_groups_shown(model, tok, samples, chunk, &[], &[], dev)?
+            .action_loss(model)?
+            .detach()
+            .to_scalar::<f32>()?;
         sum += l as f64 * chunk.len() as f64;
         n += chunk.len();
     }
@@ -939,14 +960,15 @@ pub fn run(
         let t0 = std::time::Instant::now();
         let idx = batch_indices(train.len(), o.batch_size, o.seed, state.step);
         let shown = shown_at(idx.len(), o.seed, state.step, o.hint_dropout, o.aux_target);
+        let jitter = jitter_at(idx.len(), o.seed, state.step, o.colour_jitter);
         let loss = if probe.is_none() && scene.is_none() {
             if o.text_first {
-                make_groups_shown(&vm.model, &tok, &train, &idx, &shown, dev)?.action_loss(&vm.model)?
+                make_groups_shown(&vm.model, &tok, &train, &idx, &shown, &jitter, dev)?.action_loss(&vm.model)?
             } else {
-                action_loss(&vm.model, &make_batch_shown(&vm.model, &tok, &train, &idx, &shown, dev)?)?
+                action_loss(&vm.model, &make_batch_shown(&vm.model, &tok, &train, &idx, &shown, &jitter, dev)?)?
             }
         } else {
-            let batch = make_batch_shown(&vm.model, &tok, &train, &idx, &shown, dev)?;
+            let batch = make_batch_shown(&vm.model, &tok, &train, &idx, &shown, &jitter, dev)?;
             let parts = crate::train::action_loss_parts(&vm.model, &batch)?;
             let mut loss = parts.loss;
             if let Some(p) = &probe {
@@ -1294,6 +1316,35 @@ mod tests {
         assert!((0.22..0.28).contains(&rate), "rate {rate}");
         let bad = SftOptions { hint_dropout: 1.0, ..Default::default() };
         assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn colour_jitter_changes_the_pixels_only_and_is_bounded() {
+        let mut s = labelled(3, aerodpo_core::DirectionHint::Left, "05 00 00");
+        let img = image::RgbImage::from_fn(8, 16, |x, y| image::Rgb([(x * 30) as u8, (y * 15) as u8, 90]));
+        let mut png = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        s.png = png;
+        s.description = "a large red cylindrical water tank on a rooftop".into();
+        let samples = vec![s];
+        let (plain, acts) = shown_inputs(&samples, &[0], &[], &[]).unwrap();
+        let swap = ColourJitter { order: [2, 1, 0], ..ColourJitter::IDENTITY };
+        let (jittered, acts_j) = shown_inputs(&samples, &[0], &[], &[swap]).unwrap();
+        assert_eq!(acts, acts_j);
+        // A shuffled image no longer shows the red: the description loses the word.
+        assert_eq!(plain[0].description, "a large red cylindrical water tank on a rooftop");
+        assert_eq!(jittered[0].description, "a large cylindrical water tank on a rooftop");
+        let tint = ColourJitter { brightness: 5.0, ..ColourJitter::IDENTITY };
+        assert_eq!(shown_inputs(&samples, &[0], &[], &[tint]).unwrap().0[0].description, plain[0].description);
+        assert_eq!((plain[0].width, plain[0].height), (jittered[0].width, jittered[0].height));
+        assert_eq!(plain[0].rgb, img.into_raw());
+        for (a, b) in jittered[0].rgb.chunks_exact(3).zip(plain[0].rgb.chunks_exact(3)) {
+            assert_eq!(a, [b[2], b[1], b[0]]);
+        }
+        for bad in [-0.1, 1.5, f64::NAN] {
+            assert!(SftOptions { colour_jitter: bad, ..Default::default() }.validate().is_err(), "{bad}");
+        }
+        assert!(SftOptions { colour_jitter: 1.0, ..Default::default() }.validate().is_ok());
     }
 
     #[test]

@@ -320,6 +320,12 @@ enum Cmd {
         /// (samples without them are left out of it); the head is not exported. 0: off.
         #[arg(long, default_value_t = 0.0)]
         scene_aux: f64,
+        /// Strength in [0, 1] of the photometric augmentation of training
+        /// mosaics: channel order, gain per channel, contrast, brightness, grey,
+        /// drawn per sample and step from the seed (the geometry, the scene cells
+        /// and the label are kept). Validation is shown as recorded. 0: off.
+        #[arg(long, default_value_t = 0.0)]
+        colour_jitter: f64,
         /// Experiment: put the instruction before the image in the training
         /// prompt. The runtime builds image-first prompts (the model contract),
         /// so the exported model is for offline scoring only.
@@ -730,6 +736,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             freeze_vision,
             stop_probe,
             scene_aux,
+            colour_jitter,
             text_first,
             balance_hints,
             relabelled_land_repeat,
@@ -770,6 +777,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 freeze_vision,
                 stop_probe,
                 scene_aux,
+                colour_jitter,
                 text_first,
                 balance_hints,
                 relabelled_land_repeat,
