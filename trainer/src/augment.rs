@@ -14,7 +14,7 @@
 //! | part | draw |
 //! |---|---|
 //! | channel order | shuffled with probability `s / 2` (a coarse hue change: a blue sky turns orange) |
-//! | gain per channel | `exp(U(−0.25 s, 0.25 s))` (a tint that keeps the named colours) |
+//! | gain per channel | `exp(U(−t s, t s))`, tint `t` = [`DEFAULT_TINT`] unless set (a tint that keeps the named colours) |
 //! | contrast about the image's mean | `exp(U(−0.4 s, 0.4 s))` |
 //! | brightness | `U(−40 s, 40 s)` levels |
 //! | grey | with probability `s / 5` (luma, after the rest) |
@@ -23,6 +23,8 @@
 //! grey image no longer shows that colour, so such a sample is shown with the
 //! colour word taken out of its description ([`without_colour_word`]): the
 //! prompt stays true, and the colour word is only ever seen beside its colour.
+//! (`sft --jitter-keep-colour-words` keeps it, an ablation: the policy then
+//! stops far from the target more often.)
 
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -41,31 +43,50 @@ pub struct ColourJitter {
     pub brightness: f32,
     /// Turn the result into grey (Rec. 601 luma).
     pub grey: bool,
+    /// Keep the colour word of the description even where the hue changed
+    /// (the `--jitter-keep-colour-words` ablation).
+    pub keep_colour_words: bool,
 }
 
 impl ColourJitter {
     /// The identity (leaves every pixel as it is).
-    pub const IDENTITY: ColourJitter =
-        ColourJitter { order: [0, 1, 2], gain: [1.0; 3], contrast: 1.0, brightness: 0.0, grey: false };
+    pub const IDENTITY: ColourJitter = ColourJitter {
+        order: [0, 1, 2],
+        gain: [1.0; 3],
+        contrast: 1.0,
+        brightness: 0.0,
+        grey: false,
+        keep_colour_words: false,
+    };
 
-    /// A draw of strength `s` (see the module's table) from `rng`.
-    pub fn draw(s: f32, rng: &mut impl Rng) -> ColourJitter {
+    /// A draw of strength `s` and tint `tint` (see the module's table) from `rng`.
+    pub fn draw(s: f32, tint: f32, rng: &mut impl Rng) -> ColourJitter {
         let mut order = [0, 1, 2];
         if rng.gen::<f32>() < s / 2.0 {
             order.shuffle(rng);
         }
         let mut log_u = |a: f32| if a > 0.0 { rng.gen_range(-a..a).exp() } else { 1.0 };
-        let gain = [log_u(0.25 * s), log_u(0.25 * s), log_u(0.25 * s)];
+        let gain = [log_u(tint * s), log_u(tint * s), log_u(tint * s)];
         let contrast = log_u(0.4 * s);
         let b = 40.0 * s;
         let brightness = if b > 0.0 { rng.gen_range(-b..b) } else { 0.0 };
         let grey = rng.gen::<f32>() < s / 5.0;
-        ColourJitter { order, gain, contrast, brightness, grey }
+        ColourJitter { order, gain, contrast, brightness, grey, keep_colour_words: false }
     }
 
     /// Whether the named colours stay what they are (channels in order, not grey).
     pub fn keeps_hue(&self) -> bool {
         self.order == [0, 1, 2] && !self.grey
+    }
+
+    /// The description to show beside the jittered image: without its colour
+    /// word where the hue changed (see the module's notes).
+    pub fn description(&self, description: &str) -> String {
+        if self.keeps_hue() || self.keep_colour_words {
+            description.to_string()
+        } else {
+            without_colour_word(description)
+        }
     }
 
     /// Applies the draw in place to interleaved RGB8 pixels.
@@ -101,15 +122,18 @@ pub fn without_colour_word(description: &str) -> String {
     description.split(' ').filter(|w| !colour(w)).collect::<Vec<_>>().join(" ")
 }
 
-/// The jitter of each of the `batch` samples of step `step` (strength `s`;
-/// 0: none, an empty list). A pure function of (seed, step).
-pub fn jitter_at(batch: usize, seed: u64, step: u64, s: f64) -> Vec<ColourJitter> {
+/// The default log-range of the gain per channel at strength 1.
+pub const DEFAULT_TINT: f64 = 0.25;
+
+/// The jitter of each of the `batch` samples of step `step` (strength `s`,
+/// tint `tint`; strength 0: none, an empty list). A pure function of (seed, step).
+pub fn jitter_at(batch: usize, seed: u64, step: u64, s: f64, tint: f64) -> Vec<ColourJitter> {
     if s <= 0.0 {
         return Vec::new();
     }
     let mut rng =
         ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0xA24B_AED4_963E_E407) ^ step.rotate_left(41) ^ 0x6a_69_74);
-    (0..batch).map(|_| ColourJitter::draw(s as f32, &mut rng)).collect()
+    (0..batch).map(|_| ColourJitter::draw(s as f32, tint as f32, &mut rng)).collect()
 }
 
 #[cfg(test)]
@@ -122,11 +146,11 @@ mod tests {
 
     #[test]
     fn draws_are_seeded_and_vary_with_the_step() {
-        assert_eq!(jitter_at(8, 3, 10, 0.7), jitter_at(8, 3, 10, 0.7));
-        assert_ne!(jitter_at(8, 3, 10, 0.7), jitter_at(8, 3, 11, 0.7));
-        assert_ne!(jitter_at(8, 3, 10, 0.7), jitter_at(8, 4, 10, 0.7));
-        assert!(jitter_at(8, 3, 10, 0.0).is_empty());
-        let all: Vec<ColourJitter> = (0..200).flat_map(|st| jitter_at(8, 1, st, 1.0)).collect();
+        assert_eq!(jitter_at(8, 3, 10, 0.7, DEFAULT_TINT), jitter_at(8, 3, 10, 0.7, DEFAULT_TINT));
+        assert_ne!(jitter_at(8, 3, 10, 0.7, DEFAULT_TINT), jitter_at(8, 3, 11, 0.7, DEFAULT_TINT));
+        assert_ne!(jitter_at(8, 3, 10, 0.7, DEFAULT_TINT), jitter_at(8, 4, 10, 0.7, DEFAULT_TINT));
+        assert!(jitter_at(8, 3, 10, 0.0, DEFAULT_TINT).is_empty());
+        let all: Vec<ColourJitter> = (0..200).flat_map(|st| jitter_at(8, 1, st, 1.0, DEFAULT_TINT)).collect();
         let shuffled = all.iter().filter(|j| j.order != [0, 1, 2]).count() as f64 / all.len() as f64;
         // Shuffled with probability 1/2, of which 1/6 land on the identity order.
         assert!((shuffled - 0.5 * 5.0 / 6.0).abs() < 0.06, "{shuffled}");
@@ -136,6 +160,12 @@ mod tests {
             assert!(j.gain.iter().all(|g| (0.77..1.3).contains(g)) && (0.66..1.5).contains(&j.contrast));
             assert_eq!(j.keeps_hue(), j.order == [0, 1, 2] && !j.grey);
             assert!(j.brightness.abs() <= 40.0);
+        }
+        // The tint changes the gains only: the stream of the other draws is the same.
+        let wide = jitter_at(8, 3, 10, 1.0, 0.4);
+        for (a, b) in wide.iter().zip(jitter_at(8, 3, 10, 1.0, DEFAULT_TINT)) {
+            assert_eq!((a.order, a.contrast, a.brightness, a.grey), (b.order, b.contrast, b.brightness, b.grey));
+            assert!(a.gain.iter().zip(b.gain).all(|(x, y)| (x.ln() * 0.25 - y.ln() * 0.4).abs() < 1e-5));
         }
     }
 
@@ -155,6 +185,11 @@ mod tests {
             assert!(!d.contains(c.colour_name()) && d.split(' ').count() == c.describe(true).split(' ').count() - 1);
         }
         assert!(ColourJitter::IDENTITY.keeps_hue());
+        let d = "a large red cylindrical water tank on a rooftop";
+        let grey = ColourJitter { grey: true, ..ColourJitter::IDENTITY };
+        assert_eq!(ColourJitter::IDENTITY.description(d), d);
+        assert_eq!(grey.description(d), "a large cylindrical water tank on a rooftop");
+        assert_eq!(ColourJitter { keep_colour_words: true, ..grey }.description(d), d);
     }
 
     #[test]

@@ -132,6 +132,18 @@ pub struct SftOptions {
     /// 0: off. Validation samples are shown as recorded.
     #[serde(default)]
     pub colour_jitter: f64,
+    /// Log-range of the gain per channel of [`SftOptions::colour_jitter`] at
+    /// strength 1 ([`crate::augment::DEFAULT_TINT`] unless set).
+    #[serde(default = "default_tint")]
+    pub jitter_tint: f64,
+    /// Keep the colour word of a description whose image the jitter shuffled
+    /// or turned grey (an ablation; by default it is taken out).
+    #[serde(default)]
+    pub jitter_keep_colour_words: bool,
+}
+
+fn default_tint() -> f64 {
+    crate::augment::DEFAULT_TINT
 }
 
 /// The climb (m) from which a move counts for [`SftOptions::climb_repeat`].
@@ -180,6 +192,8 @@ impl Default for SftOptions {
             climb_repeat: 1,
             scene_aux: 0.0,
             colour_jitter: 0.0,
+            jitter_tint: crate::augment::DEFAULT_TINT,
+            jitter_keep_colour_words: false,
         }
     }
 }
@@ -226,6 +240,9 @@ impl SftOptions {
         }
         if !(0.0..=1.0).contains(&self.colour_jitter) {
             return bad("--colour-jitter must be a strength in [0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.jitter_tint) {
+            return bad("--jitter-tint must be a log-range in [0, 1]");
         }
         if self.text_first && (self.stop_probe > 0.0 || self.scene_aux > 0.0) {
             return bad("--stop-probe and --scene-aux are not available with --text-first");
@@ -713,9 +730,7 @@ fn shown_inputs(
         })?;
         if let Some(jit) = jitter.get(j) {
             jit.apply(&mut o.rgb);
-            if !jit.keeps_hue() {
-                o.description = crate::augment::without_colour_word(&o.description);
-            }
+            o.description = jit.description(&o.description);
         }
         obs.push(o);
         acts.push(a);
@@ -960,7 +975,8 @@ pub fn run(
         let t0 = std::time::Instant::now();
         let idx = batch_indices(train.len(), o.batch_size, o.seed, state.step);
         let shown = shown_at(idx.len(), o.seed, state.step, o.hint_dropout, o.aux_target);
-        let jitter = jitter_at(idx.len(), o.seed, state.step, o.colour_jitter);
+        let mut jitter = jitter_at(idx.len(), o.seed, state.step, o.colour_jitter, o.jitter_tint);
+        jitter.iter_mut().for_each(|j| j.keep_colour_words = o.jitter_keep_colour_words);
         let loss = if probe.is_none() && scene.is_none() {
             if o.text_first {
                 make_groups_shown(&vm.model, &tok, &train, &idx, &shown, &jitter, dev)?.action_loss(&vm.model)?

@@ -326,6 +326,14 @@ enum Cmd {
         /// and the label are kept). Validation is shown as recorded. 0: off.
         #[arg(long, default_value_t = 0.0)]
         colour_jitter: f64,
+        /// Log-range of the jitter's gain per channel at strength 1 (a tint).
+        #[arg(long, default_value_t = aerodpo_trainer::augment::DEFAULT_TINT)]
+        jitter_tint: f64,
+        /// Ablation: keep the colour word of a description whose image the
+        /// jitter shuffled or turned grey (by default it is taken out, so the
+        /// prompt stays true).
+        #[arg(long)]
+        jitter_keep_colour_words: bool,
         /// Experiment: put the instruction before the image in the training
         /// prompt. The runtime builds image-first prompts (the model contract),
         /// so the exported model is for offline scoring only.
@@ -737,6 +745,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             stop_probe,
             scene_aux,
             colour_jitter,
+            jitter_tint,
+            jitter_keep_colour_words,
             text_first,
             balance_hints,
             relabelled_land_repeat,
@@ -778,6 +788,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 stop_probe,
                 scene_aux,
                 colour_jitter,
+                jitter_tint,
+                jitter_keep_colour_words,
                 text_first,
                 balance_hints,
                 relabelled_land_repeat,
