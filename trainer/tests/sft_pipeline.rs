@@ -365,6 +365,24 @@ fn scene_cells_are_recorded_and_the_scene_task_trains_resumes_and_is_not_exporte
     // Demonstrations without scene cells cannot feed the task.
     let e = sft::run(&cfg, plain, &t.path().join("none"), &o, None, false, &dev, |_| true).unwrap_err();
     assert!(matches!(e, SftError::Options(_)) && e.to_string().contains("--scene-cells"), "{e}");
+
+    // Colour jitter changes what training sees (the losses), not the scene
+    // targets' shape, and a jittered run resumes exactly: the draws are a
+    // function of the seed and the step.
+    let oj = SftOptions { colour_jitter: 1.0, ..o.clone() };
+    let jit = t.path().join("jitter");
+    let (rj, _) = sft::run(&cfg, samples.clone(), &jit, &oj, None, false, &dev, |_| true).unwrap();
+    assert_eq!(rj.state.scene_losses.len(), 6);
+    assert_ne!(rj.state.losses, r.state.losses, "the jitter is applied");
+    assert!(weights(&jit) != weights(&straight));
+    let jsplit = t.path().join("jitter-split");
+    sft::run(&cfg, samples.clone(), &jsplit, &oj, None, false, &dev, |s| s.step < 3).unwrap();
+    let (rj2, _) = sft::run(&cfg, samples.clone(), &jsplit, &oj, None, true, &dev, |_| true).unwrap();
+    assert_eq!(rj2.state.losses, rj.state.losses);
+    assert!(weights(&jsplit) == weights(&jit));
+    // A resume with another jitter is refused: the options are the checkpoint's.
+    let other = SftOptions { colour_jitter: 0.5, ..oj };
+    assert!(sft::run(&cfg, samples, &jsplit, &other, None, true, &dev, |_| true).is_err());
 }
 
 fn named(vm: &candle_nn::VarMap) -> std::collections::BTreeMap<String, Vec<f32>> {
