@@ -91,7 +91,9 @@ impl ColourJitter {
 
     /// Applies the draw in place to interleaved RGB8 pixels.
     pub fn apply(&self, rgb: &mut [u8]) {
-        if *self == Self::IDENTITY || rgb.len() < 3 {
+        // What the description keeps does not touch the pixels.
+        let pixels_only = ColourJitter { keep_colour_words: false, ..*self };
+        if pixels_only == Self::IDENTITY || rgb.len() < 3 {
             return;
         }
         let n = (rgb.len() / 3) as f64;
@@ -126,14 +128,17 @@ pub fn without_colour_word(description: &str) -> String {
 pub const DEFAULT_TINT: f64 = 0.25;
 
 /// The jitter of each of the `batch` samples of step `step` (strength `s`,
-/// tint `tint`; strength 0: none, an empty list). A pure function of (seed, step).
-pub fn jitter_at(batch: usize, seed: u64, step: u64, s: f64, tint: f64) -> Vec<ColourJitter> {
+/// tint `tint`, [`ColourJitter::keep_colour_words`] as given; strength 0: none,
+/// an empty list). A pure function of (seed, step).
+pub fn jitter_at(batch: usize, seed: u64, step: u64, s: f64, tint: f64, keep_colour_words: bool) -> Vec<ColourJitter> {
     if s <= 0.0 {
         return Vec::new();
     }
     let mut rng =
         ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0xA24B_AED4_963E_E407) ^ step.rotate_left(41) ^ 0x6a_69_74);
-    (0..batch).map(|_| ColourJitter::draw(s as f32, tint as f32, &mut rng)).collect()
+    (0..batch)
+        .map(|_| ColourJitter { keep_colour_words, ..ColourJitter::draw(s as f32, tint as f32, &mut rng) })
+        .collect()
 }
 
 #[cfg(test)]
@@ -146,11 +151,11 @@ mod tests {
 
     #[test]
     fn draws_are_seeded_and_vary_with_the_step() {
-        assert_eq!(jitter_at(8, 3, 10, 0.7, DEFAULT_TINT), jitter_at(8, 3, 10, 0.7, DEFAULT_TINT));
-        assert_ne!(jitter_at(8, 3, 10, 0.7, DEFAULT_TINT), jitter_at(8, 3, 11, 0.7, DEFAULT_TINT));
-        assert_ne!(jitter_at(8, 3, 10, 0.7, DEFAULT_TINT), jitter_at(8, 4, 10, 0.7, DEFAULT_TINT));
-        assert!(jitter_at(8, 3, 10, 0.0, DEFAULT_TINT).is_empty());
-        let all: Vec<ColourJitter> = (0..200).flat_map(|st| jitter_at(8, 1, st, 1.0, DEFAULT_TINT)).collect();
+        assert_eq!(jitter_at(8, 3, 10, 0.7, DEFAULT_TINT, false), jitter_at(8, 3, 10, 0.7, DEFAULT_TINT, false));
+        assert_ne!(jitter_at(8, 3, 10, 0.7, DEFAULT_TINT, false), jitter_at(8, 3, 11, 0.7, DEFAULT_TINT, false));
+        assert_ne!(jitter_at(8, 3, 10, 0.7, DEFAULT_TINT, false), jitter_at(8, 4, 10, 0.7, DEFAULT_TINT, false));
+        assert!(jitter_at(8, 3, 10, 0.0, DEFAULT_TINT, false).is_empty());
+        let all: Vec<ColourJitter> = (0..200).flat_map(|st| jitter_at(8, 1, st, 1.0, DEFAULT_TINT, false)).collect();
         let shuffled = all.iter().filter(|j| j.order != [0, 1, 2]).count() as f64 / all.len() as f64;
         // Shuffled with probability 1/2, of which 1/6 land on the identity order.
         assert!((shuffled - 0.5 * 5.0 / 6.0).abs() < 0.06, "{shuffled}");
@@ -162,8 +167,8 @@ mod tests {
             assert!(j.brightness.abs() <= 40.0);
         }
         // The tint changes the gains only: the stream of the other draws is the same.
-        let wide = jitter_at(8, 3, 10, 1.0, 0.4);
-        for (a, b) in wide.iter().zip(jitter_at(8, 3, 10, 1.0, DEFAULT_TINT)) {
+        let wide = jitter_at(8, 3, 10, 1.0, 0.4, false);
+        for (a, b) in wide.iter().zip(jitter_at(8, 3, 10, 1.0, DEFAULT_TINT, false)) {
             assert_eq!((a.order, a.contrast, a.brightness, a.grey), (b.order, b.contrast, b.brightness, b.grey));
             assert!(a.gain.iter().zip(b.gain).all(|(x, y)| (x.ln() * 0.25 - y.ln() * 0.4).abs() < 1e-5));
         }

@@ -975,8 +975,8 @@ pub fn run(
         let t0 = std::time::Instant::now();
         let idx = batch_indices(train.len(), o.batch_size, o.seed, state.step);
         let shown = shown_at(idx.len(), o.seed, state.step, o.hint_dropout, o.aux_target);
-        let mut jitter = jitter_at(idx.len(), o.seed, state.step, o.colour_jitter, o.jitter_tint);
-        jitter.iter_mut().for_each(|j| j.keep_colour_words = o.jitter_keep_colour_words);
+        let jitter =
+            jitter_at(idx.len(), o.seed, state.step, o.colour_jitter, o.jitter_tint, o.jitter_keep_colour_words);
         let loss = if probe.is_none() && scene.is_none() {
             if o.text_first {
                 make_groups_shown(&vm.model, &tok, &train, &idx, &shown, &jitter, dev)?.action_loss(&vm.model)?
