@@ -30,6 +30,9 @@ pub enum SaveError {
 /// Why a checkpoint could not be loaded.
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
+    /// The path is neither a checkpoint directory nor a weights file.
+    #[error("checkpoint {0} does not exist (give a checkpoint directory or its model.safetensors)")]
+    Absent(PathBuf),
     /// The config beside the weights is missing or invalid.
     #[error(transparent)]
     Config(#[from] ConfigError),
@@ -106,6 +109,9 @@ pub fn save(dir: &Path, cfg: &ModelConfig, varmap: &candle_nn::VarMap) -> Result
 
 /// Loads a checkpoint (directory or its weights file) onto `dev`.
 pub fn load(path: &Path, dev: &Device) -> Result<(ModelConfig, VarModel), LoadError> {
+    if !path.exists() {
+        return Err(LoadError::Absent(path.to_path_buf()));
+    }
     let (wpath, cpath) = resolve(path);
     let cfg = ModelConfig::from_file(&cpath)?;
     let vm = build(&cfg, dev).map_err(|e| LoadError::Build { path: path.into(), message: e.to_string() })?;
@@ -148,4 +154,97 @@ pub fn load(path: &Path, dev: &Device) -> Result<(ModelConfig, VarModel), LoadEr
     }
     drop(data);
     Ok((cfg, vm))
+}
+
+/// Why checkpoints could not be averaged.
+#[derive(Debug, thiserror::Error)]
+pub enum AverageError {
+    /// Fewer than two checkpoints were given.
+    #[error("averaging needs at least two checkpoints, got {0}")]
+    TooFew(usize),
+    /// The weights do not match the checkpoints.
+    #[error("{weights} averaging weights for {checkpoints} checkpoints: give one weight per checkpoint")]
+    WeightCount {
+        /// Number of weights given.
+        weights: usize,
+        /// Number of checkpoints given.
+        checkpoints: usize,
+    },
+    /// A weight is negative or not finite, or all are zero.
+    #[error("averaging weights must be finite, non-negative and not all zero, got {0:?}")]
+    BadWeights(Vec<f64>),
+    /// A checkpoint was built with another model config than the first.
+    #[error(
+        "checkpoint {path} has another model config than {first}: only checkpoints of one architecture can be averaged"
+    )]
+    ConfigMismatch {
+        /// The checkpoint that differs.
+        path: PathBuf,
+        /// The first checkpoint.
+        first: PathBuf,
+    },
+    /// A checkpoint could not be loaded.
+    #[error(transparent)]
+    Load(#[from] LoadError),
+    /// The tensor arithmetic failed.
+    #[error("averaging tensor {name}: {message}")]
+    Tensor {
+        /// The tensor.
+        name: String,
+        /// candle's message.
+        message: String,
+    },
+}
+
+/// The normalised averaging weights: uniform without `weights`, else `weights / sum`.
+pub fn average_weights(checkpoints: usize, weights: Option<&[f64]>) -> Result<Vec<f64>, AverageError> {
+    if checkpoints < 2 {
+        return Err(AverageError::TooFew(checkpoints));
+    }
+    let w = match weights {
+        None => vec![1.0; checkpoints],
+        Some(w) if w.len() != checkpoints => return Err(AverageError::WeightCount { weights: w.len(), checkpoints }),
+        Some(w) => w.to_vec(),
+    };
+    let sum: f64 = w.iter().sum();
+    if w.iter().any(|x| !x.is_finite() || *x < 0.0) || sum <= 0.0 || !sum.is_finite() {
+        return Err(AverageError::BadWeights(w));
+    }
+    Ok(w.iter().map(|x| x / sum).collect())
+}
+
+/// Weight-space average of checkpoints of one architecture (a "model soup"):
+/// every tensor becomes `Σ wᵢ·tensorᵢ` with the normalised weights of
+/// [`average_weights`]. Meaningful for fine-tunes of one common ancestor, whose
+/// weights lie in one basin. Returns the config and the averaged model.
+pub fn average(
+    paths: &[PathBuf],
+    weights: Option<&[f64]>,
+    dev: &Device,
+) -> Result<(ModelConfig, VarModel), AverageError> {
+    let w = average_weights(paths.len(), weights)?;
+    let (cfg, acc) = load(&paths[0], dev)?;
+    let scale = |t: &candle_core::Tensor, k: f64, name: &str| {
+        t.affine(k, 0.0).map_err(|e| AverageError::Tensor { name: name.to_string(), message: e.to_string() })
+    };
+    let acc_data = acc.varmap.data().lock().expect("varmap lock");
+    for (name, var) in acc_data.iter() {
+        var.set(&scale(var.as_tensor(), w[0], name)?)
+            .map_err(|e| AverageError::Tensor { name: name.clone(), message: e.to_string() })?;
+    }
+    for (path, &k) in paths[1..].iter().zip(&w[1..]) {
+        let (other_cfg, other) = load(path, dev)?;
+        if other_cfg != cfg {
+            return Err(AverageError::ConfigMismatch { path: path.clone(), first: paths[0].clone() });
+        }
+        let other_data = other.varmap.data().lock().expect("varmap lock");
+        for (name, var) in acc_data.iter() {
+            let term = scale(other_data[name].as_tensor(), k, name)?;
+            let sum = (var.as_tensor() + term)
+                .map_err(|e| AverageError::Tensor { name: name.clone(), message: e.to_string() })?;
+            var.set(&sum).map_err(|e| AverageError::Tensor { name: name.clone(), message: e.to_string() })?;
+        }
+    }
+    drop(acc_data);
+    Ok((cfg, acc))
 }

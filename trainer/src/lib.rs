@@ -28,7 +28,7 @@ pub mod config;
 pub mod decode;
 pub mod demos;
 pub mod eval;
-mod fsutil;
+pub mod fsutil;
 pub mod gguf;
 pub mod infer;
 pub mod init;

@@ -66,7 +66,66 @@ fn every_subcommand_is_listed_and_needs_its_arguments() {
     let out = train().arg("--help").output().unwrap();
     assert!(out.status.success());
     let help = String::from_utf8_lossy(&out.stdout);
-    for sub in ["init", "export", "parity", "bench", "demos", "sft", "eval"] {
+    for sub in ["init", "export", "average", "parity", "bench", "demos", "sft", "eval"] {
         assert!(help.contains(sub), "{help}");
     }
+}
+
+#[test]
+fn average_writes_a_checkpoint_its_export_and_a_record_and_refuses_bad_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let init = |seed: &str| {
+        let d = dir.path().join(format!("seed{seed}"));
+        let out = train()
+            .args(["init", "--config"])
+            .arg(common::repo().join("configs/fixture.toml"))
+            .args(["--seed", seed, "--checkpoint", "--out"])
+            .arg(&d)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        d
+    };
+    let (a, b) = (init("0"), init("1"));
+    let avg = dir.path().join("avg");
+    let out = train()
+        .args(["average", "--checkpoint"])
+        .arg(&a)
+        .arg(&b)
+        .args(["--weights", "1,3", "--dtype", "f32", "--json", "--out"])
+        .arg(&avg)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(summary["total_params"], 314_944);
+    let record: serde_json::Value = serde_json::from_slice(&std::fs::read(avg.join("average.json")).unwrap()).unwrap();
+    assert_eq!(record["weights"], serde_json::json!([0.25, 0.75]));
+    assert_eq!(record["checkpoints"].as_array().unwrap().len(), 2);
+    for f in ["model.safetensors", "config.toml", "model/model.gguf", "model/mmproj.gguf", "model/config.toml"] {
+        assert!(avg.join(f).is_file(), "{f}");
+    }
+    // The mean is neither input.
+    let gguf = std::fs::read(avg.join("model/model.gguf")).unwrap();
+    assert!(
+        gguf != std::fs::read(a.join("model.gguf")).unwrap() && gguf != std::fs::read(b.join("model.gguf")).unwrap()
+    );
+    // The average is a checkpoint: exporting it gives the same bytes.
+    let re = dir.path().join("re");
+    let out = train().args(["export", "--checkpoint"]).arg(&avg).arg("--out").arg(&re).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(std::fs::read(re.join("model.gguf")).unwrap() == gguf);
+
+    let out = train()
+        .args(["average", "--checkpoint"])
+        .arg(&a)
+        .arg(&b)
+        .args(["--weights", "1,-1", "--out"])
+        .arg(dir.path().join("bad"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("weights") && !err.contains("panicked"), "{err}");
+    assert!(!dir.path().join("bad").exists(), "a refused average wrote its output directory");
 }

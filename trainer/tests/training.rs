@@ -191,6 +191,68 @@ fn checkpoints_round_trip_and_reject_wrong_files() {
 }
 
 #[test]
+fn checkpoints_average_into_their_weighted_mean_and_refuse_what_cannot_be_averaged() {
+    use aerodpo_trainer::checkpoint::AverageError;
+    let dev = Device::Cpu;
+    let cfg = fixture_config();
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let va = init::init(&cfg, 0, &dev).unwrap();
+    let vb = init::init(&cfg, 1, &dev).unwrap();
+    checkpoint::save(&a, &cfg, &va.varmap).unwrap();
+    checkpoint::save(&b, &cfg, &vb.varmap).unwrap();
+    let (wa, wb) = (gguf::weights_of(&va.varmap), gguf::weights_of(&vb.varmap));
+    let max_diff =
+        |x: &Tensor, y: &Tensor| (x - y).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+
+    // Weights (3, 1) are normalised to (0.75, 0.25): every tensor is that mix.
+    let (acfg, avg) = checkpoint::average(&[a.clone(), b.clone()], Some(&[3.0, 1.0]), &dev).unwrap();
+    assert_eq!(acfg, cfg);
+    let w = gguf::weights_of(&avg.varmap);
+    assert_eq!(w.len(), wa.len());
+    // (Norms and biases start as constants, so only the seeded tensors differ.)
+    let seeded = w.keys().filter(|k| max_diff(&wa[*k], &wb[*k]) > 0.0).count();
+    for (k, t) in &w {
+        let want = ((&wa[k] * 0.75).unwrap() + (&wb[k] * 0.25).unwrap()).unwrap();
+        assert!(max_diff(t, &want) <= 1e-6, "{k}");
+        assert_eq!(max_diff(t, &wa[k]) > 0.0, max_diff(&wa[k], &wb[k]) > 0.0, "{k}");
+    }
+    assert!(seeded >= 20, "only {seeded} of {} tensors differ between the two seeds", w.len());
+    // A checkpoint averaged with itself is itself, bit for bit; so is weight (1, 0).
+    for (paths, weights) in [(vec![a.clone(), a.clone()], None), (vec![a.clone(), b.clone()], Some(vec![1.0, 0.0]))] {
+        let (_, same) = checkpoint::average(&paths, weights.as_deref(), &dev).unwrap();
+        for (k, t) in gguf::weights_of(&same.varmap) {
+            assert_eq!(max_diff(&t, &wa[&k]), 0.0, "{k}");
+        }
+    }
+    // The average saves and loads as a checkpoint like any other.
+    let c = dir.path().join("c");
+    checkpoint::save(&c, &acfg, &avg.varmap).unwrap();
+    let (_, back) = checkpoint::load(&c, &dev).unwrap();
+    for (k, t) in gguf::weights_of(&back.varmap) {
+        assert_eq!(max_diff(&t, &w[&k]), 0.0, "{k}");
+    }
+
+    // Refusals, each naming what is wrong.
+    let e = checkpoint::average(std::slice::from_ref(&a), None, &dev).unwrap_err();
+    assert!(matches!(e, AverageError::TooFew(1)), "{e}");
+    let e = checkpoint::average(&[a.clone(), b.clone()], Some(&[1.0]), &dev).unwrap_err();
+    assert!(matches!(e, AverageError::WeightCount { weights: 1, checkpoints: 2 }), "{e}");
+    for bad in [[1.0, -0.5], [0.0, 0.0], [f64::NAN, 1.0]] {
+        let e = checkpoint::average(&[a.clone(), b.clone()], Some(&bad), &dev).unwrap_err();
+        assert!(matches!(e, AverageError::BadWeights(_)), "{e}");
+    }
+    let mut renamed = cfg.clone();
+    renamed.name = format!("{}-other", cfg.name);
+    let r = dir.path().join("renamed");
+    checkpoint::save(&r, &renamed, &vb.varmap).unwrap();
+    let e = checkpoint::average(&[a.clone(), r.clone()], None, &dev).unwrap_err();
+    assert!(matches!(e, AverageError::ConfigMismatch { .. }) && e.to_string().contains("renamed"), "{e}");
+    let e = checkpoint::average(&[a.clone(), dir.path().join("absent")], None, &dev).unwrap_err();
+    assert!(e.to_string().contains("absent"), "{e}");
+}
+
+#[test]
 fn the_image_pathway_alone_learns_where_a_square_is() {
     // Every sample has the same prompt; only the image tells which of the nine
     // cells the square is in (chance: 1/9). Scored on held-out mosaics, so a

@@ -68,6 +68,28 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Average checkpoints of one architecture in weight space (a model soup of
+    /// fine-tunes of one ancestor): writes the averaged checkpoint (model.safetensors
+    /// and config.toml, usable by `export` and `sft --init`) and average.json into
+    /// --out, and its export into OUT/model.
+    Average {
+        /// Checkpoint directories (or their model.safetensors), two or more.
+        #[arg(long = "checkpoint", required = true, num_args = 1..)]
+        checkpoints: Vec<PathBuf>,
+        /// Weight of each checkpoint, comma-separated, in the order given
+        /// (normalised to sum 1; default: uniform).
+        #[arg(long, value_delimiter = ',')]
+        weights: Option<Vec<f64>>,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Storage of the exported GGUF matrices: f32 or f16.
+        #[arg(long, default_value = "f16")]
+        dtype: ExportDType,
+        /// Print a JSON summary on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Time image + prompt steps of an exported model through llama.cpp (mtmd).
     Bench {
         /// Directory holding model.gguf and mmproj.gguf.
@@ -506,6 +528,19 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let (cfg, vm) = checkpoint::load(&checkpoint, &dev)?;
             let (m, p) = gguf::export(&cfg, &gguf::weights_of(&vm.varmap), &out, dtype)?;
             write_config(&out, &cfg)?;
+            summary(&cfg, &vm.varmap, &m, &p, json);
+        }
+        Cmd::Average { checkpoints, weights, out, dtype, json } => {
+            let (cfg, vm) = checkpoint::average(&checkpoints, weights.as_deref(), &dev)?;
+            let normalised = checkpoint::average_weights(checkpoints.len(), weights.as_deref())?;
+            checkpoint::save(&out, &cfg, &vm.varmap)?;
+            let record = serde_json::json!({"checkpoints": checkpoints, "weights": normalised});
+            let rpath = out.join("average.json");
+            aerodpo_trainer::fsutil::write_atomic(&rpath, (serde_json::to_string_pretty(&record)? + "\n").as_bytes())
+                .with_context(|| format!("writing {}", rpath.display()))?;
+            let model_dir = out.join("model");
+            let (m, p) = gguf::export(&cfg, &gguf::weights_of(&vm.varmap), &model_dir, dtype)?;
+            write_config(&model_dir, &cfg)?;
             summary(&cfg, &vm.varmap, &m, &p, json);
         }
         Cmd::Bench { model_dir, threads, steps, flash_attn, json } => {
