@@ -216,21 +216,22 @@ pub fn average_weights(checkpoints: usize, weights: Option<&[f64]>) -> Result<Ve
 /// Weight-space average of checkpoints of one architecture (a "model soup"):
 /// every tensor becomes `Σ wᵢ·tensorᵢ` with the normalised weights of
 /// [`average_weights`]. Meaningful for fine-tunes of one common ancestor, whose
-/// weights lie in one basin. Returns the config and the averaged model.
+/// weights lie in one basin. Returns the config, the averaged model and the
+/// normalised weights.
 pub fn average(
     paths: &[PathBuf],
     weights: Option<&[f64]>,
     dev: &Device,
-) -> Result<(ModelConfig, VarModel), AverageError> {
+) -> Result<(ModelConfig, VarModel, Vec<f64>), AverageError> {
     let w = average_weights(paths.len(), weights)?;
     let (cfg, acc) = load(&paths[0], dev)?;
-    let scale = |t: &candle_core::Tensor, k: f64, name: &str| {
-        t.affine(k, 0.0).map_err(|e| AverageError::Tensor { name: name.to_string(), message: e.to_string() })
+    let tensor_err = |name: &str| {
+        let name = name.to_string();
+        move |e: candle_core::Error| AverageError::Tensor { name, message: e.to_string() }
     };
     let acc_data = acc.varmap.data().lock().expect("varmap lock");
     for (name, var) in acc_data.iter() {
-        var.set(&scale(var.as_tensor(), w[0], name)?)
-            .map_err(|e| AverageError::Tensor { name: name.clone(), message: e.to_string() })?;
+        var.set(&var.as_tensor().affine(w[0], 0.0).map_err(tensor_err(name))?).map_err(tensor_err(name))?;
     }
     for (path, &k) in paths[1..].iter().zip(&w[1..]) {
         let (other_cfg, other) = load(path, dev)?;
@@ -239,12 +240,10 @@ pub fn average(
         }
         let other_data = other.varmap.data().lock().expect("varmap lock");
         for (name, var) in acc_data.iter() {
-            let term = scale(other_data[name].as_tensor(), k, name)?;
-            let sum = (var.as_tensor() + term)
-                .map_err(|e| AverageError::Tensor { name: name.clone(), message: e.to_string() })?;
-            var.set(&sum).map_err(|e| AverageError::Tensor { name: name.clone(), message: e.to_string() })?;
+            let term = other_data[name].as_tensor().affine(k, 0.0).map_err(tensor_err(name))?;
+            var.set(&(var.as_tensor() + term).map_err(tensor_err(name))?).map_err(tensor_err(name))?;
         }
     }
     drop(acc_data);
-    Ok((cfg, acc))
+    Ok((cfg, acc, w))
 }

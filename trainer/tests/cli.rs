@@ -9,17 +9,24 @@ fn train() -> Command {
     Command::new(env!("CARGO_BIN_EXE_aerodpo-train"))
 }
 
+/// `init --config configs/fixture.toml --seed SEED --checkpoint --out OUT`, plus `extra`.
+fn init_fixture(seed: &str, out: &std::path::Path, extra: &[&str]) -> std::process::Output {
+    train()
+        .args(["init", "--config"])
+        .arg(common::repo().join("configs/fixture.toml"))
+        .args(["--seed", seed, "--checkpoint"])
+        .args(extra)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn init_then_export_reproduces_the_fixture() {
     let dir = tempfile::tempdir().unwrap();
     let init_dir = dir.path().join("init");
-    let out = train()
-        .args(["init", "--config"])
-        .arg(common::repo().join("configs/fixture.toml"))
-        .args(["--seed", "0", "--checkpoint", "--json", "--out"])
-        .arg(&init_dir)
-        .output()
-        .unwrap();
+    let out = init_fixture("0", &init_dir, &["--json"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let summary: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(summary["total_params"], 314_944);
@@ -76,13 +83,7 @@ fn average_writes_a_checkpoint_its_export_and_a_record_and_refuses_bad_weights()
     let dir = tempfile::tempdir().unwrap();
     let init = |seed: &str| {
         let d = dir.path().join(format!("seed{seed}"));
-        let out = train()
-            .args(["init", "--config"])
-            .arg(common::repo().join("configs/fixture.toml"))
-            .args(["--seed", seed, "--checkpoint", "--out"])
-            .arg(&d)
-            .output()
-            .unwrap();
+        let out = init_fixture(seed, &d, &[]);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         d
     };

@@ -16,6 +16,11 @@ fn fixture_config() -> ModelConfig {
     ModelConfig::from_file(&common::repo().join("configs").join("fixture.toml")).unwrap()
 }
 
+/// The largest absolute element-wise difference of two tensors.
+fn max_abs_diff(x: &Tensor, y: &Tensor) -> f32 {
+    (x - y).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+}
+
 fn actions(n: usize) -> Vec<String> {
     // Distinct, spread-out actions; every third one lands.
     (0..n)
@@ -139,8 +144,7 @@ fn checkpoints_round_trip_and_reject_wrong_files() {
     let a = gguf::weights_of(&vm.varmap);
     let b = gguf::weights_of(&back.varmap);
     for (k, t) in &a {
-        let d = (t - &b[k]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        assert_eq!(d, 0.0, "{k}");
+        assert_eq!(max_abs_diff(t, &b[k]), 0.0, "{k}");
     }
     let out = dir.path().join("export");
     gguf::export(&cfg, &b, &out, gguf::ExportDType::F32).unwrap();
@@ -202,27 +206,25 @@ fn checkpoints_average_into_their_weighted_mean_and_refuse_what_cannot_be_averag
     checkpoint::save(&a, &cfg, &va.varmap).unwrap();
     checkpoint::save(&b, &cfg, &vb.varmap).unwrap();
     let (wa, wb) = (gguf::weights_of(&va.varmap), gguf::weights_of(&vb.varmap));
-    let max_diff =
-        |x: &Tensor, y: &Tensor| (x - y).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
 
     // Weights (3, 1) are normalised to (0.75, 0.25): every tensor is that mix.
-    let (acfg, avg) = checkpoint::average(&[a.clone(), b.clone()], Some(&[3.0, 1.0]), &dev).unwrap();
+    let (acfg, avg, _) = checkpoint::average(&[a.clone(), b.clone()], Some(&[3.0, 1.0]), &dev).unwrap();
     assert_eq!(acfg, cfg);
     let w = gguf::weights_of(&avg.varmap);
     assert_eq!(w.len(), wa.len());
     // (Norms and biases start as constants, so only the seeded tensors differ.)
-    let seeded = w.keys().filter(|k| max_diff(&wa[*k], &wb[*k]) > 0.0).count();
+    let seeded = w.keys().filter(|k| max_abs_diff(&wa[*k], &wb[*k]) > 0.0).count();
     for (k, t) in &w {
         let want = ((&wa[k] * 0.75).unwrap() + (&wb[k] * 0.25).unwrap()).unwrap();
-        assert!(max_diff(t, &want) <= 1e-6, "{k}");
-        assert_eq!(max_diff(t, &wa[k]) > 0.0, max_diff(&wa[k], &wb[k]) > 0.0, "{k}");
+        assert!(max_abs_diff(t, &want) <= 1e-6, "{k}");
+        assert_eq!(max_abs_diff(t, &wa[k]) > 0.0, max_abs_diff(&wa[k], &wb[k]) > 0.0, "{k}");
     }
     assert!(seeded >= 20, "only {seeded} of {} tensors differ between the two seeds", w.len());
     // A checkpoint averaged with itself is itself, bit for bit; so is weight (1, 0).
     for (paths, weights) in [(vec![a.clone(), a.clone()], None), (vec![a.clone(), b.clone()], Some(vec![1.0, 0.0]))] {
-        let (_, same) = checkpoint::average(&paths, weights.as_deref(), &dev).unwrap();
+        let (_, same, _) = checkpoint::average(&paths, weights.as_deref(), &dev).unwrap();
         for (k, t) in gguf::weights_of(&same.varmap) {
-            assert_eq!(max_diff(&t, &wa[&k]), 0.0, "{k}");
+            assert_eq!(max_abs_diff(&t, &wa[&k]), 0.0, "{k}");
         }
     }
     // The average saves and loads as a checkpoint like any other.
@@ -230,7 +232,7 @@ fn checkpoints_average_into_their_weighted_mean_and_refuse_what_cannot_be_averag
     checkpoint::save(&c, &acfg, &avg.varmap).unwrap();
     let (_, back) = checkpoint::load(&c, &dev).unwrap();
     for (k, t) in gguf::weights_of(&back.varmap) {
-        assert_eq!(max_diff(&t, &w[&k]), 0.0, "{k}");
+        assert_eq!(max_abs_diff(&t, &w[&k]), 0.0, "{k}");
     }
 
     // Refusals, each naming what is wrong.

@@ -486,6 +486,20 @@ fn file_size(p: &Path) -> u64 {
     std::fs::metadata(p).map(|m| m.len()).unwrap_or(0)
 }
 
+/// Exports `varmap` into `out` (model.gguf, mmproj.gguf, config.toml) and prints its summary.
+fn export_with_summary(
+    cfg: &ModelConfig,
+    varmap: &candle_nn::VarMap,
+    out: &Path,
+    dtype: ExportDType,
+    json: bool,
+) -> Result<()> {
+    let (m, p) = gguf::export(cfg, &gguf::weights_of(varmap), out, dtype)?;
+    write_config(out, cfg)?;
+    summary(cfg, varmap, &m, &p, json);
+    Ok(())
+}
+
 fn write_config(out: &Path, cfg: &ModelConfig) -> Result<()> {
     let p = out.join(CONFIG_FILE);
     let tmp = out.join(format!(".{CONFIG_FILE}.tmp"));
@@ -517,31 +531,23 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Cmd::Init { config, seed, out, dtype, checkpoint, json } => {
             let cfg = ModelConfig::from_file(&config)?;
             let vm = init::init(&cfg, seed, &dev).context("initialising the model")?;
-            let (m, p) = gguf::export(&cfg, &gguf::weights_of(&vm.varmap), &out, dtype)?;
-            write_config(&out, &cfg)?;
             if checkpoint {
                 checkpoint::save(&out, &cfg, &vm.varmap)?;
             }
-            summary(&cfg, &vm.varmap, &m, &p, json);
+            export_with_summary(&cfg, &vm.varmap, &out, dtype, json)?;
         }
         Cmd::Export { checkpoint, out, dtype, json } => {
             let (cfg, vm) = checkpoint::load(&checkpoint, &dev)?;
-            let (m, p) = gguf::export(&cfg, &gguf::weights_of(&vm.varmap), &out, dtype)?;
-            write_config(&out, &cfg)?;
-            summary(&cfg, &vm.varmap, &m, &p, json);
+            export_with_summary(&cfg, &vm.varmap, &out, dtype, json)?;
         }
         Cmd::Average { checkpoints, weights, out, dtype, json } => {
-            let (cfg, vm) = checkpoint::average(&checkpoints, weights.as_deref(), &dev)?;
-            let normalised = checkpoint::average_weights(checkpoints.len(), weights.as_deref())?;
+            let (cfg, vm, normalised) = checkpoint::average(&checkpoints, weights.as_deref(), &dev)?;
             checkpoint::save(&out, &cfg, &vm.varmap)?;
             let record = serde_json::json!({"checkpoints": checkpoints, "weights": normalised});
             let rpath = out.join("average.json");
             aerodpo_trainer::fsutil::write_atomic(&rpath, (serde_json::to_string_pretty(&record)? + "\n").as_bytes())
                 .with_context(|| format!("writing {}", rpath.display()))?;
-            let model_dir = out.join("model");
-            let (m, p) = gguf::export(&cfg, &gguf::weights_of(&vm.varmap), &model_dir, dtype)?;
-            write_config(&model_dir, &cfg)?;
-            summary(&cfg, &vm.varmap, &m, &p, json);
+            export_with_summary(&cfg, &vm.varmap, &out.join("model"), dtype, json)?;
         }
         Cmd::Bench { model_dir, threads, steps, flash_attn, json } => {
             let cfg = ModelConfig::from_file(&model_dir.join(CONFIG_FILE))?;
