@@ -233,11 +233,19 @@ const REACTIVE_CEILING_M: f32 = crate::episode::MAX_ALTITUDE_M - 10.0;
 /// no camera shows; a range beyond the map makes it track that altitude all the
 /// way, so it descends whenever it is above the goal and the way down is free —
 /// after every climb over an obstacle — and arrives at the target's height.
+///
+/// **Cruise altitude** ([`ReactiveExpert::with_cruise_altitude`], off by
+/// default): beyond the approach range a climb towards `altitude_m` earns
+/// [`CRUISE_CLIMB_CREDIT`] m of progress per metre instead of its small cost,
+/// so the expert climbs while it flies on and crosses the maps above most of
+/// what stands in them; within the approach range it tracks the goal's height
+/// as before.
 #[derive(Debug, Clone, Copy)]
 pub struct ReactiveExpert {
     lookahead_m: f32,
     overhead_m: f32,
     approach_m: f32,
+    cruise_m: f32,
 }
 
 impl Default for ReactiveExpert {
@@ -250,11 +258,15 @@ impl Default for ReactiveExpert {
 /// at the look-ahead's end), in metres of progress.
 const LOOKAHEAD_PENALTY_M: f32 = 4.0;
 
+/// Progress credited per metre of climb below the cruise altitude, m
+/// ([`ReactiveExpert::with_cruise_altitude`]).
+pub const CRUISE_CLIMB_CREDIT: f32 = 0.6;
+
 impl ReactiveExpert {
     /// The plain expert: no look-ahead, no overhead landing, the default approach
     /// range (what `ReactiveExpert::default()` is).
     pub const fn new() -> Self {
-        ReactiveExpert { lookahead_m: 0.0, overhead_m: 0.0, approach_m: REACTIVE_APPROACH_RANGE_M }
+        ReactiveExpert { lookahead_m: 0.0, overhead_m: 0.0, approach_m: REACTIVE_APPROACH_RANGE_M, cruise_m: 0.0 }
     }
 
     /// The expert with a look-ahead of `lookahead_m` (finite, ≥ 0; 0 turns it off).
@@ -281,9 +293,31 @@ impl ReactiveExpert {
     }
 
     /// Whether this is the plain expert ([`ReactiveExpert::new`]): no look-ahead,
-    /// no overhead landing, the default approach range.
+    /// no overhead landing, the default approach range, no cruise altitude.
     pub fn is_plain(&self) -> bool {
-        self.lookahead_m == 0.0 && self.overhead_m == 0.0 && self.approach_m == REACTIVE_APPROACH_RANGE_M
+        self.lookahead_m == 0.0
+            && self.overhead_m == 0.0
+            && self.approach_m == REACTIVE_APPROACH_RANGE_M
+            && self.cruise_m == 0.0
+    }
+
+    /// This expert climbing to `altitude_m` above the ground (finite, ≥ 0; 0:
+    /// off) while it is beyond the approach range: below that altitude a climb
+    /// is credited with [`CRUISE_CLIMB_CREDIT`] m of progress per metre instead
+    /// of being charged, so it climbs while it flies on. Above the clutter a
+    /// student's late or missed avoidance costs less.
+    pub fn with_cruise_altitude(self, altitude_m: f32) -> Result<Self, String> {
+        if !(0.0..=REACTIVE_CEILING_M).contains(&altitude_m) {
+            return Err(format!(
+                "the cruise altitude must be a finite number of metres within 0..={REACTIVE_CEILING_M}, got {altitude_m}"
+            ));
+        }
+        Ok(ReactiveExpert { cruise_m: altitude_m, ..self })
+    }
+
+    /// The cruise altitude, m (0: off).
+    pub const fn cruise_altitude_m(&self) -> f32 {
+        self.cruise_m
     }
 
     /// This expert landing only within `radius_m` of the target horizontally
@@ -372,6 +406,7 @@ impl Pilot for ReactiveExpert {
         }
         let bearing = wrap_angle(off.y.atan2(off.x) - pose.yaw_rad);
         let track_up = if dh < self.approach_m { off.z.clamp(-5.0, 5.0) } else { 0.0 };
+        let cruising = self.cruise_m > 0.0 && dh >= self.approach_m;
         let (world, objects) = (ep.world(), ep.objects());
         let limit = YAW_TRANSLATE_THRESHOLD_RAD - 0.01;
         let mut best: Option<(f32, Action)> = None;
@@ -391,10 +426,13 @@ impl Pilot for ReactiveExpert {
                         continue;
                     }
                     let clearance = world.clearance(end, REACTIVE_CLEARANCE_M + 2.0);
+                    let climb =
+                        if cruising { (end.z.min(self.cruise_m) - p.z.min(self.cruise_m)).max(0.0) } else { 0.0 };
                     let score = (goal - p).length()
                         - (goal - end).length()
                         - 2.0 * (REACTIVE_CLEARANCE_M - clearance).max(0.0).powi(2)
-                        - 0.15 * up.max(0.0)
+                        - 0.15 * (up.max(0.0) - climb)
+                        + CRUISE_CLIMB_CREDIT * climb
                         - 0.5 * steer.abs()
                         - self.lookahead_cost(world, objects, end, heading, goal);
                     if best.as_ref().is_none_or(|(s, _)| score > *s) {

@@ -77,6 +77,14 @@ fn bad_input_gets_clear_errors() {
         (&["render", "--split", "seen", "--route", "0", "--size", "8", "--out", "/proc/nope/dir"], "output directory"),
         (&["trace", "--split", "seen", "--route", "-1"], "-1"),
         (&["bench", "--seconds=-2"], "out of range"),
+        (
+            &["fly", "--policy", "reactive", "--split", "seen", "--episodes", "1", "--cruise-altitude=-3"],
+            "--cruise-altitude",
+        ),
+        (
+            &["fly", "--policy", "expert", "--split", "seen", "--episodes", "1", "--cruise-altitude", "40"],
+            "--cruise-altitude",
+        ),
     ];
     for (args, needle) in cases {
         let (code, _, err) = sim(args);

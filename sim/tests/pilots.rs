@@ -273,3 +273,56 @@ fn an_approach_range_beyond_the_map_arrives_at_the_goals_height() {
     }
     assert_eq!(ReactiveExpert::default().approach_range_m(), REACTIVE_APPROACH_RANGE_M);
 }
+
+#[test]
+fn the_cruise_altitude_is_reached_before_the_approach_and_left_within_it() {
+    let cat = Catalog::new();
+    let cruise = 40.0f32;
+    // Over routes that start low and far: the highest altitude reached beyond
+    // the approach range, and the routes landed, with and without a cruise.
+    let fly = |expert: ReactiveExpert| {
+        let (mut highest, mut landed, mut routes) = (Vec::new(), 0, 0);
+        for i in 0..30 {
+            let route = cat.route(Split::Seen, i).unwrap();
+            let far = (route.target - route.start.position).horizontal_norm() > 150.0;
+            if !far || -route.start.position.down > 25.0 {
+                continue;
+            }
+            routes += 1;
+            let mut ep = Episode::new(cat.world(route.map), route.clone());
+            let mut pilot = expert;
+            pilot.reset(&ep);
+            let mut top = 0.0f32;
+            while !ep.is_done() {
+                let pos = ep.pose().position;
+                if (route.reference_end() - pos).horizontal_norm() >= REACTIVE_APPROACH_RANGE_M {
+                    top = top.max(-pos.down);
+                }
+                let d = pilot.decide(&ep).unwrap();
+                ep.step(&d);
+            }
+            let end = ep.result().end;
+            assert_ne!(end, Some(EndReason::Collision), "route {i}");
+            landed += usize::from(end == Some(EndReason::Success));
+            highest.push(top);
+        }
+        (highest, landed, routes)
+    };
+    let expert = ReactiveExpert::with_lookahead(15.0).unwrap().with_cruise_altitude(cruise).unwrap();
+    assert_eq!(expert.cruise_altitude_m(), cruise);
+    assert!(!expert.is_plain());
+    let (cruised, landed, routes) = fly(expert);
+    let (level, level_landed, _) = fly(ReactiveExpert::with_lookahead(15.0).unwrap());
+    assert!(routes >= 5, "only {routes} long, low routes among the first 30");
+    assert!(landed + 1 >= routes && level_landed + 1 >= routes, "landed {landed} and {level_landed} of {routes}");
+    // It climbs to the cruise altitude (to within one 5 m step) on every route,
+    // where the level expert mostly keeps its start altitude.
+    assert!(cruised.iter().all(|&h| h >= cruise - 5.0), "highest altitudes with a cruise: {cruised:?}");
+    let above = level.iter().filter(|&&h| h >= cruise - 5.0).count();
+    assert!(2 * above < routes, "the level expert reached {cruise} m on {above} of {routes} routes: {level:?}");
+    for bad in [-1.0, f32::NAN, f32::INFINITY, 500.0] {
+        let e = ReactiveExpert::new().with_cruise_altitude(bad).unwrap_err();
+        assert!(e.contains("cruise altitude"), "{e}");
+    }
+    assert_eq!(ReactiveExpert::default().cruise_altitude_m(), 0.0);
+}

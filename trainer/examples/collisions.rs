@@ -3,8 +3,10 @@
 //! reactive teacher's at that state), whether the teacher's move there would
 //! have been free, the hint, altitude, distance and what was hit; then counts
 //! the crashing moves by kind (forward, climb, descend, turn in place), and the
-//! model's move kind against the teacher's at every step.
-//! `cargo run -p aerodpo-trainer --example collisions -- MODEL_DIR [ROUTES] [SPLIT]`
+//! model's move kind against the teacher's at every step. LOOKAHEAD and
+//! OVERHEAD (m, 0 = off, the default) make the teacher the one a model's data
+//! was labelled by (`demos --lookahead --overhead-landing`).
+//! `cargo run -p aerodpo-trainer --example collisions -- MODEL_DIR [ROUTES] [SPLIT] [LOOKAHEAD] [OVERHEAD]`
 use aerodpo_sim::{Catalog, EndReason, Episode, Pilot, ReactiveExpert, Split, Status};
 use std::collections::BTreeMap;
 
@@ -31,6 +33,11 @@ fn main() -> anyhow::Result<()> {
     let dir = std::path::PathBuf::from(args.get(1).expect("MODEL_DIR"));
     let n: u32 = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(30);
     let split: Split = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(Split::Seen);
+    let lookahead: f32 = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(0.0);
+    let overhead: f32 = args.get(5).map(|s| s.parse()).transpose()?.unwrap_or(0.0);
+    let mut teacher = ReactiveExpert::with_lookahead(lookahead)
+        .and_then(|e| e.with_overhead_landing(overhead))
+        .map_err(anyhow::Error::msg)?;
     let mut pilot = aerodpo_trainer::eval::LlamaPilot::load(&dir, 96, 1)?;
     let cat = Catalog::new();
     let mut by_kind = BTreeMap::<(&str, &str), u32>::new();
@@ -43,7 +50,7 @@ fn main() -> anyhow::Result<()> {
         pilot.reset(&ep);
         while !ep.is_done() {
             let d = pilot.decide(&ep)?;
-            let t = ReactiveExpert::new().decide(&ep)?;
+            let t = teacher.decide(&ep)?;
             if !d.is_stop() && !t.is_stop() {
                 *every.entry((kind(&d.action()), kind(&t.action()))).or_default() += 1;
             }
@@ -55,17 +62,18 @@ fn main() -> anyhow::Result<()> {
                 let mut probe = ep;
                 probe.restore(&snap)?;
                 let (hint, alt, dist) = (probe.hint(), -probe.pose().position.down, probe.distance_to_target());
-                let t = ReactiveExpert::new().decide(&probe)?;
+                let t = teacher.decide(&probe)?;
                 probe.step(&t);
                 let free = !matches!(probe.status(), Status::Ended(EndReason::Collision));
                 crashes += 1;
                 teacher_free += free as u32;
                 *by_kind.entry((kind(&d.action()), kind(&t.action()))).or_default() += 1;
                 println!(
-                    "route {i} step {steps} model {} teacher {} (free: {free}) hint {:?} altitude {alt:.1} m distance {dist:.1} m hit {hit:?}",
+                    "route {i} step {steps} model {} teacher {} (free: {free}) hint {:?} altitude {alt:.1} m distance {dist:.1} m hit {hit:?} ({})",
                     d,
                     t,
                     hint.name(),
+                    probe.route().map.family,
                 );
                 break;
             }

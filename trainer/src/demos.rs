@@ -232,6 +232,10 @@ pub struct DemoOptions {
     /// distance of it, m (see [`ReactiveExpert::with_approach_range`]).
     #[serde(default = "default_approach_range")]
     pub approach_range_m: f32,
+    /// The reactive teacher climbs to this altitude while beyond the approach
+    /// range, m (0: off; see [`ReactiveExpert::with_cruise_altitude`]).
+    #[serde(default)]
+    pub cruise_altitude_m: f32,
     /// Record [`SceneCells`] with every sample (privileged depth and target
     /// labels for auxiliary training tasks).
     #[serde(default)]
@@ -264,11 +268,13 @@ impl std::str::FromStr for Teacher {
     }
 }
 
-/// The reactive teacher of `opts` (its look-ahead, overhead landing radius and approach range).
+/// The reactive teacher of `opts` (its look-ahead, overhead landing radius,
+/// approach range and cruise altitude).
 fn reactive_teacher(opts: &DemoOptions) -> Result<ReactiveExpert, String> {
     let e = ReactiveExpert::with_lookahead(opts.lookahead_m).map_err(|e| format!("--lookahead: {e}"))?;
     let e = e.with_overhead_landing(opts.overhead_landing_m).map_err(|e| format!("--overhead-landing: {e}"))?;
-    e.with_approach_range(opts.approach_range_m).map_err(|e| format!("--approach-range: {e}"))
+    let e = e.with_approach_range(opts.approach_range_m).map_err(|e| format!("--approach-range: {e}"))?;
+    e.with_cruise_altitude(opts.cruise_altitude_m).map_err(|e| format!("--cruise-altitude: {e}"))
 }
 
 /// A [`Teacher`] as a pilot (cloned for the relabelled states).
@@ -351,6 +357,7 @@ impl Default for DemoOptions {
             lookahead_m: 0.0,
             overhead_landing_m: 0.0,
             approach_range_m: default_approach_range(),
+            cruise_altitude_m: 0.0,
             scene_cells: false,
         }
     }
@@ -835,7 +842,7 @@ pub fn record_with<'p>(
     let reactive = reactive_teacher(opts).map_err(DataError::Options)?;
     if !reactive.is_plain() && opts.teacher != Teacher::Reactive {
         return Err(DataError::Options(
-            "--lookahead, --overhead-landing and --approach-range are the reactive teacher's: give them with --teacher reactive"
+            "--lookahead, --overhead-landing, --approach-range and --cruise-altitude are the reactive teacher's: give them with --teacher reactive"
                 .into(),
         ));
     }

@@ -640,3 +640,41 @@ fn an_approach_range_beyond_the_map_labels_descents_far_from_the_target() {
     let e = demos::record(&t.path().join("p"), &planner, |_| {}).unwrap_err();
     assert!(matches!(e, DataError::Options(ref m) if m.contains("--approach-range")), "{e}");
 }
+
+#[test]
+fn a_cruise_altitude_labels_climbs_far_from_the_target() {
+    let base = DemoOptions { teacher: demos::Teacher::Reactive, perturb_prob: 0.0, lookahead_m: 15.0, ..opts(1, 3) };
+    let cat = Catalog::new();
+    // A route that starts low, far from its target.
+    let route = (0..40)
+        .find(|&i| {
+            let r = cat.route(aerodpo_sim::Split::Train, i).unwrap();
+            -r.start.position.down < 20.0 && (r.target - r.start.position).horizontal_norm() > 150.0
+        })
+        .expect("a low, long route among the first 40");
+    // Forward moves that climb (the down bin below level), farther than the approach range.
+    let far_climbs = |o: &DemoOptions| {
+        let samples = demos::record_route(&cat, o, route).unwrap();
+        assert!(samples.last().unwrap().is_landing());
+        let far = |s: &&Sample| {
+            s.target_frd_m.is_some_and(|[f, r, _]| f.hypot(r) > aerodpo_sim::REACTIVE_APPROACH_RANGE_M + 5.0)
+        };
+        let climbs = |s: &&Sample| {
+            let bins: Vec<u32> = s.action.split(' ').take(3).filter_map(|b| b.parse().ok()).collect();
+            bins.len() == 3 && bins[0] > 49 && bins[1] < 49
+        };
+        samples.iter().filter(far).filter(climbs).count()
+    };
+    let cruising = DemoOptions { cruise_altitude_m: 40.0, ..base.clone() };
+    let (level, cruised) = (far_climbs(&base), far_climbs(&cruising));
+    assert!(
+        cruised >= level + 3,
+        "climbing forward moves far from the target: {cruised} with a cruise, {level} without"
+    );
+    let e = demos::record_route(&cat, &DemoOptions { cruise_altitude_m: f32::NAN, ..base.clone() }, route).unwrap_err();
+    assert!(matches!(e, DataError::Options(ref m) if m.contains("--cruise-altitude")), "{e}");
+    let t = tempfile::tempdir().unwrap();
+    let planner = DemoOptions { cruise_altitude_m: 40.0, ..opts(1, 3) };
+    let e = demos::record(&t.path().join("p"), &planner, |_| {}).unwrap_err();
+    assert!(matches!(e, DataError::Options(ref m) if m.contains("--cruise-altitude")), "{e}");
+}

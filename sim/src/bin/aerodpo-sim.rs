@@ -133,6 +133,10 @@ struct ReactiveOpts {
     /// distance of it, m (more than the map: always; only with `--policy reactive`).
     #[arg(long, default_value_t = aerodpo_sim::REACTIVE_APPROACH_RANGE_M)]
     approach_range: f32,
+    /// The reactive expert climbs to this altitude while beyond the approach
+    /// range, m (0: off; only with `--policy reactive`).
+    #[arg(long, default_value_t = 0.0)]
+    cruise_altitude: f32,
 }
 
 impl ReactiveOpts {
@@ -140,7 +144,8 @@ impl ReactiveOpts {
     fn expert(&self) -> Result<ReactiveExpert> {
         let e = ReactiveExpert::with_lookahead(self.lookahead).map_err(|e| anyhow!("--lookahead: {e}"))?;
         let e = e.with_overhead_landing(self.overhead_landing).map_err(|e| anyhow!("--overhead-landing: {e}"))?;
-        e.with_approach_range(self.approach_range).map_err(|e| anyhow!("--approach-range: {e}"))
+        let e = e.with_approach_range(self.approach_range).map_err(|e| anyhow!("--approach-range: {e}"))?;
+        e.with_cruise_altitude(self.cruise_altitude).map_err(|e| anyhow!("--cruise-altitude: {e}"))
     }
 }
 
@@ -349,7 +354,7 @@ fn fly(
     let expert = reactive_opts.expert()?;
     if !expert.is_plain() && policy != PolicyName::Reactive {
         bail!(
-            "--lookahead, --overhead-landing and --approach-range are the reactive expert's: give them with --policy reactive"
+            "--lookahead, --overhead-landing, --approach-range and --cruise-altitude are the reactive expert's: give them with --policy reactive"
         );
     }
     if let Some(d) = &plot {

@@ -251,6 +251,11 @@ enum Cmd {
         /// distance no camera shows); more than the map's size: all the way.
         #[arg(long, default_value_t = aerodpo_sim::REACTIVE_APPROACH_RANGE_M)]
         approach_range: f32,
+        /// The reactive teacher climbs to this altitude while it is beyond the
+        /// approach range, m (0: off): above the clutter a student's late or
+        /// missed avoidance costs less.
+        #[arg(long, default_value_t = 0.0)]
+        cruise_altitude: f32,
         /// Also record, with every sample, privileged labels of what its mosaic
         /// shows in 8-px cells: mean inverse depth and the target's share of the
         /// cell (for `sft --scene-aux`; the view size must be a multiple of 8).
@@ -705,6 +710,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             lookahead,
             overhead_landing,
             approach_range,
+            cruise_altitude,
             scene_cells,
             json,
         } => {
@@ -742,6 +748,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 lookahead_m: lookahead,
                 overhead_landing_m: overhead_landing,
                 approach_range_m: approach_range,
+                cruise_altitude_m: cruise_altitude,
                 scene_cells,
             };
             let bar = progress(routes as u64, "demos");
