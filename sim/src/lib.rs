@@ -52,7 +52,8 @@ pub use episode::{
 pub use mapgen::{MapFamily, MapId};
 pub use metrics::{evaluate, evaluate_parallel, fly_episode, EvalError, EvalReport, NcfBreakdown, Rates};
 pub use pilot::{
-    Expert, GreedyDirection, Lapses, OracleStop, Pilot, ReactiveExpert, HOVER, LAND, REACTIVE_APPROACH_RANGE_M,
+    Expert, GreedyDirection, Lapses, OracleStop, Pilot, ReactiveExpert, CRUISE_CLIMB_CREDIT, HOVER, LAND,
+    REACTIVE_APPROACH_RANGE_M,
 };
 pub use record::{expert_observations, RecordError, RecordedObservation};
 pub use render::{back_project, render_mosaic, render_mosaic_labelled, RenderError, View, FAR_M};
