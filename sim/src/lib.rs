@@ -53,7 +53,7 @@ pub use mapgen::{MapFamily, MapId};
 pub use metrics::{evaluate, evaluate_parallel, fly_episode, EvalError, EvalReport, NcfBreakdown, Rates};
 pub use pilot::{
     Expert, GreedyDirection, Lapses, OracleStop, Pilot, ReactiveExpert, CRUISE_CLIMB_CREDIT, HOVER, LAND,
-    REACTIVE_APPROACH_RANGE_M,
+    MAX_LOOKAHEAD_WIDTH_M, REACTIVE_APPROACH_RANGE_M,
 };
 pub use record::{expert_observations, RecordError, RecordedObservation};
 pub use render::{back_project, render_mosaic, render_mosaic_labelled, RenderError, View, FAR_M};

@@ -220,6 +220,12 @@ const REACTIVE_CEILING_M: f32 = crate::episode::MAX_ALTITUDE_M - 10.0;
 /// which a student one step late crashes through; with it the avoidance starts
 /// while the obstacle fills the front view and spans several steps.
 ///
+/// **Look-ahead width** ([`ReactiveExpert::with_lookahead_width`], 0 by
+/// default): the look-ahead checks a corridor of parallel level lines up to
+/// `half_width_m` to either side of that line, so a facade beside the path
+/// also makes it climb or steer — what covers the middle of the front view,
+/// rather than the few pixels the path's own tube covers there.
+///
 /// **Overhead landing** ([`ReactiveExpert::with_overhead_landing`], off by
 /// default): it also has pure vertical moves towards the goal, and lands only
 /// once within `radius_m` of the target horizontally (and [`EXPERT_LAND_RADIUS_M`]
@@ -243,6 +249,7 @@ const REACTIVE_CEILING_M: f32 = crate::episode::MAX_ALTITUDE_M - 10.0;
 #[derive(Debug, Clone, Copy)]
 pub struct ReactiveExpert {
     lookahead_m: f32,
+    lookahead_width_m: f32,
     overhead_m: f32,
     approach_m: f32,
     cruise_m: f32,
@@ -258,6 +265,9 @@ impl Default for ReactiveExpert {
 /// at the look-ahead's end), in metres of progress.
 const LOOKAHEAD_PENALTY_M: f32 = 4.0;
 
+/// The widest look-ahead corridor, m to either side ([`ReactiveExpert::with_lookahead_width`]).
+pub const MAX_LOOKAHEAD_WIDTH_M: f32 = 10.0;
+
 /// Progress credited per metre of climb below the cruise altitude, m
 /// ([`ReactiveExpert::with_cruise_altitude`]).
 pub const CRUISE_CLIMB_CREDIT: f32 = 0.6;
@@ -266,7 +276,13 @@ impl ReactiveExpert {
     /// The plain expert: no look-ahead, no overhead landing, the default approach
     /// range (what `ReactiveExpert::default()` is).
     pub const fn new() -> Self {
-        ReactiveExpert { lookahead_m: 0.0, overhead_m: 0.0, approach_m: REACTIVE_APPROACH_RANGE_M, cruise_m: 0.0 }
+        ReactiveExpert {
+            lookahead_m: 0.0,
+            lookahead_width_m: 0.0,
+            overhead_m: 0.0,
+            approach_m: REACTIVE_APPROACH_RANGE_M,
+            cruise_m: 0.0,
+        }
     }
 
     /// The expert with a look-ahead of `lookahead_m` (finite, ≥ 0; 0 turns it off).
@@ -296,6 +312,7 @@ impl ReactiveExpert {
     /// no overhead landing, the default approach range, no cruise altitude.
     pub fn is_plain(&self) -> bool {
         self.lookahead_m == 0.0
+            && self.lookahead_width_m == 0.0
             && self.overhead_m == 0.0
             && self.approach_m == REACTIVE_APPROACH_RANGE_M
             && self.cruise_m == 0.0
@@ -348,6 +365,28 @@ impl ReactiveExpert {
         self.lookahead_m
     }
 
+    /// This expert looking ahead along a corridor `half_width_m` to either side
+    /// of the line that continues each candidate (finite, 0..=[`MAX_LOOKAHEAD_WIDTH_M`];
+    /// 0, the default: the line alone, swept with the motions' own radius).
+    /// Parallel level lines at most 1.8 m apart cover the corridor, and the
+    /// nearest contact on any of them is charged. A wide corridor makes the
+    /// expert avoid what stands beside its path as well as what stands on it:
+    /// a facade that covers the middle of the front view, not the few pixels
+    /// the path's own tube covers there.
+    pub fn with_lookahead_width(self, half_width_m: f32) -> Result<Self, String> {
+        if !(0.0..=MAX_LOOKAHEAD_WIDTH_M).contains(&half_width_m) {
+            return Err(format!(
+                "the look-ahead half-width must be a finite number of metres within 0..={MAX_LOOKAHEAD_WIDTH_M}, got {half_width_m}"
+            ));
+        }
+        Ok(ReactiveExpert { lookahead_width_m: half_width_m, ..self })
+    }
+
+    /// The look-ahead corridor's half-width, m (0: the line alone).
+    pub const fn lookahead_width_m(&self) -> f32 {
+        self.lookahead_width_m
+    }
+
     /// The look-ahead charge of a candidate ending at `end` with `heading`: 0 when
     /// the level line beyond it (up to the look-ahead, stopping 3 m short of the
     /// goal horizontally) is free, up to [`LOOKAHEAD_PENALTY_M`] for a contact at `end`.
@@ -367,9 +406,20 @@ impl ReactiveExpert {
         if len <= 0.5 {
             return 0.0;
         }
-        let far = end + V3::new(len * heading.cos(), len * heading.sin(), 0.0);
-        match world.sweep(end, far, REACTIVE_SWEEP_RADIUS_M, objects) {
-            Some(c) => LOOKAHEAD_PENALTY_M * (1.0 - c.fraction.clamp(0.0, 1.0)) * len / self.lookahead_m,
+        let along = V3::new(len * heading.cos(), len * heading.sin(), 0.0);
+        let side = V3::new(-heading.sin(), heading.cos(), 0.0);
+        let lines = (self.lookahead_width_m / 1.8).ceil() as i32;
+        let mut nearest: Option<f32> = None;
+        for k in -lines..=lines {
+            let offset = if lines == 0 { 0.0 } else { self.lookahead_width_m * k as f32 / lines as f32 };
+            let start = end + side * offset;
+            if let Some(c) = world.sweep(start, start + along, REACTIVE_SWEEP_RADIUS_M, objects) {
+                let f = c.fraction.clamp(0.0, 1.0);
+                nearest = Some(nearest.map_or(f, |n| n.min(f)));
+            }
+        }
+        match nearest {
+            Some(f) => LOOKAHEAD_PENALTY_M * (1.0 - f) * len / self.lookahead_m,
             None => 0.0,
         }
     }

@@ -85,6 +85,14 @@ fn bad_input_gets_clear_errors() {
             &["fly", "--policy", "expert", "--split", "seen", "--episodes", "1", "--cruise-altitude", "40"],
             "--cruise-altitude",
         ),
+        (
+            &["fly", "--policy", "reactive", "--split", "seen", "--episodes", "1", "--lookahead-width", "11"],
+            "--lookahead-width",
+        ),
+        (
+            &["fly", "--policy", "greedy-direction", "--split", "seen", "--episodes", "1", "--lookahead-width", "2"],
+            "--lookahead-width",
+        ),
     ];
     for (args, needle) in cases {
         let (code, _, err) = sim(args);

@@ -201,6 +201,49 @@ fn bad_look_aheads_and_lapse_probabilities_are_refused() {
     assert!(aerodpo_sim::Lapses::new(&mut expert, 0.1, aerodpo_sim::LAND, 0).is_err());
 }
 
+/// Counts a pilot's forward moves that climb at least 1 m.
+struct ClimbCounter<P> {
+    inner: P,
+    climbs: u32,
+}
+
+impl<P: Pilot> Pilot for ClimbCounter<P> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+
+    fn decide(&mut self, ep: &Episode) -> anyhow::Result<Decision> {
+        let d = self.inner.decide(ep)?;
+        let a = d.action();
+        self.climbs += (!d.is_stop() && a.forward_m >= 0.5 && a.down_m <= -1.0) as u32;
+        Ok(d)
+    }
+}
+
+#[test]
+fn a_wide_look_ahead_avoids_what_stands_beside_the_path_and_still_flies_cleanly() {
+    let cat = Catalog::new();
+    let fly = |width: f32| {
+        let expert = ReactiveExpert::with_lookahead(15.0).unwrap().with_lookahead_width(width).unwrap();
+        assert_eq!(expert.lookahead_width_m(), width);
+        let mut pilot = ClimbCounter { inner: expert, climbs: 0 };
+        let (report, _) = evaluate(&cat, Split::Seen, 40, &mut pilot, |_, _| {}).unwrap();
+        (report, pilot.climbs)
+    };
+    let (line, line_climbs) = fly(0.0);
+    let (wide, wide_climbs) = fly(5.0);
+    assert_eq!(wide.cr, 0.0, "{wide:?}");
+    assert!(wide.sr >= 0.95, "{wide:?}");
+    // Facades beside the path now count: it climbs while flying on more often.
+    assert!(wide_climbs > line_climbs, "climbing moves: wide {wide_climbs}, line {line_climbs}; {line:?}");
+    // The corridor needs a look-ahead to act on, and bad widths are refused by name.
+    assert!(!ReactiveExpert::new().with_lookahead_width(2.0).unwrap().is_plain());
+    for bad in [-0.5, f32::NAN, f32::INFINITY, aerodpo_sim::MAX_LOOKAHEAD_WIDTH_M + 1.0] {
+        let e = ReactiveExpert::new().with_lookahead_width(bad).unwrap_err();
+        assert!(e.contains("look-ahead half-width"), "{e}");
+    }
+}
+
 #[test]
 fn the_overhead_landing_stops_over_the_target() {
     let cat = Catalog::new();

@@ -31,7 +31,9 @@ pub enum SaveError {
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
     /// The path is neither a checkpoint directory nor a weights file.
-    #[error("checkpoint {0} does not exist (give a checkpoint directory or its model.safetensors)")]
+    #[error(
+        "checkpoint {0} does not exist (give a checkpoint directory, its model.safetensors, or an exported model directory)"
+    )]
     Absent(PathBuf),
     /// The config beside the weights is missing or invalid.
     #[error(transparent)]
@@ -107,10 +109,73 @@ pub fn save(dir: &Path, cfg: &ModelConfig, varmap: &candle_nn::VarMap) -> Result
     crate::fsutil::write_atomic(&cpath, cfg.to_toml_string().as_bytes()).map_err(|e| err(&cpath, e.to_string()))
 }
 
-/// Loads a checkpoint (directory or its weights file) onto `dev`.
+/// True when `path` is an exported model directory (`model.gguf`, `mmproj.gguf`
+/// and `config.toml`) without checkpoint weights of its own.
+pub fn is_export_dir(path: &Path) -> bool {
+    path.is_dir()
+        && !path.join(WEIGHTS_FILE).exists()
+        && path.join(crate::gguf::MODEL_FILE).is_file()
+        && path.join(crate::gguf::MMPROJ_FILE).is_file()
+}
+
+/// Loads an exported model directory (`model.gguf` + `mmproj.gguf` +
+/// `config.toml`) as a checkpoint: every tensor is read back to F32 (an F16
+/// export gives its F16 values). Training-only heads are not part of an export
+/// and start afresh. Missing, extra or differently shaped tensors are errors
+/// naming the file and the tensor.
+pub fn load_export(dir: &Path, dev: &Device) -> Result<(ModelConfig, VarModel), LoadError> {
+    use candle_core::quantized::gguf_file;
+    let cfg = ModelConfig::from_file(&dir.join(CONFIG_FILE))?;
+    let vm = build(&cfg, dev).map_err(|e| LoadError::Build { path: dir.into(), message: e.to_string() })?;
+    let data = vm.varmap.data().lock().expect("varmap lock");
+    let mut seen = std::collections::BTreeSet::new();
+    for file in [crate::gguf::MODEL_FILE, crate::gguf::MMPROJ_FILE] {
+        let path = dir.join(file);
+        let unreadable = |message: String| LoadError::Unreadable { path: path.clone(), message };
+        let mut f = std::fs::File::open(&path).map_err(|e| unreadable(e.to_string()))?;
+        let content = gguf_file::Content::read(&mut f).map_err(|e| unreadable(e.to_string()))?;
+        let mut names: Vec<&String> = content.tensor_infos.keys().collect();
+        names.sort();
+        for name in names {
+            let Some(var) = data.get(name) else {
+                return Err(LoadError::Unexpected { path: path.clone(), name: name.clone() });
+            };
+            let q = content.tensor(&mut f, name, dev).map_err(|e| unreadable(format!("tensor {name}: {e}")))?;
+            let t = q.dequantize(dev).map_err(|e| unreadable(format!("tensor {name}: {e}")))?;
+            if t.dims() != var.dims() {
+                return Err(LoadError::ShapeMismatch {
+                    path: path.clone(),
+                    name: name.clone(),
+                    expected: var.dims().to_vec(),
+                    found: t.dims().to_vec(),
+                });
+            }
+            var.set(&t).map_err(|e| unreadable(format!("tensor {name}: {e}")))?;
+            seen.insert(name.clone());
+        }
+    }
+    let mut wanted: Vec<&String> = data.keys().collect();
+    wanted.sort();
+    if let Some(name) = wanted.into_iter().find(|n| !seen.contains(*n)) {
+        return Err(LoadError::Missing {
+            path: dir.join(crate::gguf::MODEL_FILE),
+            name: name.clone(),
+            expected: data[name].dims().to_vec(),
+        });
+    }
+    drop(data);
+    Ok((cfg, vm))
+}
+
+/// Loads a checkpoint (directory or its weights file) onto `dev`; an exported
+/// model directory without checkpoint weights is read from its GGUF files
+/// ([`load_export`]).
 pub fn load(path: &Path, dev: &Device) -> Result<(ModelConfig, VarModel), LoadError> {
     if !path.exists() {
         return Err(LoadError::Absent(path.to_path_buf()));
+    }
+    if is_export_dir(path) {
+        return load_export(path, dev);
     }
     let (wpath, cpath) = resolve(path);
     let cfg = ModelConfig::from_file(&cpath)?;

@@ -224,6 +224,10 @@ pub struct DemoOptions {
     /// The reactive teacher's look-ahead, m (0: off; see [`ReactiveExpert::with_lookahead`]).
     #[serde(default)]
     pub lookahead_m: f32,
+    /// Half-width of the reactive teacher's look-ahead corridor, m (0: the
+    /// path's line alone; see [`ReactiveExpert::with_lookahead_width`]).
+    #[serde(default)]
+    pub lookahead_width_m: f32,
     /// The reactive teacher lands only this close to the target horizontally, m
     /// (0: off; see [`ReactiveExpert::with_overhead_landing`]).
     #[serde(default)]
@@ -268,10 +272,11 @@ impl std::str::FromStr for Teacher {
     }
 }
 
-/// The reactive teacher of `opts` (its look-ahead, overhead landing radius,
+/// The reactive teacher of `opts` (its look-ahead and its width, overhead landing radius,
 /// approach range and cruise altitude).
 fn reactive_teacher(opts: &DemoOptions) -> Result<ReactiveExpert, String> {
     let e = ReactiveExpert::with_lookahead(opts.lookahead_m).map_err(|e| format!("--lookahead: {e}"))?;
+    let e = e.with_lookahead_width(opts.lookahead_width_m).map_err(|e| format!("--lookahead-width: {e}"))?;
     let e = e.with_overhead_landing(opts.overhead_landing_m).map_err(|e| format!("--overhead-landing: {e}"))?;
     let e = e.with_approach_range(opts.approach_range_m).map_err(|e| format!("--approach-range: {e}"))?;
     e.with_cruise_altitude(opts.cruise_altitude_m).map_err(|e| format!("--cruise-altitude: {e}"))
@@ -355,6 +360,7 @@ impl Default for DemoOptions {
             teacher: Teacher::Planner,
             start_headings: 0,
             lookahead_m: 0.0,
+            lookahead_width_m: 0.0,
             overhead_landing_m: 0.0,
             approach_range_m: default_approach_range(),
             cruise_altitude_m: 0.0,
@@ -842,7 +848,7 @@ pub fn record_with<'p>(
     let reactive = reactive_teacher(opts).map_err(DataError::Options)?;
     if !reactive.is_plain() && opts.teacher != Teacher::Reactive {
         return Err(DataError::Options(
-            "--lookahead, --overhead-landing, --approach-range and --cruise-altitude are the reactive teacher's: give them with --teacher reactive"
+            "--lookahead, --lookahead-width, --overhead-landing, --approach-range and --cruise-altitude are the reactive teacher's: give them with --teacher reactive"
                 .into(),
         ));
     }

@@ -16,7 +16,6 @@ use llama_cpp_2::sampling::LlamaSampler;
 use llama_cpp_2::token::LlamaToken;
 use std::ffi::CString;
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
 
 pub use crate::obs::Observation;
 
@@ -63,17 +62,11 @@ fn run_err(stage: &'static str) -> impl Fn(String) -> LlamaError {
     move |message| LlamaError::Run { stage, message }
 }
 
-/// The process-wide llama.cpp backend, initialised once. llama.cpp's, ggml's and
-/// mtmd's logs go to `tracing` (shown only when a subscriber enables them).
+/// The process-wide llama.cpp backend: the runtime's, so that the trainer's
+/// sessions and the runtime's `LlamaPolicy` can live in one process (llama.cpp
+/// initialises once per process). Its logs go to `tracing`.
 pub fn backend() -> Result<&'static LlamaBackend, LlamaError> {
-    static BACKEND: OnceLock<Result<LlamaBackend, String>> = OnceLock::new();
-    BACKEND
-        .get_or_init(|| {
-            llama_cpp_2::send_logs_to_tracing(llama_cpp_2::LogOptions::default());
-            LlamaBackend::init().map_err(|e| e.to_string())
-        })
-        .as_ref()
-        .map_err(|e| LlamaError::Backend(e.clone()))
+    aerodpo_runtime::llama::backend().map_err(|e| LlamaError::Backend(e.to_string()))
 }
 
 /// A prompt split where `mtmd` inserts the image: `prefix · image · suffix`.
@@ -413,6 +406,38 @@ impl Session<'_> {
             n_past += 1;
         }
         Ok(Step { tokens, text: String::from_utf8_lossy(&text).into_owned(), logits, layout, chunk_tokens })
+    }
+
+    /// The next-token logits after image + prompt and the `forced` tokens, and
+    /// for each of `branches` the logits after that one token more. Each branch
+    /// is decoded at the same position and removed from the cache again, so the
+    /// two-level distribution of a two-digit bin costs one decode per branch.
+    pub fn branch_logits(
+        &mut self,
+        obs: &Observation,
+        forced: &[u32],
+        branches: &[u32],
+    ) -> Result<(Vec<f32>, Vec<Vec<f32>>), LlamaError> {
+        let (mut n_past, _, _) = self.prompt(obs)?;
+        let mut batch = LlamaBatch::new(1, 1);
+        for &t in forced {
+            batch.clear();
+            batch.add(LlamaToken(t as i32), n_past, &[0], true).map_err(|e| run_err("batch")(e.to_string()))?;
+            self.ctx.decode(&mut batch).map_err(|e| run_err("decode")(e.to_string()))?;
+            n_past += 1;
+        }
+        let first = self.ctx.get_logits_ith(-1).to_vec();
+        let mut rest = Vec::with_capacity(branches.len());
+        for &t in branches {
+            batch.clear();
+            batch.add(LlamaToken(t as i32), n_past, &[0], true).map_err(|e| run_err("batch")(e.to_string()))?;
+            self.ctx.decode(&mut batch).map_err(|e| run_err("decode")(e.to_string()))?;
+            rest.push(self.ctx.get_logits_ith(-1).to_vec());
+            self.ctx
+                .clear_kv_cache_seq(Some(0), Some(n_past as u32), None)
+                .map_err(|e| run_err("cache rollback")(e.to_string()))?;
+        }
+        Ok((first, rest))
     }
 
     /// Evaluates image + prompt only (what one control step costs before decoding);

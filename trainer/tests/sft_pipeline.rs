@@ -602,7 +602,7 @@ fn the_look_ahead_and_the_overhead_landing_change_the_reactive_labels_and_are_re
     assert!(matches!(e, DataError::Options(ref m) if m.contains("--overhead-landing")), "{e}");
     // With the overhead landing every stop, the expert's and the relabelled ones,
     // is over the target.
-    let over = DemoOptions { overhead_landing_m: 3.0, perturb_prob: 0.4, ..ahead };
+    let over = DemoOptions { overhead_landing_m: 3.0, perturb_prob: 0.4, ..ahead.clone() };
     let samples = demos::record_route(&cat, &over, 3).unwrap();
     let stops: Vec<_> = samples.iter().filter(|s| s.is_landing()).collect();
     assert!(!stops.is_empty());
@@ -612,6 +612,16 @@ fn the_look_ahead_and_the_overhead_landing_change_the_reactive_labels_and_are_re
     }
     let planner = DemoOptions { overhead_landing_m: 3.0, ..opts(1, 3) };
     assert!(matches!(demos::record(&t.path().join("q"), &planner, |_| {}), Err(DataError::Options(_))));
+    // The look-ahead's corridor: recorded with the directory, the reactive teacher's only.
+    let wide = DemoOptions { lookahead_width_m: 5.0, ..over.clone() };
+    let w = t.path().join("w");
+    demos::record(&w, &wide, |_| {}).unwrap();
+    assert!(matches!(demos::record(&w, &over, |_| {}), Err(DataError::OptionsMismatch { .. })));
+    let planner = DemoOptions { lookahead_width_m: 2.0, ..opts(1, 3) };
+    let e = demos::record(&t.path().join("pw"), &planner, |_| {}).unwrap_err();
+    assert!(matches!(e, DataError::Options(ref m) if m.contains("--lookahead-width")), "{e}");
+    let e = demos::record_route(&cat, &DemoOptions { lookahead_width_m: f32::NAN, ..base.clone() }, 3).unwrap_err();
+    assert!(matches!(e, DataError::Options(ref m) if m.contains("--lookahead-width")), "{e}");
 }
 
 #[test]

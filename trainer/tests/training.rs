@@ -195,6 +195,68 @@ fn checkpoints_round_trip_and_reject_wrong_files() {
 }
 
 #[test]
+fn an_exported_model_directory_reads_back_as_a_checkpoint() {
+    let dev = Device::Cpu;
+    let cfg = fixture_config();
+    let vm = init::init(&cfg, 3, &dev).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let weights = gguf::weights_of(&vm.varmap);
+    // F32: the same values, bit for bit; exporting them again gives the same files.
+    let f32_dir = dir.path().join("f32");
+    gguf::export(&cfg, &weights, &f32_dir, gguf::ExportDType::F32).unwrap();
+    std::fs::write(f32_dir.join(checkpoint::CONFIG_FILE), cfg.to_toml_string()).unwrap();
+    assert!(checkpoint::is_export_dir(&f32_dir));
+    let (back_cfg, back) = checkpoint::load(&f32_dir, &dev).unwrap();
+    assert_eq!(back_cfg, cfg);
+    let b = gguf::weights_of(&back.varmap);
+    assert_eq!(b.len(), weights.len());
+    for (k, t) in &weights {
+        assert_eq!(max_abs_diff(t, &b[k]), 0.0, "{k}");
+    }
+    let again = dir.path().join("again");
+    gguf::export(&cfg, &b, &again, gguf::ExportDType::F32).unwrap();
+    for f in [gguf::MODEL_FILE, gguf::MMPROJ_FILE] {
+        assert!(std::fs::read(again.join(f)).unwrap() == std::fs::read(f32_dir.join(f)).unwrap(), "{f}");
+    }
+    // F16: matrices come back as their F16 values, within F16's rounding.
+    let f16_dir = dir.path().join("f16");
+    gguf::export(&cfg, &weights, &f16_dir, gguf::ExportDType::F16).unwrap();
+    std::fs::write(f16_dir.join(checkpoint::CONFIG_FILE), cfg.to_toml_string()).unwrap();
+    let (_, half) = checkpoint::load(&f16_dir, &dev).unwrap();
+    let h = gguf::weights_of(&half.varmap);
+    let mut rounded = 0;
+    for (k, t) in &weights {
+        let scale = t.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6);
+        let d = max_abs_diff(t, &h[k]);
+        assert!(d <= scale * 1e-3, "{k}: {d} against {scale}");
+        rounded += (d > 0.0) as usize;
+    }
+    assert!(rounded > 0, "an F16 export rounds some values");
+
+    // A tensor of the mmproj missing: named, with its file.
+    let broken = dir.path().join("broken");
+    std::fs::create_dir_all(&broken).unwrap();
+    let text_only: std::collections::BTreeMap<String, Tensor> =
+        weights.iter().filter(|(k, _)| !gguf::is_mmproj_tensor(k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+    gguf::export(&cfg, &text_only, &broken, gguf::ExportDType::F32).unwrap();
+    std::fs::write(broken.join(checkpoint::CONFIG_FILE), cfg.to_toml_string()).unwrap();
+    let e = checkpoint::load(&broken, &dev).unwrap_err();
+    assert!(matches!(e, LoadError::Missing { ref name, .. } if gguf::is_mmproj_tensor(name)), "{e}");
+    // Another architecture in config.toml: the shape mismatch names the tensor.
+    let mut big = cfg.clone();
+    big.text.intermediate_size = 192;
+    std::fs::write(f32_dir.join(checkpoint::CONFIG_FILE), big.to_toml_string()).unwrap();
+    let e = checkpoint::load(&f32_dir, &dev).unwrap_err();
+    assert!(matches!(e, LoadError::ShapeMismatch { .. }) && e.to_string().contains("ffn_"), "{e}");
+    // A truncated model.gguf.
+    std::fs::write(f32_dir.join(checkpoint::CONFIG_FILE), cfg.to_toml_string()).unwrap();
+    let bytes = std::fs::read(f32_dir.join(gguf::MODEL_FILE)).unwrap();
+    std::fs::write(f32_dir.join(gguf::MODEL_FILE), &bytes[..bytes.len() / 2]).unwrap();
+    let e = checkpoint::load(&f32_dir, &dev).unwrap_err();
+    assert!(matches!(e, LoadError::Unreadable { .. }) && e.to_string().contains("model.gguf"), "{e}");
+}
+
+#[test]
 fn checkpoints_average_into_their_weighted_mean_and_refuse_what_cannot_be_averaged() {
     use aerodpo_trainer::checkpoint::AverageError;
     let dev = Device::Cpu;

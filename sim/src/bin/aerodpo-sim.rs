@@ -125,6 +125,10 @@ struct ReactiveOpts {
     /// The reactive expert's look-ahead, m (0: off; only with `--policy reactive`).
     #[arg(long, default_value_t = 0.0)]
     lookahead: f32,
+    /// Half-width of the reactive expert's look-ahead corridor, m (0: the path's
+    /// line alone; only with `--policy reactive`).
+    #[arg(long, default_value_t = 0.0)]
+    lookahead_width: f32,
     /// The reactive expert lands only within this horizontal distance of the
     /// target, over it, m (0: off; only with `--policy reactive`).
     #[arg(long, default_value_t = 0.0)]
@@ -143,6 +147,7 @@ impl ReactiveOpts {
     /// The reactive expert these options describe.
     fn expert(&self) -> Result<ReactiveExpert> {
         let e = ReactiveExpert::with_lookahead(self.lookahead).map_err(|e| anyhow!("--lookahead: {e}"))?;
+        let e = e.with_lookahead_width(self.lookahead_width).map_err(|e| anyhow!("--lookahead-width: {e}"))?;
         let e = e.with_overhead_landing(self.overhead_landing).map_err(|e| anyhow!("--overhead-landing: {e}"))?;
         let e = e.with_approach_range(self.approach_range).map_err(|e| anyhow!("--approach-range: {e}"))?;
         e.with_cruise_altitude(self.cruise_altitude).map_err(|e| anyhow!("--cruise-altitude: {e}"))
@@ -354,7 +359,7 @@ fn fly(
     let expert = reactive_opts.expert()?;
     if !expert.is_plain() && policy != PolicyName::Reactive {
         bail!(
-            "--lookahead, --overhead-landing, --approach-range and --cruise-altitude are the reactive expert's: give them with --policy reactive"
+            "--lookahead, --lookahead-width, --overhead-landing, --approach-range and --cruise-altitude are the reactive expert's: give them with --policy reactive"
         );
     }
     if let Some(d) = &plot {

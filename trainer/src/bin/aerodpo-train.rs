@@ -241,6 +241,10 @@ enum Cmd {
         /// the obstacle is still ahead rather than once the next 5 m are blocked.
         #[arg(long, default_value_t = 0.0)]
         lookahead: f32,
+        /// Half-width of the reactive teacher's look-ahead corridor, m (0: the
+        /// path's line alone): it then avoids what stands beside its path too.
+        #[arg(long, default_value_t = 0.0)]
+        lookahead_width: f32,
         /// The reactive teacher lands only within this horizontal distance of the
         /// target, over it (it also has pure vertical moves), m (0: off): its stop
         /// is then where the target fills the down view.
@@ -282,7 +286,9 @@ enum Cmd {
         /// Continue the run in --out from its last checkpoint (same options and data required).
         #[arg(long)]
         resume: bool,
-        /// Start from this checkpoint instead of a seeded random init.
+        /// Start from this checkpoint instead of a seeded random init (or from an
+        /// exported model directory: model.gguf + mmproj.gguf + config.toml, read
+        /// back to F32; training-only heads start afresh).
         #[arg(long)]
         init: Option<PathBuf>,
         /// Optimiser steps.
@@ -708,6 +714,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             teacher,
             start_headings,
             lookahead,
+            lookahead_width,
             overhead_landing,
             approach_range,
             cruise_altitude,
@@ -746,6 +753,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 teacher,
                 start_headings,
                 lookahead_m: lookahead,
+                lookahead_width_m: lookahead_width,
                 overhead_landing_m: overhead_landing,
                 approach_range_m: approach_range,
                 cruise_altitude_m: cruise_altitude,
