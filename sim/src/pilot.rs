@@ -408,7 +408,8 @@ impl ReactiveExpert {
         }
         let along = V3::new(len * heading.cos(), len * heading.sin(), 0.0);
         let side = V3::new(-heading.sin(), heading.cos(), 0.0);
-        let lines = (self.lookahead_width_m / 1.8).ceil() as i32;
+        // Lines one sweep diameter apart at most: the corridor has no gaps wider than that.
+        let lines = (self.lookahead_width_m / (2.0 * REACTIVE_SWEEP_RADIUS_M)).ceil() as i32;
         let mut nearest: Option<f32> = None;
         for k in -lines..=lines {
             let offset = if lines == 0 { 0.0 } else { self.lookahead_width_m * k as f32 / lines as f32 };

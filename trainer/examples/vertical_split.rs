@@ -46,7 +46,8 @@ fn main() -> anyhow::Result<()> {
     let digits: Vec<u32> = (0..10).map(|k| tok.tokenize(&format!("{k}{k} 49 49"), false)[0]).collect();
     let cat = Catalog::new();
     let mut rgb = vec![0u8; 96 * 192 * 3];
-    // (teacher class, greedy class, mass class) → count; and mass sums by teacher class.
+    // (teacher class, greedy class, most-mass class, median bin's class) → count;
+    // and mass sums by teacher class.
     let mut table = BTreeMap::<(usize, usize, usize, usize), u32>::new();
     let mut mass = [[0f64; 3]; 3];
     let mut count = [0u32; 3];

@@ -157,8 +157,9 @@ pub fn load_export(dir: &Path, dev: &Device) -> Result<(ModelConfig, VarModel), 
     let mut wanted: Vec<&String> = data.keys().collect();
     wanted.sort();
     if let Some(name) = wanted.into_iter().find(|n| !seen.contains(*n)) {
+        let file = if crate::gguf::is_mmproj_tensor(name) { crate::gguf::MMPROJ_FILE } else { crate::gguf::MODEL_FILE };
         return Err(LoadError::Missing {
-            path: dir.join(crate::gguf::MODEL_FILE),
+            path: dir.join(file),
             name: name.clone(),
             expected: data[name].dims().to_vec(),
         });

@@ -375,6 +375,13 @@ impl Session<'_> {
         Ok((n_past, (layout[0], layout[1], layout[2]), texts))
     }
 
+    /// Decodes one token at position `pos` (its logits kept), reusing `batch`.
+    fn decode_one(&mut self, batch: &mut LlamaBatch, tok: LlamaToken, pos: i32) -> Result<(), LlamaError> {
+        batch.clear();
+        batch.add(tok, pos, &[0], true).map_err(|e| run_err("batch")(e.to_string()))?;
+        self.ctx.decode(batch).map_err(|e| run_err("decode")(e.to_string()))
+    }
+
     /// One grammar-constrained greedy step (at most `max_tokens` tokens), as the
     /// runtime decodes, recording the logits that chose each token.
     pub fn step(&mut self, obs: &Observation, max_tokens: usize) -> Result<Step, LlamaError> {
@@ -400,9 +407,7 @@ impl Session<'_> {
                 break;
             }
             text.extend_from_slice(&self.runner.model.vocab().token_to_piece(tok, false, None));
-            batch.clear();
-            batch.add(tok, n_past, &[0], true).map_err(|e| run_err("batch")(e.to_string()))?;
-            self.ctx.decode(&mut batch).map_err(|e| run_err("decode")(e.to_string()))?;
+            self.decode_one(&mut batch, tok, n_past)?;
             n_past += 1;
         }
         Ok(Step { tokens, text: String::from_utf8_lossy(&text).into_owned(), logits, layout, chunk_tokens })
@@ -421,17 +426,13 @@ impl Session<'_> {
         let (mut n_past, _, _) = self.prompt(obs)?;
         let mut batch = LlamaBatch::new(1, 1);
         for &t in forced {
-            batch.clear();
-            batch.add(LlamaToken(t as i32), n_past, &[0], true).map_err(|e| run_err("batch")(e.to_string()))?;
-            self.ctx.decode(&mut batch).map_err(|e| run_err("decode")(e.to_string()))?;
+            self.decode_one(&mut batch, LlamaToken(t as i32), n_past)?;
             n_past += 1;
         }
         let first = self.ctx.get_logits_ith(-1).to_vec();
         let mut rest = Vec::with_capacity(branches.len());
         for &t in branches {
-            batch.clear();
-            batch.add(LlamaToken(t as i32), n_past, &[0], true).map_err(|e| run_err("batch")(e.to_string()))?;
-            self.ctx.decode(&mut batch).map_err(|e| run_err("decode")(e.to_string()))?;
+            self.decode_one(&mut batch, LlamaToken(t as i32), n_past)?;
             rest.push(self.ctx.get_logits_ith(-1).to_vec());
             self.ctx
                 .clear_kv_cache_seq(Some(0), Some(n_past as u32), None)
