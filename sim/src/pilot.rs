@@ -191,7 +191,8 @@ const REACTIVE_CEILING_M: f32 = crate::episode::MAX_ALTITUDE_M - 10.0;
 /// with no plan and no memory, whose turns are a function of the fuzzy hint.
 ///
 /// Each decision, in order:
-/// 1. ` LAND` within [`EXPERT_LAND_RADIUS_M`] of the target;
+/// 1. ` LAND` within the landing radius of the target (3-D;
+///    [`EXPERT_LAND_RADIUS_M`] unless [`ReactiveExpert::with_land_radius`]);
 /// 2. a hint other than straight ahead is answered by a fixed turn in place —
 ///    ±0.3 rad for forward-left / forward-right (small enough that a turn never
 ///    jumps over the ±15° straight-ahead band), ±1.1 rad for the side and rear
@@ -228,7 +229,7 @@ const REACTIVE_CEILING_M: f32 = crate::episode::MAX_ALTITUDE_M - 10.0;
 ///
 /// **Overhead landing** ([`ReactiveExpert::with_overhead_landing`], off by
 /// default): it also has pure vertical moves towards the goal, and lands only
-/// once within `radius_m` of the target horizontally (and [`EXPERT_LAND_RADIUS_M`]
+/// once within `radius_m` of the target horizontally (and the landing radius
 /// in 3-D): it stops over the target, which then fills the down view, instead of
 /// wherever the landing radius is first crossed — arriving, with the target
 /// ahead, or just after passing it, with the target behind.
@@ -248,6 +249,7 @@ const REACTIVE_CEILING_M: f32 = crate::episode::MAX_ALTITUDE_M - 10.0;
 /// as before.
 #[derive(Debug, Clone, Copy)]
 pub struct ReactiveExpert {
+    land_m: f32,
     lookahead_m: f32,
     lookahead_width_m: f32,
     overhead_m: f32,
@@ -277,6 +279,7 @@ impl ReactiveExpert {
     /// range (what `ReactiveExpert::default()` is).
     pub const fn new() -> Self {
         ReactiveExpert {
+            land_m: EXPERT_LAND_RADIUS_M,
             lookahead_m: 0.0,
             lookahead_width_m: 0.0,
             overhead_m: 0.0,
@@ -308,10 +311,12 @@ impl ReactiveExpert {
         self.approach_m
     }
 
-    /// Whether this is the plain expert ([`ReactiveExpert::new`]): no look-ahead,
-    /// no overhead landing, the default approach range, no cruise altitude.
+    /// Whether this is the plain expert ([`ReactiveExpert::new`]): the default
+    /// landing radius, no look-ahead, no overhead landing, the default approach
+    /// range, no cruise altitude.
     pub fn is_plain(&self) -> bool {
-        self.lookahead_m == 0.0
+        self.land_m == EXPERT_LAND_RADIUS_M
+            && self.lookahead_m == 0.0
             && self.lookahead_width_m == 0.0
             && self.overhead_m == 0.0
             && self.approach_m == REACTIVE_APPROACH_RANGE_M
@@ -353,8 +358,27 @@ impl ReactiveExpert {
         self.overhead_m
     }
 
+    /// This expert landing within `radius_m` of the target (3-D; finite, more
+    /// than 0 and less than [`SUCCESS_RADIUS_M`]; default [`EXPERT_LAND_RADIUS_M`]).
+    /// A wider radius stops it where the target is still ahead and larger in the
+    /// front view, before it reaches what the target stands on; with the
+    /// overhead landing both conditions hold.
+    pub fn with_land_radius(self, radius_m: f32) -> Result<Self, String> {
+        if !(radius_m.is_finite() && radius_m > 0.0 && radius_m < SUCCESS_RADIUS_M) {
+            return Err(format!(
+                "the landing radius must be a number of metres above 0 and below the success radius {SUCCESS_RADIUS_M}, got {radius_m}"
+            ));
+        }
+        Ok(ReactiveExpert { land_m: radius_m, ..self })
+    }
+
+    /// The landing radius, m (3-D).
+    pub const fn land_radius_m(&self) -> f32 {
+        self.land_m
+    }
+
     fn lands(&self, ep: &Episode) -> bool {
-        if ep.distance_to_target() > EXPERT_LAND_RADIUS_M {
+        if ep.distance_to_target() > self.land_m {
             return false;
         }
         self.overhead_m <= 0.0 || (ep.route().target - ep.pose().position).horizontal_norm() <= self.overhead_m

@@ -93,6 +93,11 @@ fn bad_input_gets_clear_errors() {
             &["fly", "--policy", "greedy-direction", "--split", "seen", "--episodes", "1", "--lookahead-width", "2"],
             "--lookahead-width",
         ),
+        (
+            &["fly", "--policy", "reactive", "--split", "seen", "--episodes", "1", "--land-radius", "20"],
+            "--land-radius",
+        ),
+        (&["fly", "--policy", "expert", "--split", "seen", "--episodes", "1", "--land-radius", "12"], "--land-radius"),
     ];
     for (args, needle) in cases {
         let (code, _, err) = sim(args);

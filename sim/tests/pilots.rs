@@ -275,6 +275,42 @@ fn the_overhead_landing_stops_over_the_target() {
 }
 
 #[test]
+fn a_wider_landing_radius_stops_farther_out_and_still_inside_the_success_radius() {
+    let cat = Catalog::new();
+    let expert = ReactiveExpert::with_lookahead(15.0).unwrap().with_land_radius(14.0).unwrap();
+    assert_eq!(expert.land_radius_m(), 14.0);
+    assert_eq!(ReactiveExpert::new().land_radius_m(), EXPERT_LAND_RADIUS_M);
+    assert!(!ReactiveExpert::new().with_land_radius(14.0).unwrap().is_plain());
+    assert!(ReactiveExpert::new().with_land_radius(EXPERT_LAND_RADIUS_M).unwrap().is_plain());
+    let (mut landed, mut beyond_default) = (0, 0);
+    for i in 0..12 {
+        let route = cat.route(Split::Seen, i).unwrap();
+        let mut ep = Episode::new(cat.world(route.map), route);
+        let mut pilot = expert;
+        while !ep.is_done() {
+            let d = pilot.decide(&ep).unwrap();
+            let dist = ep.distance_to_target();
+            if d.is_stop() {
+                assert!(dist <= 14.0, "route {i}: stopped {dist} m away");
+                landed += 1;
+                beyond_default += usize::from(dist > EXPERT_LAND_RADIUS_M);
+            } else {
+                assert!(dist > 14.0, "route {i}: flew on {dist} m away");
+            }
+            ep.step(&d);
+        }
+        assert_ne!(ep.result().end, Some(EndReason::Collision), "route {i}");
+    }
+    assert!(landed >= 11, "{landed} of 12 routes landed");
+    // It lands where the radius is first crossed: farther out than the default's 8 m.
+    assert!(beyond_default >= landed - 1, "{beyond_default} of {landed} stops beyond 8 m");
+    for bad in [0.0, -1.0, f32::NAN, aerodpo_core::SUCCESS_RADIUS_M, 50.0] {
+        let e = ReactiveExpert::new().with_land_radius(bad).unwrap_err();
+        assert!(e.contains("landing radius"), "{e}");
+    }
+}
+
+#[test]
 fn an_approach_range_beyond_the_map_arrives_at_the_goals_height() {
     let cat = Catalog::new();
     // The height error above the goal where the expert first comes within the

@@ -221,6 +221,10 @@ pub struct DemoOptions {
     /// labelled by the teacher (see the module docs).
     #[serde(default)]
     pub start_headings: u32,
+    /// The reactive teacher's own landing radius, m (3-D; see
+    /// [`ReactiveExpert::with_land_radius`]).
+    #[serde(default = "default_teacher_land_radius")]
+    pub teacher_land_radius_m: f32,
     /// The reactive teacher's look-ahead, m (0: off; see [`ReactiveExpert::with_lookahead`]).
     #[serde(default)]
     pub lookahead_m: f32,
@@ -244,6 +248,10 @@ pub struct DemoOptions {
     /// labels for auxiliary training tasks).
     #[serde(default)]
     pub scene_cells: bool,
+}
+
+fn default_teacher_land_radius() -> f32 {
+    EXPERT_LAND_RADIUS_M
 }
 
 fn default_approach_range() -> f32 {
@@ -277,6 +285,7 @@ impl std::str::FromStr for Teacher {
 fn reactive_teacher(opts: &DemoOptions) -> Result<ReactiveExpert, String> {
     let e = ReactiveExpert::with_lookahead(opts.lookahead_m).map_err(|e| format!("--lookahead: {e}"))?;
     let e = e.with_lookahead_width(opts.lookahead_width_m).map_err(|e| format!("--lookahead-width: {e}"))?;
+    let e = e.with_land_radius(opts.teacher_land_radius_m).map_err(|e| format!("--teacher-land-radius: {e}"))?;
     let e = e.with_overhead_landing(opts.overhead_landing_m).map_err(|e| format!("--overhead-landing: {e}"))?;
     let e = e.with_approach_range(opts.approach_range_m).map_err(|e| format!("--approach-range: {e}"))?;
     e.with_cruise_altitude(opts.cruise_altitude_m).map_err(|e| format!("--cruise-altitude: {e}"))
@@ -359,6 +368,7 @@ impl Default for DemoOptions {
             land_radius_m: default_land_radius(),
             teacher: Teacher::Planner,
             start_headings: 0,
+            teacher_land_radius_m: default_teacher_land_radius(),
             lookahead_m: 0.0,
             lookahead_width_m: 0.0,
             overhead_landing_m: 0.0,
@@ -848,7 +858,7 @@ pub fn record_with<'p>(
     let reactive = reactive_teacher(opts).map_err(DataError::Options)?;
     if !reactive.is_plain() && opts.teacher != Teacher::Reactive {
         return Err(DataError::Options(
-            "--lookahead, --lookahead-width, --overhead-landing, --approach-range and --cruise-altitude are the reactive teacher's: give them with --teacher reactive"
+            "--teacher-land-radius, --lookahead, --lookahead-width, --overhead-landing, --approach-range and --cruise-altitude are the reactive teacher's: give them with --teacher reactive"
                 .into(),
         ));
     }

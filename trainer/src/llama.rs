@@ -441,6 +441,31 @@ impl Session<'_> {
         Ok((first, rest))
     }
 
+    /// Decodes after image + prompt with the caller choosing every token:
+    /// `choose` gets the tokens chosen so far and the logits at the next
+    /// position, and returns the next token or `None` to end. At most
+    /// `max_tokens` tokens; returns the tokens chosen. Teacher forcing (score a
+    /// given text) and decoders with their own constraints are both this.
+    pub fn decode_with(
+        &mut self,
+        obs: &Observation,
+        max_tokens: usize,
+        mut choose: impl FnMut(&[u32], &[f32]) -> Option<u32>,
+    ) -> Result<Vec<u32>, LlamaError> {
+        let (mut n_past, _, _) = self.prompt(obs)?;
+        let mut batch = LlamaBatch::new(1, 1);
+        let mut tokens = Vec::new();
+        while tokens.len() < max_tokens {
+            let Some(t) = choose(&tokens, self.ctx.get_logits_ith(-1)) else { break };
+            tokens.push(t);
+            if tokens.len() < max_tokens {
+                self.decode_one(&mut batch, LlamaToken(t as i32), n_past)?;
+                n_past += 1;
+            }
+        }
+        Ok(tokens)
+    }
+
     /// Evaluates image + prompt only (what one control step costs before decoding);
     /// returns the logits of the last position.
     pub fn prompt_logits(&mut self, obs: &Observation) -> Result<Vec<f32>, LlamaError> {

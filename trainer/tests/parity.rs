@@ -55,4 +55,19 @@ fn candle_matches_llama_cpp_on_200_observations() {
         let l = session.step(o, MAX_ACTION_TOKENS).unwrap();
         assert_eq!((c.text, c.tokens), (l.text, l.tokens));
     }
+    // Teacher forcing through `decode_with` sees the logits greedy decoding saw,
+    // and a chooser that ends at once decodes nothing.
+    for o in &observations[..3] {
+        let l = session.step(o, MAX_ACTION_TOKENS).unwrap();
+        let mut rows = Vec::new();
+        let forced = session
+            .decode_with(o, l.tokens.len(), |t, logits| {
+                rows.push(logits.to_vec());
+                Some(l.tokens[t.len()])
+            })
+            .unwrap();
+        assert_eq!(forced, l.tokens);
+        assert_eq!(rows, l.logits);
+        assert!(session.decode_with(o, MAX_ACTION_TOKENS, |_, _| None).unwrap().is_empty());
+    }
 }

@@ -622,6 +622,23 @@ fn the_look_ahead_and_the_overhead_landing_change_the_reactive_labels_and_are_re
     assert!(matches!(e, DataError::Options(ref m) if m.contains("--lookahead-width")), "{e}");
     let e = demos::record_route(&cat, &DemoOptions { lookahead_width_m: f32::NAN, ..base.clone() }, 3).unwrap_err();
     assert!(matches!(e, DataError::Options(ref m) if m.contains("--lookahead-width")), "{e}");
+    // The teacher's own landing radius: its stop comes farther out, the directory
+    // keeps it, and it is the reactive teacher's only.
+    let wider = DemoOptions { teacher_land_radius_m: 14.0, ..ahead.clone() };
+    let samples = demos::record_route(&cat, &wider, 3).unwrap();
+    let stop = samples.last().unwrap();
+    assert!(stop.is_landing());
+    let d = stop.target_distance_m().unwrap();
+    assert!(d > aerodpo_sim::pilot::EXPERT_LAND_RADIUS_M && d <= 14.0 + 1e-3, "stopped {d} m away");
+    assert!(samples.len() < early.len(), "an earlier stop ends the flight sooner");
+    let r = t.path().join("r");
+    demos::record(&r, &wider, |_| {}).unwrap();
+    assert!(matches!(demos::record(&r, &ahead, |_| {}), Err(DataError::OptionsMismatch { .. })));
+    let planner = DemoOptions { teacher_land_radius_m: 14.0, ..opts(1, 3) };
+    let e = demos::record(&t.path().join("pr"), &planner, |_| {}).unwrap_err();
+    assert!(matches!(e, DataError::Options(ref m) if m.contains("--teacher-land-radius")), "{e}");
+    let e = demos::record_route(&cat, &DemoOptions { teacher_land_radius_m: 25.0, ..base.clone() }, 3).unwrap_err();
+    assert!(matches!(e, DataError::Options(ref m) if m.contains("--teacher-land-radius")), "{e}");
 }
 
 #[test]

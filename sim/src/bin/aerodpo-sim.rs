@@ -122,6 +122,10 @@ enum PolicyName {
 /// The reactive expert's options, m.
 #[derive(clap::Args, Debug, Clone, Copy)]
 struct ReactiveOpts {
+    /// The reactive expert lands within this 3-D distance of the target, m
+    /// (below the 20 m success radius; only with `--policy reactive`).
+    #[arg(long, default_value_t = aerodpo_sim::pilot::EXPERT_LAND_RADIUS_M)]
+    land_radius: f32,
     /// The reactive expert's look-ahead, m (0: off; only with `--policy reactive`).
     #[arg(long, default_value_t = 0.0)]
     lookahead: f32,
@@ -148,6 +152,7 @@ impl ReactiveOpts {
     fn expert(&self) -> Result<ReactiveExpert> {
         let e = ReactiveExpert::with_lookahead(self.lookahead).map_err(|e| anyhow!("--lookahead: {e}"))?;
         let e = e.with_lookahead_width(self.lookahead_width).map_err(|e| anyhow!("--lookahead-width: {e}"))?;
+        let e = e.with_land_radius(self.land_radius).map_err(|e| anyhow!("--land-radius: {e}"))?;
         let e = e.with_overhead_landing(self.overhead_landing).map_err(|e| anyhow!("--overhead-landing: {e}"))?;
         let e = e.with_approach_range(self.approach_range).map_err(|e| anyhow!("--approach-range: {e}"))?;
         e.with_cruise_altitude(self.cruise_altitude).map_err(|e| anyhow!("--cruise-altitude: {e}"))
@@ -359,7 +364,7 @@ fn fly(
     let expert = reactive_opts.expert()?;
     if !expert.is_plain() && policy != PolicyName::Reactive {
         bail!(
-            "--lookahead, --lookahead-width, --overhead-landing, --approach-range and --cruise-altitude are the reactive expert's: give them with --policy reactive"
+            "--land-radius, --lookahead, --lookahead-width, --overhead-landing, --approach-range and --cruise-altitude are the reactive expert's: give them with --policy reactive"
         );
     }
     if let Some(d) = &plot {

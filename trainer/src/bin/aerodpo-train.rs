@@ -236,6 +236,11 @@ enum Cmd {
         /// looks like a state just past it, where the expert lands.
         #[arg(long, default_value_t = 0)]
         start_headings: u32,
+        /// The reactive teacher's own landing radius, m (3-D, below the 20 m
+        /// success radius): wider, it stops with the target still ahead, before
+        /// it reaches what the target stands on.
+        #[arg(long, default_value_t = aerodpo_sim::pilot::EXPERT_LAND_RADIUS_M)]
+        teacher_land_radius: f32,
         /// The reactive teacher's look-ahead, m (0: off): it also charges each move
         /// for an obstacle on the level line beyond it, so it climbs or steers while
         /// the obstacle is still ahead rather than once the next 5 m are blocked.
@@ -713,6 +718,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             land_radius,
             teacher,
             start_headings,
+            teacher_land_radius,
             lookahead,
             lookahead_width,
             overhead_landing,
@@ -752,6 +758,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 land_radius_m: land_radius,
                 teacher,
                 start_headings,
+                teacher_land_radius_m: teacher_land_radius,
                 lookahead_m: lookahead,
                 lookahead_width_m: lookahead_width,
                 overhead_landing_m: overhead_landing,
