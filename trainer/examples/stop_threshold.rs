@@ -56,6 +56,9 @@ fn main() -> anyhow::Result<()> {
     let dir = std::path::PathBuf::from(&a[1]);
     let split: Split = a[2].parse()?;
     let (start, n): (u32, u32) = (a[3].parse()?, a[4].parse()?);
+    // As `eval --episodes`: capped at the split's size.
+    let n = n.min(split.len().saturating_sub(start));
+    anyhow::ensure!(n > 0, "no routes of split {} from {start} (it has {})", split.name(), split.len());
     let mut out = std::io::BufWriter::new(std::fs::File::create(&a[5])?);
     let mut pilot = aerodpo_trainer::eval::LlamaPilot::load(&dir, 96, 1)?;
     let tok = llama::Tokenizer::from_gguf(&dir.join(gguf::MODEL_FILE))?;
