@@ -72,7 +72,6 @@ fn main() -> anyhow::Result<()> {
         *d = tok.tokenize(&format!("{k}{k} 49 49"), false)[0];
     }
     let cat = Catalog::new();
-    let mut rgb = vec![0u8; 96 * 192 * 3];
     // Per episode and step: log p(stop), the distance to the target, whether greedy stops.
     let mut episodes: Vec<Vec<(f64, f32, bool)>> = Vec::new();
     for i in start..start + n {
@@ -82,14 +81,7 @@ fn main() -> anyhow::Result<()> {
         let mut steps = Vec::new();
         while !ep.is_done() {
             let g = pilot.decide(&ep)?;
-            ep.render(96, &mut rgb, None)?;
-            let obs = Observation {
-                rgb: rgb.clone(),
-                width: 96,
-                height: 192,
-                hint: ep.hint(),
-                description: ep.description().to_string(),
-            };
+            let obs = Observation::of_episode(&ep, 96)?;
             let mut lp = 0.0;
             session.decode_with(&obs, 8, |t, logits| {
                 let next = stop_text[t.len()];

@@ -45,7 +45,6 @@ fn main() -> anyhow::Result<()> {
     let mut session = runner.session(512)?;
     let digits: Vec<u32> = (0..10).map(|k| tok.tokenize(&format!("{k}{k} 49 49"), false)[0]).collect();
     let cat = Catalog::new();
-    let mut rgb = vec![0u8; 96 * 192 * 3];
     // (teacher class, greedy class, most-mass class, median bin's class) → count;
     // and mass sums by teacher class.
     let mut table = BTreeMap::<(usize, usize, usize, usize), u32>::new();
@@ -59,14 +58,7 @@ fn main() -> anyhow::Result<()> {
             let d = pilot.decide(&ep)?;
             let t = teacher.decide(&ep)?;
             if !d.is_stop() && !t.is_stop() && d.bins.forward > 9 && t.action().forward_m >= 0.5 {
-                ep.render(96, &mut rgb, None)?;
-                let obs = Observation {
-                    rgb: rgb.clone(),
-                    width: 96,
-                    height: 192,
-                    hint: ep.hint(),
-                    description: ep.description().to_string(),
-                };
+                let obs = Observation::of_episode(&ep, 96)?;
                 let text = d.to_string();
                 let forced: Vec<u32> = tok.tokenize(&text, false)[..3].to_vec();
                 let (first, rest) = session.branch_logits(&obs, &forced, &digits)?;

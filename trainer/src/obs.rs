@@ -21,6 +21,22 @@ pub struct Observation {
     pub description: String,
 }
 
+impl Observation {
+    /// What the model sees in `ep` now: its mosaic rendered at `view` px per
+    /// camera view, with the episode's hint and description.
+    pub fn of_episode(ep: &aerodpo_sim::Episode, view: u32) -> Result<Self, aerodpo_sim::RenderError> {
+        let mut rgb = vec![0u8; (view * 2 * view * 3) as usize];
+        ep.render(view, &mut rgb, None)?;
+        Ok(Observation {
+            rgb,
+            width: view as usize,
+            height: 2 * view as usize,
+            hint: ep.hint(),
+            description: ep.description().to_string(),
+        })
+    }
+}
+
 /// Object descriptions the generator picks from.
 pub const DESCRIPTIONS: &[&str] = &[
     "a red cylindrical water tank on a rooftop",
