@@ -14,6 +14,8 @@
 //!   model contract.
 //! * [`frame`] — the camera-frame layout carried over iceoryx2 (a `#[repr(C)]`
 //!   header plus mosaic RGB8 and optional f32 depth) with validating views.
+//! * [`fit`] — how the mosaic fills the vision encoder's square input
+//!   ([`ImageFit`]: padded by llama.cpp, or stretched by whole pixels).
 //! * [`motion`] — how one action is executed (turn, then translate or only change
 //!   altitude), shared by the world and the firmware bridge.
 //!
@@ -28,6 +30,7 @@
 #![warn(missing_docs)]
 
 pub mod action;
+pub mod fit;
 pub mod frame;
 pub mod grammar;
 pub mod motion;
@@ -35,6 +38,7 @@ pub mod prompt;
 pub mod units;
 
 pub use action::{Action, ActionBins, Axis, CodecError, Decision, ParseError, BIN_COUNT, BIN_MAX};
+pub use fit::{FitError, ImageFit, UnknownFit, FIT_KEY};
 pub use frame::{FrameError, FrameHeader, FrameLayout, FrameView, FrameViewMut, CAMERA_SERVICE};
 pub use motion::{MotionPrimitive, YAW_TRANSLATE_THRESHOLD_RAD};
 pub use prompt::{DirectionHint, HintError, PromptError, UnknownHint, UserTurn};

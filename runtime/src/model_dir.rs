@@ -19,6 +19,7 @@
 //! with the file named — before llama.cpp is asked to load anything.
 
 use crate::gguf::{GgufError, GgufHeader, Value};
+use aerodpo_core::{ImageFit, FIT_KEY};
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -82,6 +83,11 @@ pub struct ModelSummary {
     pub projector: String,
     /// Whether model.gguf carries `tokenizer.chat_template`.
     pub has_chat_template: bool,
+    /// How the mosaic is fitted into the projector's square input
+    /// (`aerodpo.image_fit` of mmproj.gguf; absent: padded by llama.cpp).
+    pub image_fit: ImageFit,
+    /// The projector's square input side, px (`clip.vision.image_size`; 0 when absent).
+    pub image_size: u32,
 }
 
 /// Why a model directory cannot be used.
@@ -256,6 +262,7 @@ impl ModelFiles {
                 }
             }
         }
+        let (image_fit, image_size) = projector_fit(&p)?;
         for a in &self.adapters {
             check_adapter(&m, &arch, &a.path)?;
         }
@@ -264,7 +271,37 @@ impl ModelFiles {
             n_embd,
             projector,
             has_chat_template: m.get_str("tokenizer.chat_template").is_some(),
+            image_fit,
+            image_size,
         })
+    }
+}
+
+/// How the projector whose header is `p` takes a mosaic: its `aerodpo.image_fit`
+/// (absent: padded by llama.cpp) and its square side (`clip.vision.image_size`, 0
+/// when absent). An unknown fit, or a stretch without a size, is refused by name.
+pub fn projector_fit(p: &GgufHeader) -> Result<(ImageFit, u32), ModelDirError> {
+    let wrong =
+        |expected: &'static str, found: String| ModelDirError::WrongKind { path: p.path.clone(), expected, found };
+    let image_fit = match p.get(FIT_KEY) {
+        None => ImageFit::Pad,
+        Some(Value::Str(name)) => name
+            .parse::<ImageFit>()
+            .map_err(|e| wrong("vision projector with a known image fit", format!("{FIT_KEY}: {e}")))?,
+        Some(other) => {
+            return Err(wrong(
+                "vision projector with a known image fit",
+                format!("{FIT_KEY} is {other:?}, not a string"),
+            ))
+        }
+    };
+    let size = p.get_u64("clip.vision.image_size").unwrap_or(0);
+    match u32::try_from(size) {
+        Ok(s) if s > 0 || image_fit == ImageFit::Pad => Ok((image_fit, s)),
+        _ => Err(wrong(
+            "vision projector with a usable clip.vision.image_size",
+            format!("clip.vision.image_size = {size} with {FIT_KEY} = {image_fit}"),
+        )),
     }
 }
 

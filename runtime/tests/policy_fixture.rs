@@ -494,3 +494,50 @@ fn a_warm_up_decides_and_leaves_no_draft() {
     assert_eq!(p.decide(&ob).unwrap().decision, first.decision);
     assert!(p.warm_up(0, 96, 192, "a red water tower").unwrap().is_empty());
 }
+
+/// The fixture's copy whose projector declares `aerodpo.image_fit = fit`.
+fn fixture_with_fit(fit: &'static str) -> tempfile::TempDir {
+    let d = fixture_copy();
+    let kvs = [(aerodpo_core::FIT_KEY, Kv::Str(fit))];
+    rewrite_gguf_with(&fixture_dir().join("mmproj.gguf"), &d.path().join("mmproj.gguf"), &kvs, |t, data| {
+        (t.dims.clone(), data)
+    });
+    d
+}
+
+#[test]
+fn a_stretch_projector_is_given_the_mosaic_stretched_to_its_square() {
+    let d = fixture_with_fit("stretch");
+    let mut plain = LlamaPolicy::load(d.path(), &cfg(DecodeMode::Plain)).unwrap();
+    let mut fast = LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap();
+    assert_eq!(plain.summary().image_fit, aerodpo_core::ImageFit::Stretch);
+    assert_eq!(plain.summary().image_size, 192);
+    // The same weights without the key: llama.cpp pads the mosaic, and uses a square as it is.
+    let mut padded = load(DecodeMode::Plain);
+    assert_eq!(padded.summary().image_fit, aerodpo_core::ImageFit::Pad);
+    let mut fit_matters = false;
+    for o in synthetic_observations(7, 12, 96) {
+        let sq = aerodpo_core::ImageFit::Stretch.apply(&o.rgb, 96, 192, 192).unwrap();
+        let want = decide(&mut padded, &sq, 192, 192, o.hint, o.description).unwrap();
+        assert_eq!(decide(&mut plain, &o.rgb, 96, 192, o.hint, o.description).unwrap(), want);
+        assert_eq!(decide(&mut fast, &o.rgb, 96, 192, o.hint, o.description).unwrap(), want);
+        fit_matters |= decide(&mut padded, &o.rgb, 96, 192, o.hint, o.description).unwrap() != want;
+    }
+    assert!(fit_matters, "padding and stretching gave the same decision on every observation");
+    // A frame that does not stretch to the square by whole pixels is named, and the policy stays usable.
+    let o = &synthetic_observations(8, 1, 96)[0];
+    let before = decide(&mut fast, &o.rgb, 96, 192, o.hint, o.description).unwrap();
+    let odd = vec![90u8; 80 * 160 * 3];
+    let e = decide(&mut fast, &odd, 80, 160, o.hint, o.description).unwrap_err();
+    assert!(matches!(e, DecideError::Fit(_)) && e.to_string().contains("80×160"), "{e}");
+    assert_eq!(decide(&mut fast, &o.rgb, 96, 192, o.hint, o.description).unwrap(), before);
+}
+
+#[test]
+fn an_unknown_image_fit_is_refused_by_name() {
+    let d = fixture_with_fit("fill");
+    let e = LlamaPolicy::load(d.path(), &cfg(DecodeMode::Fast)).unwrap_err();
+    assert!(matches!(e, LoadError::ModelDir(ModelDirError::WrongKind { .. })), "{e}");
+    let msg = e.to_string();
+    assert!(msg.contains("mmproj.gguf") && msg.contains("aerodpo.image_fit") && msg.contains("\"fill\""), "{msg}");
+}

@@ -46,21 +46,25 @@ fn features(
         let b = train::ActionBatch::new(model, tok, &obs, &acts, dev)?;
         own.extend(train::action_logps(model, &b)?.to_vec1::<f32>()?.into_iter().map(f64::from));
         // Image embeddings (B, N, D): the 96 × 192 mosaic padded to a square is
-        // the middle half of the columns; the front view is the top half of the rows.
+        // the middle half of the columns (stretched, all of them); the front view
+        // is the top half of the rows.
         let e = model.vision.forward(&b.pixels)?;
         let (bsz, _, d) = e.dims3()?;
         let e4 = e.reshape((bsz, grid, grid, d))?;
-        let (c0, c1) = (grid / 4, grid - grid / 4);
+        let (c0, c1) = match cfg.mosaic.fit {
+            aerodpo_core::ImageFit::Pad => (grid / 4, grid - grid / 4),
+            aerodpo_core::ImageFit::Stretch => (0, grid),
+        };
         let fv = e4.i((.., ..grid / 2, c0..c1, ..))?;
         let front = fv.mean((1, 2))?;
         let down = e4.i((.., grid / 2.., c0..c1, ..))?.mean((1, 2))?;
         let mean = e.mean(1)?;
         // The front view's (grid/2)² tokens pooled over a 3 × 3 grid of regions.
-        let cell = (grid / 2) / 3;
+        let (rows, cols) = ((grid / 2) / 3, (c1 - c0) / 3);
         let mut regions = Vec::with_capacity(9);
         for r in 0..3 {
             for c in 0..3 {
-                regions.push(fv.i((.., r * cell..(r + 1) * cell, c * cell..(c + 1) * cell, ..))?.mean((1, 2))?);
+                regions.push(fv.i((.., r * rows..(r + 1) * rows, c * cols..(c + 1) * cols, ..))?.mean((1, 2))?);
             }
         }
         let h = model.hidden(&b.pixels, &b.prefix, &b.suffix)?;

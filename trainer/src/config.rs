@@ -1,6 +1,7 @@
 //! The model configuration (`configs/*.toml`): sizes of the text decoder, the
 //! vision encoder and the mosaic, parsed and validated at the edge.
 
+use aerodpo_core::ImageFit;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -60,6 +61,15 @@ pub struct VisionConfig {
 pub struct MosaicConfig {
     /// Side of one square view, px; the mosaic is `view_size` × `2·view_size`.
     pub view_size: usize,
+    /// How the mosaic fills the square vision input: `"pad"` (llama.cpp's grey
+    /// bands; the default) or `"stretch"` (each column repeated, so every image
+    /// token sees the mosaic). Written to mmproj.gguf as `aerodpo.image_fit`.
+    #[serde(default, skip_serializing_if = "is_pad")]
+    pub fit: ImageFit,
+}
+
+fn is_pad(f: &ImageFit) -> bool {
+    *f == ImageFit::Pad
 }
 
 /// A whole model configuration.
@@ -178,8 +188,8 @@ impl ModelConfig {
         }
         if 2 * self.mosaic.view_size != v.image_size {
             return Err(format!(
-                "the mosaic ({}×{}) must be exactly as tall as vision.image_size ({}): llama.cpp then pads it \
-                 to a square without resampling",
+                "the mosaic ({}×{}) must be exactly as tall as vision.image_size ({}): it is then padded \
+                 (or, with mosaic.fit = \"stretch\", its columns repeated) to the square without resampling",
                 self.mosaic.view_size,
                 2 * self.mosaic.view_size,
                 v.image_size
@@ -240,6 +250,22 @@ mod tests {
             let back = ModelConfig::from_toml_str(&cfg.to_toml_string(), Path::new("<roundtrip>")).unwrap();
             assert_eq!(cfg, back);
         }
+    }
+
+    #[test]
+    fn the_image_fit_is_read_and_a_padded_config_is_written_as_before() {
+        let text = std::fs::read_to_string(repo_config("small.toml")).unwrap();
+        let padded = ModelConfig::from_toml_str(&text, Path::new("small.toml")).unwrap();
+        assert_eq!(padded.mosaic.fit, ImageFit::Pad);
+        assert!(!padded.to_toml_string().contains("fit"), "a padded config gains no key");
+        let st = ModelConfig::from_file(&repo_config("small-st.toml")).unwrap();
+        assert_eq!(st.mosaic.fit, ImageFit::Stretch);
+        assert_eq!((st.vision.clone(), st.text.clone()), (padded.vision.clone(), padded.text.clone()));
+        let back = ModelConfig::from_toml_str(&st.to_toml_string(), Path::new("<roundtrip>")).unwrap();
+        assert_eq!(back, st);
+        let bad = text.replace("view_size = 96", "view_size = 96\nfit = \"crop\"");
+        let e = ModelConfig::from_toml_str(&bad, Path::new("z.toml")).unwrap_err().to_string();
+        assert!(e.contains("z.toml") && e.contains("crop"), "{e}");
     }
 
     #[test]

@@ -97,7 +97,7 @@ pub fn text_metadata(cfg: &ModelConfig, dtype: ExportDType) -> Vec<(String, Valu
 pub fn mmproj_metadata(cfg: &ModelConfig, dtype: ExportDType) -> Vec<(String, Value)> {
     let v = &cfg.vision;
     let arr3 = |a: [f32; 3]| Value::Array(a.iter().map(|x| Value::F32(*x)).collect());
-    vec![
+    let mut m = vec![
         ("general.architecture".into(), Value::String("clip".into())),
         ("general.name".into(), Value::String(format!("{}-mmproj", cfg.name))),
         ("general.file_type".into(), Value::U32(if dtype == ExportDType::F16 { 1 } else { 0 })),
@@ -117,7 +117,12 @@ pub fn mmproj_metadata(cfg: &ModelConfig, dtype: ExportDType) -> Vec<(String, Va
         ("clip.vision.image_std".into(), arr3(v.image_std)),
         // Run every block (llama.cpp's default stops one block early).
         ("clip.vision.feature_layer".into(), Value::Array(vec![Value::I32(v.num_layers as i32)])),
-    ]
+    ];
+    // Only a stretched mosaic is declared, so padded models keep their bytes.
+    if cfg.mosaic.fit != aerodpo_core::ImageFit::Pad {
+        m.push((aerodpo_core::FIT_KEY.into(), Value::String(cfg.mosaic.fit.name().into())));
+    }
+    m
 }
 
 /// Writes one GGUF file (temp + rename).

@@ -249,6 +249,15 @@ pub struct Runner {
     mmproj: PathBuf,
     path: PathBuf,
     threads: i32,
+    /// The projector's image fit and square side (from mmproj.gguf's header).
+    fit: (aerodpo_core::ImageFit, u32),
+}
+
+/// How `mmproj` takes a mosaic (the runtime's reading of its header).
+fn image_fit(mmproj: &Path) -> Result<(aerodpo_core::ImageFit, u32), LlamaError> {
+    let bad = |message: String| LlamaError::Load { path: mmproj.into(), message };
+    let h = aerodpo_runtime::gguf::GgufHeader::read(mmproj).map_err(|e| bad(e.to_string()))?;
+    aerodpo_runtime::model_dir::projector_fit(&h).map_err(|e| bad(e.to_string()))
 }
 
 /// The result of one step through llama.cpp.
@@ -273,7 +282,8 @@ impl Runner {
         let b = backend()?;
         let m = LlamaModel::load_from_file(b, model, &LlamaModelParams::default())
             .map_err(|e| LlamaError::Load { path: model.into(), message: e.to_string() })?;
-        Ok(Self { model: m, mmproj: mmproj.into(), path: model.into(), threads })
+        let fit = image_fit(mmproj)?;
+        Ok(Self { model: m, mmproj: mmproj.into(), path: model.into(), threads, fit })
     }
 
     /// The model's tokenizer view (same vocabulary as [`Tokenizer::from_gguf`]).
@@ -340,8 +350,15 @@ impl Session<'_> {
         self.ctx.clear_kv_cache();
         let turn = UserTurn::new(obs.hint, &obs.description).map_err(|e| LlamaError::Prompt(e.to_string()))?;
         let prompt = chat_prompt(&self.runner.model, &self.runner.path, &turn)?;
-        let bitmap = MtmdBitmap::from_image_data(obs.width as u32, obs.height as u32, &obs.rgb)
-            .map_err(|e| run_err("bitmap")(e.to_string()))?;
+        let (fit, size) = self.runner.fit;
+        let rgb = fit
+            .apply(&obs.rgb, obs.width as u32, obs.height as u32, size)
+            .map_err(|e| run_err("image fit")(e.to_string()))?;
+        let (w, h) = match fit {
+            aerodpo_core::ImageFit::Pad => (obs.width as u32, obs.height as u32),
+            aerodpo_core::ImageFit::Stretch => (size, size),
+        };
+        let bitmap = MtmdBitmap::from_image_data(w, h, &rgb).map_err(|e| run_err("bitmap")(e.to_string()))?;
         let chunks = self
             .mtmd
             .tokenize(MtmdInputText { text: prompt, add_special: true, parse_special: true }, &[&bitmap])

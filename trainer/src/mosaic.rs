@@ -11,8 +11,13 @@
 //!
 //! [`preprocess`] does exactly that (and refuses sizes that would need llama.cpp's
 //! Pillow-style bicubic resampling, which the trainer does not reimplement).
+//!
+//! A model with `mosaic.fit = "stretch"` is given the mosaic stretched to the
+//! square by repeating each column (`aerodpo_core::ImageFit`): the runtime does
+//! that before llama.cpp sees the image, and a square is used as it is.
 
 use crate::config::ModelConfig;
+use aerodpo_core::FitError;
 
 /// The pad colour of llama.cpp's LLaVA-style preprocessing.
 pub const PAD_COLOR: [u8; 3] = [122, 116, 104];
@@ -78,9 +83,20 @@ pub fn pad_to_square(rgb: &[u8], width: usize, height: usize, size: usize) -> Re
 
 /// Normalised planar pixels (`3 × S × S`, f32) of a mosaic, exactly as the mmproj
 /// graph receives them.
+///
+/// With `mosaic.fit = "stretch"` the mosaic is first stretched to the square
+/// ([`aerodpo_core::ImageFit::apply`], as the runtime does before llama.cpp sees it).
 pub fn preprocess(cfg: &ModelConfig, rgb: &[u8], width: usize, height: usize) -> Result<Vec<f32>, MosaicError> {
     let s = cfg.vision.image_size;
-    let sq = pad_to_square(rgb, width, height, s)?;
+    let fitted = cfg.mosaic.fit.apply(rgb, width as u32, height as u32, s as u32).map_err(|e| match e {
+        FitError::BadLength { want, got, .. } => MosaicError::BadLength { width, height, want, got },
+        FitError::NotWhole { .. } => MosaicError::NeedsResampling { width, height, size: s },
+    })?;
+    let (w, h) = match cfg.mosaic.fit {
+        aerodpo_core::ImageFit::Pad => (width, height),
+        aerodpo_core::ImageFit::Stretch => (s, s),
+    };
+    let sq = pad_to_square(&fitted, w, h, s)?;
     let (mean, std) = (cfg.vision.image_mean, cfg.vision.image_std);
     let n = s * s;
     let mut out = vec![0f32; 3 * n];
@@ -112,5 +128,35 @@ mod tests {
         assert!(matches!(pad_to_square(&rgb, w, h, 16), Err(MosaicError::NeedsResampling { .. })));
         assert!(matches!(pad_to_square(&rgb[1..], w, h, 8), Err(MosaicError::BadLength { .. })));
         assert_eq!(pad_to_square(&rgb[..4 * 4 * 3], 4, 4, 4).unwrap(), rgb[..48].to_vec());
+    }
+
+    #[test]
+    fn a_stretched_mosaic_fills_the_square_with_repeated_columns() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/fixture.toml");
+        let mut cfg = ModelConfig::from_file(&path).unwrap();
+        let (v, s) = (cfg.mosaic.view_size, cfg.vision.image_size);
+        let rgb: Vec<u8> = (0..v * 2 * v * 3).map(|i| (i * 7 % 253) as u8).collect();
+        let padded = preprocess(&cfg, &rgb, v, 2 * v).unwrap();
+        cfg.mosaic.fit = aerodpo_core::ImageFit::Stretch;
+        let stretched = preprocess(&cfg, &rgb, v, 2 * v).unwrap();
+        let n = s * s;
+        let at = |px: &[f32], c: usize, x: usize, y: usize| px[c * n + y * s + x];
+        for c in 0..3 {
+            for y in [0, 5, 2 * v - 1] {
+                // Padded: the mosaic's column x is at v/2 + x; stretched: at 2x and 2x + 1.
+                for x in [0, 3, v - 1] {
+                    let p = at(&padded, c, v / 2 + x, y);
+                    assert_eq!(at(&stretched, c, 2 * x, y), p);
+                    assert_eq!(at(&stretched, c, 2 * x + 1, y), p);
+                }
+            }
+        }
+        // No grey band is left in the stretched square.
+        let grey = (PAD_COLOR[0] as f32 / 255.0 - cfg.vision.image_mean[0]) / cfg.vision.image_std[0];
+        assert_eq!(at(&padded, 0, 0, 0), grey);
+        assert_ne!(at(&stretched, 0, 0, 0), grey);
+        // The wrong size is still named.
+        let e = preprocess(&cfg, &rgb[..80 * 160 * 3], 80, 160).unwrap_err();
+        assert!(matches!(e, MosaicError::NeedsResampling { width: 80, height: 160, .. }), "{e}");
     }
 }

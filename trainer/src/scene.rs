@@ -18,6 +18,7 @@
 use crate::config::ModelConfig;
 use crate::demos::{Sample, SceneCells, SCENE_CELL_PX};
 use crate::sft::{AdamW, SftError, SftOptions};
+use aerodpo_core::ImageFit;
 use candle_core::{DType, Device, Tensor};
 use std::path::Path;
 
@@ -113,26 +114,35 @@ pub fn patch_cells(cfg: &ModelConfig, grid: CellGrid) -> Result<PatchCells, Stri
     let c = SCENE_CELL_PX as usize;
     let (s, p) = (cfg.vision.image_size, cfg.vision.patch_size);
     let (w, h) = (cw * c, ch * c);
-    if w > s || h > s {
+    if w == 0 || h == 0 || w > s || h > s {
         return Err(format!("scene cells of a {w} x {h} mosaic do not fit the {s}-px image"));
     }
-    let (ox, oy) = ((s - w) / 2, (s - h) / 2);
-    if p % c != 0 || ox % c != 0 || oy % c != 0 {
+    // Where the mosaic lies in the square and how much each of its pixels is repeated.
+    let (kx, ky, ox, oy) = match cfg.mosaic.fit {
+        ImageFit::Pad => (1, 1, (s - w) / 2, (s - h) / 2),
+        ImageFit::Stretch if s.is_multiple_of(w) && s.is_multiple_of(h) => (s / w, s / h, 0, 0),
+        ImageFit::Stretch => return Err(format!("a {w} x {h} mosaic does not stretch to the {s}-px image")),
+    };
+    // One patch covers `pw × ph` mosaic pixels.
+    let (pw, ph) = (p / kx, p / ky);
+    let whole = |n: usize, d: usize| n.is_multiple_of(d);
+    if !(whole(p, kx) && whole(p, ky) && whole(pw, c) && whole(ph, c) && whole(ox, c) && whole(oy, c)) {
         return Err(format!(
-            "the {p}-px patches of the {s}-px image (mosaic at {ox}, {oy}) are not made of whole {c}-px scene cells"
+            "the {p}-px patches of the {s}-px image (mosaic at {ox}, {oy}, pixels repeated {kx} x {ky}) \
+             are not made of whole {c}-px scene cells"
         ));
     }
     let g = s / p;
-    let k = p / c;
+    let (ncx, ncy) = (pw / c, ph / c);
     let mut out = vec![Vec::new(); g * g];
     for gy in 0..g {
         for gx in 0..g {
             let (x0, y0) = (gx * p, gy * p);
-            if x0 < ox || y0 < oy || x0 + p > ox + w || y0 + p > oy + h {
+            if x0 < ox || y0 < oy || x0 + p > ox + w * kx || y0 + p > oy + h * ky {
                 continue;
             }
-            let (cx0, cy0) = ((x0 - ox) / c, (y0 - oy) / c);
-            out[gy * g + gx] = (0..k).flat_map(|dy| (0..k).map(move |dx| (cy0 + dy) * cw + cx0 + dx)).collect();
+            let (cx0, cy0) = ((x0 - ox) / kx / c, (y0 - oy) / ky / c);
+            out[gy * g + gx] = (0..ncy).flat_map(|dy| (0..ncx).map(move |dx| (cy0 + dy) * cw + cx0 + dx)).collect();
         }
     }
     Ok(out)
@@ -264,6 +274,25 @@ mod tests {
         assert_eq!(all, (0..288).collect::<Vec<_>>());
         // A grid that does not fit is refused by name.
         assert!(patch_cells(&cfg(), (30, 60)).unwrap_err().contains("do not fit"));
+    }
+
+    #[test]
+    fn stretched_patches_cover_one_cell_across_and_two_down() {
+        let mut cfg = cfg();
+        cfg.mosaic.fit = ImageFit::Stretch;
+        let cells = patch_cells(&cfg, (12, 24)).unwrap();
+        assert_eq!(cells.len(), 144);
+        // Every patch sees the mosaic: column gx is cell column gx, row gy cell rows 2gy, 2gy + 1.
+        for gy in 0..12 {
+            for gx in 0..12 {
+                assert_eq!(cells[gy * 12 + gx], vec![2 * gy * 12 + gx, (2 * gy + 1) * 12 + gx], "({gx}, {gy})");
+            }
+        }
+        let mut all: Vec<usize> = cells.concat();
+        all.sort();
+        assert_eq!(all, (0..288).collect::<Vec<_>>());
+        // A grid whose mosaic does not divide the square is refused by name.
+        assert!(patch_cells(&cfg, (10, 20)).unwrap_err().contains("does not stretch"));
     }
 
     #[test]

@@ -71,3 +71,33 @@ fn candle_matches_llama_cpp_on_200_observations() {
         assert!(session.decode_with(o, MAX_ACTION_TOKENS, |_, _| None).unwrap().is_empty());
     }
 }
+
+#[test]
+fn a_stretched_fit_runs_in_llama_cpp_as_in_candle() {
+    let dev = Device::Cpu;
+    let mut cfg = ModelConfig::from_file(&common::fixture_dir().join(checkpoint::CONFIG_FILE)).unwrap();
+    cfg.mosaic.fit = aerodpo_core::ImageFit::Stretch;
+    let vm = init::init(&cfg, 0, &dev).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (model, mmproj) =
+        gguf::export(&cfg, &gguf::weights_of(&vm.varmap), dir.path(), gguf::ExportDType::F32).unwrap();
+    // The projector says how it takes the mosaic; llama.cpp is then given the stretched square.
+    let h = aerodpo_runtime::gguf::GgufHeader::read(&mmproj).unwrap();
+    assert_eq!(h.get_str(aerodpo_core::FIT_KEY), Some("stretch"));
+    let tok = Tokenizer::from_gguf(&model).unwrap();
+    let runner = Runner::load(&model, &mmproj, common::TEST_THREADS).unwrap();
+    let observations = obs::observations(2025, 40, cfg.mosaic.view_size);
+    let opts = SessionOptions { flash_attn: FlashAttn::Off, ..Default::default() };
+    let mut session = runner.session_with(cfg.text.context_length as u32, opts).unwrap();
+    let r = parity::run(&vm.model, &tok, &mut session, &observations, MAX_ACTION_TOKENS, &dev, |_| {}).unwrap();
+    eprintln!("parity, stretched fit: {}", serde_json::to_string(&r).unwrap());
+    assert_eq!(r.positions_over_tolerance, 0, "{r:?}");
+    assert!(r.passes() && r.distinct_actions >= 2, "{r:?}");
+    // The same weights with the padded fit are a different model: candle and
+    // llama.cpp would disagree if either side ignored the fit.
+    let mut padded = cfg.clone();
+    padded.mosaic.fit = aerodpo_core::ImageFit::Pad;
+    let o = &observations[0];
+    let px = |c: &ModelConfig| aerodpo_trainer::mosaic::preprocess(c, &o.rgb, o.width, o.height).unwrap();
+    assert_ne!(px(&cfg), px(&padded));
+}

@@ -107,7 +107,17 @@ pub fn read_f32(h: &GgufHeader, t: &TensorInfo) -> Vec<f32> {
 }
 
 /// Rewrites `src` into `dst` keeping its metadata verbatim and passing each tensor through `edit`.
-pub fn rewrite_gguf(src: &Path, dst: &Path, mut edit: impl FnMut(&TensorInfo, Vec<f32>) -> (Vec<u64>, Vec<f32>)) {
+pub fn rewrite_gguf(src: &Path, dst: &Path, edit: impl FnMut(&TensorInfo, Vec<f32>) -> (Vec<u64>, Vec<f32>)) {
+    rewrite_gguf_with(src, dst, &[], edit)
+}
+
+/// [`rewrite_gguf`], with `kvs` appended to the metadata.
+pub fn rewrite_gguf_with(
+    src: &Path,
+    dst: &Path,
+    kvs: &[(&str, Kv)],
+    mut edit: impl FnMut(&TensorInfo, Vec<f32>) -> (Vec<u64>, Vec<f32>),
+) {
     let h = GgufHeader::read(src).unwrap();
     let bytes = std::fs::read(src).unwrap();
     let raw = &bytes[24..h.kv_end as usize];
@@ -119,7 +129,7 @@ pub fn rewrite_gguf(src: &Path, dst: &Path, mut edit: impl FnMut(&TensorInfo, Ve
             Tensor { name: t.name.clone(), dims, data }
         })
         .collect();
-    write_gguf(dst, h.metadata.len() as u64, raw, &[], &tensors);
+    write_gguf(dst, h.metadata.len() as u64, raw, kvs, &tensors);
 }
 
 /// A LoRA adapter for `arch` adapting `targets` (name, n_in, n_out) with rank `r`;
