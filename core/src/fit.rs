@@ -19,11 +19,11 @@
 //! use aerodpo_core::ImageFit;
 //! // A 2 × 4 mosaic (one red column over one blue column per view) into a 4 × 4 square.
 //! let rgb: Vec<u8> = (0..8).flat_map(|i| [i as u8, 0, 0]).collect();
-//! let sq = ImageFit::Stretch.apply(&rgb, 2, 4, 4).unwrap();
+//! let sq = ImageFit::Stretch.apply(&rgb, 2, 4, 4).unwrap().rgb;
 //! assert_eq!(sq.len(), 4 * 4 * 3);
 //! assert_eq!(&sq[..12], &[0, 0, 0, 0, 0, 0, 1, 0, 0, 1, 0, 0]);
 //! // The padded fit leaves the bytes to llama.cpp.
-//! assert_eq!(ImageFit::Pad.apply(&rgb, 2, 4, 4).unwrap().len(), rgb.len());
+//! assert_eq!(ImageFit::Pad.apply(&rgb, 2, 4, 4).unwrap().rgb.len(), rgb.len());
 //! ```
 
 use std::borrow::Cow;
@@ -89,13 +89,13 @@ impl ImageFit {
     /// The image to hand to the vision preprocessor: `rgb` itself for
     /// [`ImageFit::Pad`], the `size × size` stretched square for
     /// [`ImageFit::Stretch`] (an image already that square is borrowed).
-    pub fn apply(self, rgb: &[u8], width: u32, height: u32, size: u32) -> Result<Cow<'_, [u8]>, FitError> {
+    pub fn apply(self, rgb: &[u8], width: u32, height: u32, size: u32) -> Result<Fitted<'_>, FitError> {
         let want = width as usize * height as usize * 3;
         if rgb.len() != want {
             return Err(FitError::BadLength { width, height, want, got: rgb.len() });
         }
         if self == ImageFit::Pad || (width == size && height == size) {
-            return Ok(Cow::Borrowed(rgb));
+            return Ok(Fitted { rgb: Cow::Borrowed(rgb), width, height });
         }
         if width == 0 || height == 0 || size == 0 || !size.is_multiple_of(width) || !size.is_multiple_of(height) {
             return Err(FitError::NotWhole { width, height, size });
@@ -113,8 +113,19 @@ impl ImageFit {
                 out.extend_from_within(start..start + s * 3);
             }
         }
-        Ok(Cow::Owned(out))
+        Ok(Fitted { rgb: Cow::Owned(out), width: size, height: size })
     }
+}
+
+/// An image as [`ImageFit::apply`] hands it on: its pixels and size.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Fitted<'a> {
+    /// RGB8, row-major.
+    pub rgb: Cow<'a, [u8]>,
+    /// Width, px.
+    pub width: u32,
+    /// Height, px.
+    pub height: u32,
 }
 
 impl std::fmt::Display for ImageFit {
@@ -146,7 +157,7 @@ mod tests {
     fn stretch_repeats_every_pixel_and_nothing_else() {
         let (w, h, s) = (6u32, 12u32, 12u32);
         let rgb = mosaic(w, h);
-        let sq = ImageFit::Stretch.apply(&rgb, w, h, s).unwrap();
+        let sq = ImageFit::Stretch.apply(&rgb, w, h, s).unwrap().rgb;
         assert_eq!(sq.len(), (s * s * 3) as usize);
         for y in 0..s as usize {
             for x in 0..s as usize {
@@ -155,7 +166,7 @@ mod tests {
             }
         }
         // Down as well as across.
-        let sq = ImageFit::Stretch.apply(&rgb, w, h, 24).unwrap();
+        let sq = ImageFit::Stretch.apply(&rgb, w, h, 24).unwrap().rgb;
         let at = |x: usize, y: usize| &sq[(y * 24 + x) * 3..][..3];
         assert_eq!(at(23, 23), &rgb[((11 * w + 5) * 3) as usize..][..3]);
         assert_eq!(at(5, 3), at(4, 2));
@@ -165,9 +176,9 @@ mod tests {
     #[test]
     fn pad_and_a_square_are_borrowed() {
         let rgb = mosaic(4, 8);
-        assert!(matches!(ImageFit::Pad.apply(&rgb, 4, 8, 8).unwrap(), Cow::Borrowed(_)));
+        assert!(matches!(ImageFit::Pad.apply(&rgb, 4, 8, 8).unwrap().rgb, Cow::Borrowed(_)));
         let sq = mosaic(8, 8);
-        assert!(matches!(ImageFit::Stretch.apply(&sq, 8, 8, 8).unwrap(), Cow::Borrowed(_)));
+        assert!(matches!(ImageFit::Stretch.apply(&sq, 8, 8, 8).unwrap().rgb, Cow::Borrowed(_)));
     }
 
     #[test]

@@ -38,7 +38,7 @@ pub mod prompt;
 pub mod units;
 
 pub use action::{Action, ActionBins, Axis, CodecError, Decision, ParseError, BIN_COUNT, BIN_MAX};
-pub use fit::{FitError, ImageFit, UnknownFit, FIT_KEY};
+pub use fit::{FitError, Fitted, ImageFit, UnknownFit, FIT_KEY};
 pub use frame::{FrameError, FrameHeader, FrameLayout, FrameView, FrameViewMut, CAMERA_SERVICE};
 pub use motion::{MotionPrimitive, YAW_TRANSLATE_THRESHOLD_RAD};
 pub use prompt::{DirectionHint, HintError, PromptError, UnknownHint, UserTurn};

@@ -37,7 +37,6 @@ use llama_cpp_2::token::data_array::LlamaTokenDataArray;
 use llama_cpp_2::token::logit_bias::LlamaLogitBias;
 use llama_cpp_2::token::LlamaToken;
 use serde::{Deserialize, Serialize};
-use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::ffi::CString;
 use std::num::NonZeroU32;
@@ -799,8 +798,8 @@ impl LlamaPolicy {
 
     /// The observation's image as the projector takes it: the mosaic itself, or
     /// the stretched square when mmproj.gguf says `aerodpo.image_fit = "stretch"`.
-    fn fitted<'a>(&self, obs: &Observation<'a>) -> Result<(Cow<'a, [u8]>, u32, u32), DecideError> {
-        fit_image(self.summary.image_fit, self.summary.image_size, obs)
+    fn fitted<'a>(&self, obs: &Observation<'a>) -> Result<aerodpo_core::Fitted<'a>, DecideError> {
+        Ok(self.summary.image_fit.apply(obs.rgb(), obs.width(), obs.height(), self.summary.image_size)?)
     }
 
     fn tokenize(&self, text: &str, add_special: bool, image: Option<Image<'_>>) -> Result<Chunks, DecideError> {
@@ -898,8 +897,8 @@ impl LlamaPolicy {
     fn decide_plain(&mut self, obs: &Observation<'_>) -> Result<PolicyOutput, DecideError> {
         let t0 = Instant::now();
         self.prompt = self.prompt_text(obs)?;
-        let (rgb, w, h) = self.fitted(obs)?;
-        let bitmap: Image<'_> = (&rgb, w, h);
+        let img = self.fitted(obs)?;
+        let bitmap: Image<'_> = (&img.rgb, img.width, img.height);
         // The head (template text before the image) is evaluated as its own call
         // so that llama.cpp's decode timer stops before the vision encoder runs;
         // the tokens are the same as the whole prompt's (checked once). The whole
@@ -1103,8 +1102,8 @@ impl LlamaPolicy {
         let Some(cut) = full.find(&self.marker) else {
             return Err(DecideError::Template("the chat template dropped the image marker".into()));
         };
-        let (rgb, w, h) = self.fitted(obs)?;
-        let bitmap: Image<'_> = (&rgb, w, h);
+        let img = self.fitted(obs)?;
+        let bitmap: Image<'_> = (&img.rgb, img.width, img.height);
         let (head, tail) = full.split_at(cut);
         if self.prefix_ok.is_none() {
             self.prefix_ok = Some(self.split_is_exact(&full, head, tail, bitmap)?);
@@ -1307,20 +1306,6 @@ impl LlamaPolicy {
 /// An RGB image: pixels, width, height.
 type Image<'a> = (&'a [u8], u32, u32);
 
-/// An observation's image as a projector with `fit` and a `size`-px square input
-/// takes it: the mosaic itself, or the stretched square.
-fn fit_image<'a>(
-    fit: aerodpo_core::ImageFit,
-    size: u32,
-    obs: &Observation<'a>,
-) -> Result<(Cow<'a, [u8]>, u32, u32), DecideError> {
-    let rgb = fit.apply(obs.rgb(), obs.width(), obs.height(), size)?;
-    Ok(match fit {
-        aerodpo_core::ImageFit::Pad => (rgb, obs.width(), obs.height()),
-        aerodpo_core::ImageFit::Stretch => (rgb, size, size),
-    })
-}
-
 /// A chunk list as (is text, text tokens, token count) per chunk.
 fn flat_chunks(c: &Chunks) -> Vec<(bool, Vec<i32>, usize)> {
     (0..c.len()).filter_map(|i| c.get(i)).map(|ch| (ch.is_text(), ch.text_tokens().to_vec(), ch.n_tokens())).collect()
@@ -1506,8 +1491,9 @@ impl LlamaPolicy {
         let Some(bare) = self.bare.as_deref_mut() else { unreachable!("made above") };
         let err = |e: &dyn std::fmt::Display| DecideError::Eval(format!("bare loop: {e}"));
         let t0 = Instant::now();
-        let (rgb, w, h) = fit_image(fit, size, obs)?;
-        let bitmap = MtmdBitmap::from_image_data(w, h, &rgb).map_err(|e| DecideError::Tokenize(e.to_string()))?;
+        let img = fit.apply(obs.rgb(), obs.width(), obs.height(), size)?;
+        let bitmap = MtmdBitmap::from_image_data(img.width, img.height, &img.rgb)
+            .map_err(|e| DecideError::Tokenize(e.to_string()))?;
         let chunks = bare
             .mtmd
             .tokenize(MtmdInputText { text: prompt.to_string(), add_special: true, parse_special: true }, &[&bitmap])

@@ -517,7 +517,7 @@ fn a_stretch_projector_is_given_the_mosaic_stretched_to_its_square() {
     assert_eq!(padded.summary().image_fit, aerodpo_core::ImageFit::Pad);
     let mut fit_matters = false;
     for o in synthetic_observations(7, 12, 96) {
-        let sq = aerodpo_core::ImageFit::Stretch.apply(&o.rgb, 96, 192, 192).unwrap();
+        let sq = aerodpo_core::ImageFit::Stretch.apply(&o.rgb, 96, 192, 192).unwrap().rgb;
         let want = decide(&mut padded, &sq, 192, 192, o.hint, o.description).unwrap();
         assert_eq!(decide(&mut plain, &o.rgb, 96, 192, o.hint, o.description).unwrap(), want);
         assert_eq!(decide(&mut fast, &o.rgb, 96, 192, o.hint, o.description).unwrap(), want);

@@ -351,14 +351,11 @@ impl Session<'_> {
         let turn = UserTurn::new(obs.hint, &obs.description).map_err(|e| LlamaError::Prompt(e.to_string()))?;
         let prompt = chat_prompt(&self.runner.model, &self.runner.path, &turn)?;
         let (fit, size) = self.runner.fit;
-        let rgb = fit
+        let img = fit
             .apply(&obs.rgb, obs.width as u32, obs.height as u32, size)
             .map_err(|e| run_err("image fit")(e.to_string()))?;
-        let (w, h) = match fit {
-            aerodpo_core::ImageFit::Pad => (obs.width as u32, obs.height as u32),
-            aerodpo_core::ImageFit::Stretch => (size, size),
-        };
-        let bitmap = MtmdBitmap::from_image_data(w, h, &rgb).map_err(|e| run_err("bitmap")(e.to_string()))?;
+        let bitmap = MtmdBitmap::from_image_data(img.width, img.height, &img.rgb)
+            .map_err(|e| run_err("bitmap")(e.to_string()))?;
         let chunks = self
             .mtmd
             .tokenize(MtmdInputText { text: prompt, add_special: true, parse_special: true }, &[&bitmap])

@@ -92,11 +92,7 @@ pub fn preprocess(cfg: &ModelConfig, rgb: &[u8], width: usize, height: usize) ->
         FitError::BadLength { want, got, .. } => MosaicError::BadLength { width, height, want, got },
         FitError::NotWhole { .. } => MosaicError::NeedsResampling { width, height, size: s },
     })?;
-    let (w, h) = match cfg.mosaic.fit {
-        aerodpo_core::ImageFit::Pad => (width, height),
-        aerodpo_core::ImageFit::Stretch => (s, s),
-    };
-    let sq = pad_to_square(&fitted, w, h, s)?;
+    let sq = pad_to_square(&fitted.rgb, fitted.width as usize, fitted.height as usize, s)?;
     let (mean, std) = (cfg.vision.image_mean, cfg.vision.image_std);
     let n = s * s;
     let mut out = vec![0f32; 3 * n];
