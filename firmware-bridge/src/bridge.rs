@@ -1,412 +1,161 @@
-//! The [`Bridge`]: link threads (receive, heartbeat + watchdog), commands with bounded
-//! retries, mode switches, arming, take-off, hold and land, per autopilot flavour.
+//! The [`Bridge`]: commands with bounded retries, mode switches, arming, readiness,
+//! take-off, hold and land, per autopilot flavour. The link threads and the state they
+//! share live in [`crate::shared`], the errors in [`crate::error`].
+//!
+//! Hold, per flavour (what [`Bridge::hold`] does, and why):
+//!
+//! | flavour | stream flying (OFFBOARD / GUIDED) | no stream, `hold = "position"` | no stream, `hold = "autopilot"` |
+//! |---|---|---|---|
+//! | ArduPilot | the stream holds the current position | GUIDED + a position target at the current position (ArduCopter keeps a position target with no timeout) | BRAKE |
+//! | PX4 | the stream holds the current position | AUTO.LOITER (PX4 drops a position target 1 s after the stream stops) | AUTO.LOITER |
+//!
+//! Never ArduPilot LOITER: its climb rate is the throttle stick's (`mode_loiter.cpp`,
+//! `get_pilot_desired_climb_rate()`); with no RC, or the stick at its minimum as in SITL,
+//! it descends at `PILOT_SPEED_DN` into the ground. PX4's AUTO.LOITER holds altitude
+//! without sticks; only moving them past `COM_RC_STICK_OV` (with `COM_RC_OVERRIDE`) hands
+//! control to the pilot.
 
 use crate::clock::{Clock, FcClock, WallClock};
-use crate::config::{BridgeConfig, ClockChoice, ConfigError, GeoPoint, Signing, SigningKeyError, StreamConfig};
+use crate::config::{BridgeConfig, ClockChoice, GeoPoint, HoldChoice, Signing, StreamConfig};
+use crate::error::*;
 use crate::flavour::{Autopilot, FlightMode};
-use crate::link::{Link, LinkError, Recv};
-use crate::setpoint::MotionTarget;
-use crate::streamer::{SetpointStreamer, StreamCore, StreamEvent, StreamStatus};
-use crate::telemetry::{MessageCount, Telemetry, TelemetryEvent, VehicleState};
+use crate::link::{Link, Recv};
+use crate::setpoint::{MotionTarget, Setpoint};
+use crate::shared::{heartbeat_loop, our_heartbeat, rx_loop, Kinematics, Shared, StallGuard};
+use crate::shared::{BridgeEvent, EVENT_QUEUE};
+use crate::streamer::{SetpointStreamer, StreamCore, StreamStatus};
+use crate::telemetry::{MessageCount, Telemetry, VehicleState};
 use aerodpo_core::{Ned, Pose};
 use mavlink::dialects::ardupilotmega as mav;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::sync::{mpsc::Receiver, Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// Events queued for the user (bounded; when nobody reads, further events are dropped and
-/// counted, see [`Bridge::events_dropped`]).
-pub const EVENT_QUEUE: usize = 1024;
+/// Message ids the bridge asks for, with their rates (ArduPilot sends nothing on a new link
+/// until asked): LOCAL_POSITION_NED, ATTITUDE, SYSTEM_TIME, SYS_STATUS (pre-arm health),
+/// GPS_GLOBAL_ORIGIN, EKF_STATUS_REPORT (position estimate), GPS_RAW_INT, HOME_POSITION.
+pub const TELEMETRY_RATES_HZ: [(u32, f32); 8] =
+    [(32, 30.0), (30, 30.0), (2, 2.0), (1, 2.0), (49, 0.5), (193, 2.0), (24, 1.0), (242, 0.5)];
 
-/// Something the bridge reports.
+/// How long a refusal waits for the autopilot's STATUSTEXT giving the reason (ArduPilot
+/// queues the text and sends it after the COMMAND_ACK), s.
+pub const REASON_GRACE_S: f64 = 1.0;
+
+/// Take-off: the climb counts as finished once the vehicle is this close to the requested
+/// height, or has stopped climbing (|vz| below [`TAKEOFF_STILL_MPS`]) above
+/// [`TAKEOFF_DONE_FRACTION`] of it; the bridge then commands the requested height itself.
+pub const TAKEOFF_TOLERANCE_M: f32 = 0.3;
+/// See [`TAKEOFF_TOLERANCE_M`].
+pub const TAKEOFF_STILL_MPS: f32 = 0.1;
+/// See [`TAKEOFF_TOLERANCE_M`].
+pub const TAKEOFF_DONE_FRACTION: f32 = 0.9;
+
+/// How [`Bridge::hold`] held.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HoldHow {
+    /// The running setpoint stream holds the current position (OFFBOARD / GUIDED).
+    Stream,
+    /// ArduPilot GUIDED with a position target at the current position.
+    PositionTarget,
+    /// The autopilot's own stick-free hold mode (ArduPilot BRAKE, PX4 AUTO.LOITER).
+    AutopilotMode,
+}
+
+/// What [`Bridge::ensure_origin`] found or did.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(tag = "outcome", rename_all = "snake_case")]
+pub enum OriginOutcome {
+    /// The autopilot has an origin and none is configured (GPS): nothing to do.
+    FromAutopilot {
+        /// The autopilot's origin.
+        current: GeoPoint,
+    },
+    /// The configured origin was set and confirmed.
+    Set {
+        /// The origin now in use.
+        origin: GeoPoint,
+    },
+    /// The autopilot already has another origin (from its GPS) and keeps it: ArduPilot
+    /// ignores `SET_GPS_GLOBAL_ORIGIN` once its EKF has one. The configured one is not used.
+    KeptAutopilot {
+        /// The autopilot's origin, in use.
+        current: GeoPoint,
+        /// The configured one, ignored.
+        requested: GeoPoint,
+    },
+    /// Not ArduPilot: PX4 needs no origin from us.
+    NotNeeded,
+}
+
+/// Whether the autopilot can arm, as far as its telemetry tells.
 #[derive(Debug, Clone, PartialEq, Serialize)]
-#[serde(tag = "source", rename_all = "snake_case")]
-pub enum BridgeEvent {
-    /// From telemetry (mode, arming, status text, autopilot found).
-    Telemetry(TelemetryEvent),
-    /// The flight controller's heartbeat is older than the timeout (or the link went silent).
-    FcHeartbeatLost {
-        /// Age of the last heartbeat on the bridge clock, s (`None`: never heard).
-        age_s: Option<f64>,
-    },
-    /// The heartbeat is back.
-    FcHeartbeatRegained,
-    /// The transport failed (TCP closed, serial unplugged).
-    LinkClosed {
-        /// The I/O error.
-        reason: String,
-    },
-    /// From the setpoint stream.
-    Stream(StreamEvent),
+pub struct Readiness {
+    /// SYS_STATUS pre-arm check health (`None`: no SYS_STATUS, or it does not report it).
+    pub prearm_ok: Option<bool>,
+    /// A position estimate: EKF_STATUS_REPORT flags where reported (ArduPilot), else a
+    /// LOCAL_POSITION_NED has arrived (`None`: neither yet).
+    pub position_ok: Option<bool>,
+    /// EKF_STATUS_REPORT flags, if reported.
+    pub ekf_flags: Option<u16>,
+    /// GPS_RAW_INT fix type, if reported.
+    pub gps_fix_type: Option<u8>,
+    /// The autopilot's latest pre-arm message ("PreArm: …", "Preflight Fail: …").
+    pub autopilot_says: Option<String>,
 }
 
-/// The small, copyable part of the state the stream reads every tick.
-#[derive(Debug, Clone, Copy, Default)]
-pub(crate) struct Kinematics {
-    pub pose: Option<Pose>,
-}
-
-/// State shared by the bridge's threads and handles.
-pub(crate) struct Shared {
-    pub link: Link,
-    pub clock: Arc<dyn Clock>,
-    pub config: BridgeConfig,
-    pub telemetry: Mutex<Telemetry>,
-    pub changed: Condvar,
-    kin: Mutex<Kinematics>,
-    kin_cache: Mutex<Kinematics>,
-    pub stop: AtomicBool,
-    pub fc_lost: AtomicBool,
-    pub target: (u8, u8),
-    events: SyncSender<BridgeEvent>,
-    events_dropped: AtomicU64,
-    rx_bad: AtomicU64,
-    last_frame_wall: Mutex<Instant>,
-}
-
-/// Detects a bridge clock that stopped advancing (a simulated clock whose simulator died),
-/// so that waits on it end once `link_silence_timeout_s` of wall time passed without a tick.
-struct StallGuard {
-    limit: Option<Duration>,
-    last: Duration,
-    since: Instant,
-}
-
-impl StallGuard {
-    fn new(s: &Shared) -> Self {
-        StallGuard {
-            limit: s.config.link_silence_timeout_s.map(BridgeConfig::secs),
-            last: s.clock.now(),
-            since: Instant::now(),
-        }
+impl Readiness {
+    /// Reads readiness off a state.
+    pub fn of(s: &VehicleState) -> Readiness {
+        let prearm_ok = s.sensors.and_then(|b| b.prearm_ok());
+        let position_ok = s.ekf_has_position().or(s.position.map(|_| true));
+        let autopilot_says = s
+            .status_texts
+            .iter()
+            .rev()
+            .find(|t| {
+                let x = t.text.to_ascii_lowercase();
+                x.starts_with("prearm") || x.starts_with("arm:") || x.contains("preflight fail")
+            })
+            .map(|t| t.text.clone());
+        Readiness { prearm_ok, position_ok, ekf_flags: s.ekf_flags, gps_fix_type: s.gps_fix_type, autopilot_says }
     }
 
-    fn stalled(&mut self, now: Duration) -> bool {
-        if now != self.last {
-            self.last = now;
-            self.since = Instant::now();
-            return false;
-        }
-        self.limit.is_some_and(|l| self.since.elapsed() > l)
-    }
-}
-
-impl Shared {
-    pub(crate) fn emit(&self, e: BridgeEvent) {
-        tracing::debug!(?e, "bridge event");
-        if let Err(TrySendError::Full(_)) = self.events.try_send(e) {
-            self.events_dropped.fetch_add(1, Ordering::Relaxed);
-        }
+    /// Ready to arm: a position estimate, and pre-arm checks passing where reported.
+    pub fn ready(&self) -> bool {
+        self.position_ok == Some(true) && self.prearm_ok != Some(false)
     }
 
-    /// The latest kinematics without waiting: if the receive thread holds the lock right
-    /// now, the previous copy is returned.
-    pub(crate) fn kinematics_try(&self) -> Kinematics {
-        match self.kin.try_lock() {
-            Ok(k) => {
-                let k = *k;
-                if let Ok(mut c) = self.kin_cache.try_lock() {
-                    *c = k;
+    /// What is still missing, in words (empty when ready).
+    pub fn missing(&self) -> Vec<String> {
+        let mut m = Vec::new();
+        match self.position_ok {
+            None => m.push("no position estimate reported yet (no EKF_STATUS_REPORT or LOCAL_POSITION_NED)".into()),
+            Some(false) => m.push(format!(
+                "no position estimate (EKF_STATUS_REPORT flags {:#06x}{})",
+                self.ekf_flags.unwrap_or(0),
+                match self.gps_fix_type {
+                    Some(f) if f < 3 => format!(", GPS fix type {f}"),
+                    _ => String::new(),
                 }
-                k
-            }
-            Err(_) => self.kin_cache.try_lock().map(|c| *c).unwrap_or_default(),
+            )),
+            Some(true) => {}
         }
-    }
-
-    fn tel(&self) -> MutexGuard<'_, Telemetry> {
-        // A panic in another thread while holding it would poison it; the data is still
-        // a consistent plain value, so keep going.
-        self.telemetry.lock().unwrap_or_else(|p| p.into_inner())
-    }
-
-    /// Waits (bridge clock) until `f` returns `Some`, the deadline passes, or the bridge stops.
-    fn wait_for<T>(&self, deadline: Duration, mut f: impl FnMut(&Telemetry) -> Option<T>) -> Option<T> {
-        let mut stall = StallGuard::new(self);
-        let mut g = self.tel();
-        loop {
-            if let Some(v) = f(&g) {
-                return Some(v);
-            }
-            let now = self.clock.now();
-            if now >= deadline || self.stop.load(Ordering::Acquire) || stall.stalled(now) {
-                return None;
-            }
-            g = self
-                .changed
-                .wait_timeout(g, Duration::from_millis(20))
-                .map(|r| r.0)
-                .unwrap_or_else(|p| p.into_inner().0);
+        if self.prearm_ok == Some(false) {
+            m.push(match &self.autopilot_says {
+                Some(t) => format!("pre-arm checks failing (autopilot says: {t})"),
+                None => "pre-arm checks failing (SYS_STATUS pre-arm health bit clear)".into(),
+            });
         }
-    }
-
-    /// Waits on the bridge clock (without a condition).
-    fn sleep(&self, d: Duration) {
-        let until = self.clock.now() + d;
-        let mut stall = StallGuard::new(self);
-        loop {
-            let now = self.clock.now();
-            if now >= until || self.stop.load(Ordering::Acquire) || stall.stalled(now) {
-                return;
-            }
-            self.clock.sleep_until(until);
-        }
+        m
     }
 }
 
-/// Why [`Bridge::connect`] failed.
-#[derive(Debug, thiserror::Error)]
-pub enum ConnectError {
-    /// The configuration is invalid.
-    #[error(transparent)]
-    Config(#[from] ConfigError),
-    /// The signing key could not be loaded.
-    #[error(transparent)]
-    SigningKey(#[from] SigningKeyError),
-    /// The transport could not be opened.
-    #[error(transparent)]
-    Link(#[from] LinkError),
-    /// No flight-controller HEARTBEAT within the connect timeout (with signing on, also the
-    /// symptom of a wrong key or an unsigned peer).
-    #[error("no flight-controller HEARTBEAT on {address} within {waited:?}{hint}")]
-    NoHeartbeat {
-        /// The address.
-        address: String,
-        /// How long we waited (wall clock).
-        waited: Duration,
-        /// Extra hint (signing).
-        hint: &'static str,
-    },
-    /// The autopilot is not one this bridge flies.
-    #[error("flight controller {system_id}/{component_id} announces autopilot {raw}, which is neither PX4 (12) nor ArduPilot (3)")]
-    UnsupportedAutopilot {
-        /// System id.
-        system_id: u8,
-        /// Component id.
-        component_id: u8,
-        /// `MAV_AUTOPILOT` value.
-        raw: u8,
-    },
-    /// The configuration asked for another flavour.
-    #[error("configured for {wanted} but the flight controller is {found}")]
-    FlavourMismatch {
-        /// Configured.
-        wanted: Autopilot,
-        /// Found.
-        found: Autopilot,
-    },
-    /// A thread could not be started.
-    #[error("starting the {what} thread: {source}")]
-    Thread {
-        /// Which thread.
-        what: &'static str,
-        /// The OS error.
-        source: std::io::Error,
-    },
-}
-
-/// Why a command failed.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum CommandError {
-    /// The autopilot answered with a final refusal (or kept rejecting temporarily).
-    #[error("{command:?} rejected with {result:?} after {attempts} attempt(s)")]
-    Rejected {
-        /// The command.
-        command: mav::MavCmd,
-        /// The last ACK result.
-        result: mav::MavResult,
-        /// Attempts made.
-        attempts: u32,
-    },
-    /// No COMMAND_ACK arrived.
-    #[error("{command:?}: no COMMAND_ACK after {attempts} attempt(s) of {timeout:?} each")]
-    NoAck {
-        /// The command.
-        command: mav::MavCmd,
-        /// Attempts made.
-        attempts: u32,
-        /// Wait per attempt (bridge clock).
-        timeout: Duration,
-    },
-    /// Sending failed at the transport.
-    #[error("{command:?}: sending failed: {reason}")]
-    Send {
-        /// The command.
-        command: mav::MavCmd,
-        /// The I/O error.
-        reason: String,
-    },
-}
-
-/// The result of a successful command.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CommandReport {
-    /// The command.
-    pub command: mav::MavCmd,
-    /// `MAV_RESULT_ACCEPTED`, or `MAV_RESULT_IN_PROGRESS` when no final ack followed.
-    pub result: mav::MavResult,
-    /// Attempts it took (1 = first try).
-    pub attempts: u32,
-}
-
-/// Why a mode switch failed.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum ModeError {
-    /// The flavour has no such mode.
-    #[error("{autopilot} has no {mode:?} mode")]
-    Unsupported {
-        /// Flavour.
-        autopilot: Autopilot,
-        /// Mode asked for.
-        mode: FlightMode,
-    },
-    /// `MAV_CMD_DO_SET_MODE` failed.
-    #[error("switching to {label}: {source}")]
-    Command {
-        /// Mode name.
-        label: String,
-        /// The command failure.
-        source: CommandError,
-    },
-    /// Accepted, but the HEARTBEAT did not show the mode in time.
-    #[error("switching to {label}: accepted, but the HEARTBEAT still shows {seen} after {waited:?}")]
-    NotConfirmed {
-        /// Mode name.
-        label: String,
-        /// Mode seen.
-        seen: String,
-        /// How long we waited (bridge clock).
-        waited: Duration,
-    },
-}
-
-/// Why arming or disarming failed.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum ArmError {
-    /// `MAV_CMD_COMPONENT_ARM_DISARM` failed (pre-arm checks are reported in STATUSTEXT).
-    #[error("{what}: {source}{status}")]
-    Command {
-        /// "arming" / "disarming".
-        what: &'static str,
-        /// The command failure.
-        source: CommandError,
-        /// The latest STATUSTEXT, if any.
-        status: String,
-    },
-    /// Accepted, but the HEARTBEAT did not show the state in time.
-    #[error("{what}: accepted, but the HEARTBEAT does not show it after {waited:?}")]
-    NotConfirmed {
-        /// "arming" / "disarming".
-        what: &'static str,
-        /// How long we waited.
-        waited: Duration,
-    },
-}
-
-/// Why setting the EKF origin failed.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum OriginError {
-    /// Sending failed.
-    #[error("SET_GPS_GLOBAL_ORIGIN: sending failed: {0}")]
-    Send(String),
-    /// The autopilot never reported GPS_GLOBAL_ORIGIN back.
-    #[error("SET_GPS_GLOBAL_ORIGIN: no GPS_GLOBAL_ORIGIN confirmation after {attempts} attempt(s)")]
-    NotConfirmed {
-        /// Attempts made.
-        attempts: u32,
-    },
-    /// ArduPilot reports no EKF origin (no GPS) and none is configured.
-    #[error("ArduPilot reports no EKF origin and none is configured (set `ekf_origin`): LOCAL_NED setpoints would be meaningless")]
-    Missing,
-}
-
-/// Why the stream could not start.
-#[derive(Debug, thiserror::Error)]
-pub enum StreamError {
-    /// The stream configuration is invalid.
-    #[error(transparent)]
-    Config(#[from] ConfigError),
-    /// No LOCAL_POSITION_NED + ATTITUDE yet: there is no position to hold.
-    #[error("no local position yet (LOCAL_POSITION_NED and ATTITUDE) after {waited:?}: nothing to hold")]
-    NoPosition {
-        /// How long we waited.
-        waited: Duration,
-    },
-    /// A stream is already running on this bridge.
-    #[error("a setpoint stream is already running on this bridge")]
-    AlreadyStreaming,
-    /// The thread could not be started.
-    #[error("starting the setpoint thread: {0}")]
-    Thread(std::io::Error),
-}
-
-/// Why handing control to the bridge (OFFBOARD / GUIDED) failed.
-#[derive(Debug, thiserror::Error)]
-pub enum EngageError {
-    /// The stream did not reach > 2 Hz for > 1 s in time (PX4 would refuse OFFBOARD).
-    #[error("setpoint stream not warm after {waited:?} (sent {sent}, {rate_hz:.1} Hz, status {status:?}); not asking for OFFBOARD")]
-    NotWarm {
-        /// How long we waited.
-        waited: Duration,
-        /// Setpoints sent.
-        sent: u64,
-        /// Rate over the last second.
-        rate_hz: f64,
-        /// Stream status.
-        status: StreamStatus,
-    },
-    /// No stream is running.
-    #[error("no setpoint stream running: start one with Bridge::start_streaming first")]
-    NoStream,
-    /// The mode switch failed.
-    #[error(transparent)]
-    Mode(#[from] ModeError),
-    /// ArduPilot: the EKF origin is missing or could not be set.
-    #[error(transparent)]
-    Origin(#[from] OriginError),
-}
-
-/// Why a take-off (or the launch sequence) failed; names the step.
-#[derive(Debug, thiserror::Error)]
-pub enum TakeoffError {
-    /// Setting the EKF origin failed.
-    #[error("take-off: {0}")]
-    Origin(#[from] OriginError),
-    /// Starting the stream failed.
-    #[error("take-off: {0}")]
-    Stream(#[from] StreamError),
-    /// Engaging external control failed.
-    #[error("take-off: {0}")]
-    Engage(#[from] EngageError),
-    /// Arming failed.
-    #[error("take-off: {0}")]
-    Arm(#[from] ArmError),
-    /// Mode switch failed.
-    #[error("take-off: {0}")]
-    Mode(#[from] ModeError),
-    /// `MAV_CMD_NAV_TAKEOFF` failed.
-    #[error("take-off: {0}")]
-    Command(#[from] CommandError),
-    /// The altitude was not reached in time.
-    #[error("take-off: altitude {reached_m:.2} m of {target_m:.2} m after {waited:?}")]
-    AltitudeNotReached {
-        /// Target, m.
-        target_m: f32,
-        /// Best reached, m.
-        reached_m: f32,
-        /// How long we waited.
-        waited: Duration,
-    },
-    /// The vehicle is not armed in external mode (PX4 take-off needs both).
-    #[error("take-off: vehicle must be armed in {mode} first")]
-    NotReady {
-        /// The mode needed.
-        mode: String,
-    },
+fn close_to(a: &GeoPoint, b: &GeoPoint) -> bool {
+    (a.lat_deg - b.lat_deg).abs() < 1e-6 && (a.lon_deg - b.lon_deg).abs() < 1e-6 && (a.alt_m - b.alt_m).abs() < 0.5
 }
 
 /// The link to one flight controller.
@@ -546,7 +295,7 @@ impl Bridge {
     /// Asks for the telemetry the bridge uses at useful rates (ArduPilot sends nothing on a
     /// new link until asked). Fire and forget: a refusal only means fewer updates.
     fn request_telemetry_rates(&self) {
-        for (id, hz) in [(32u32, 30.0f32), (30, 30.0), (2, 2.0), (1, 2.0), (49, 0.5)] {
+        for (id, hz) in TELEMETRY_RATES_HZ {
             let msg = self.command_message(
                 mav::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
                 [id as f32, 1e6 / hz, 0.0, 0.0, 0.0, 0.0, 0.0],
@@ -554,6 +303,18 @@ impl Bridge {
             );
             let _ = self.shared.link.send(&msg);
         }
+        // Home and origin once now, whatever the autopilot streams.
+        self.request_message(242);
+        self.request_message(49);
+    }
+
+    /// Asks for one message (`MAV_CMD_REQUEST_MESSAGE`), fire and forget.
+    pub fn request_message(&self, id: u32) {
+        let _ = self.shared.link.send(&self.command_message(
+            mav::MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            [id as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            0,
+        ));
     }
 
     /// The flavour found at connect.
@@ -710,21 +471,41 @@ impl Bridge {
     fn arm_disarm(&self, arm: bool) -> Result<(), ArmError> {
         let what = if arm { "arming" } else { "disarming" };
         let p1 = if arm { 1.0 } else { 0.0 };
-        self.command(mav::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [p1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).map_err(
-            |source| {
-                let status = self
-                    .state()
-                    .status_texts
-                    .last()
-                    .map(|s| format!(" (autopilot says: {})", s.text))
-                    .unwrap_or_default();
-                ArmError::Command { what, source, status }
-            },
-        )?;
+        let since = self.shared.clock.now().as_secs_f64();
+        self.command(mav::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [p1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+            .map_err(|source| ArmError::Command { what, source, status: self.refusal_reason(since, "Arm") })?;
         let waited = BridgeConfig::secs(self.shared.config.confirm_timeout_s);
         match self.wait_state(waited, |s| s.armed == arm) {
             Some(_) => Ok(()),
             None => Err(ArmError::NotConfirmed { what, waited }),
+        }
+    }
+
+    /// The autopilot's reason for a refusal, from the STATUSTEXTs since `since_s` (bridge
+    /// clock): it waits up to [`REASON_GRACE_S`] for one starting with `prefix` (ArduPilot
+    /// sends "Arm: …" after the FAILED ack), and names those; without one, every text since.
+    /// Texts older than the command are never blamed on it.
+    fn refusal_reason(&self, since_s: f64, prefix: &str) -> String {
+        let deadline = self.shared.clock.now() + Duration::from_secs_f64(REASON_GRACE_S);
+        let matches = |t: &crate::telemetry::StatusText| t.text.starts_with(prefix);
+        let _ = self.shared.wait_for(deadline, |t| t.status_since(since_s).any(matches).then_some(()));
+        let texts: Vec<String> = {
+            let t = self.shared.tel();
+            let all: Vec<_> = t.status_since(since_s).collect();
+            let chosen: Vec<_> = all.iter().copied().filter(|x| matches(x)).collect();
+            let pick = if chosen.is_empty() { all } else { chosen };
+            pick.into_iter().map(|s| s.text.clone()).collect()
+        };
+        let mut uniq: Vec<String> = Vec::new();
+        for t in texts {
+            if !uniq.contains(&t) {
+                uniq.push(t);
+            }
+        }
+        if uniq.is_empty() {
+            String::new()
+        } else {
+            format!(" (autopilot says: {})", uniq.join("; "))
         }
     }
 
@@ -739,11 +520,13 @@ impl Bridge {
     }
 
     /// Sets the EKF origin (`SET_GPS_GLOBAL_ORIGIN`, for ArduPilot without GPS) and waits for
-    /// the autopilot's GPS_GLOBAL_ORIGIN; retried like a command.
+    /// the autopilot's GPS_GLOBAL_ORIGIN; retried like a command. An autopilot that answers
+    /// with another origin keeps its own (ArduPilot ignores the message once its EKF has an
+    /// origin, from GPS): that is [`OriginOutcome::KeptAutopilot`], not a failure.
     // The XML marks the message superseded by MAV_CMD_DO_SET_GLOBAL_ORIGIN (2025-04), but
     // the ArduCopter releases in the field only take the message.
     #[allow(deprecated)]
-    pub fn set_ekf_origin(&self, origin: GeoPoint) -> Result<(), OriginError> {
+    pub fn set_ekf_origin(&self, origin: GeoPoint) -> Result<OriginOutcome, OriginError> {
         let msg = mav::MavMessage::SET_GPS_GLOBAL_ORIGIN(mav::SET_GPS_GLOBAL_ORIGIN_DATA {
             latitude: (origin.lat_deg * 1e7).round() as i32,
             longitude: (origin.lon_deg * 1e7).round() as i32,
@@ -752,24 +535,35 @@ impl Bridge {
         });
         let cfg = &self.shared.config;
         let attempts = cfg.command_retries + 1;
+        let mut other = None;
         for _ in 0..attempts {
+            let seq0 = self.shared.tel().origin_seq();
             self.shared.link.send(&msg).map_err(|e| OriginError::Send(e.to_string()))?;
             // Ask for the confirmation explicitly (ArduPilot also sends it on its own).
-            let _ = self.shared.link.send(&self.command_message(
-                mav::MavCmd::MAV_CMD_REQUEST_MESSAGE,
-                [49.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-                0,
-            ));
-            let close =
-                |o: &GeoPoint| (o.lat_deg - origin.lat_deg).abs() < 1e-6 && (o.lon_deg - origin.lon_deg).abs() < 1e-6;
-            if self
-                .wait_state(BridgeConfig::secs(cfg.command_timeout_s), |s| s.ekf_origin.as_ref().is_some_and(close))
-                .is_some()
-            {
-                return Ok(());
+            self.request_message(49);
+            let reply =
+                self.shared.wait_for(self.shared.clock.now() + BridgeConfig::secs(cfg.command_timeout_s), |t| {
+                    (t.origin_seq() > seq0).then(|| t.state_ref().ekf_origin).flatten()
+                });
+            match reply {
+                Some(o) if close_to(&o, &origin) => return Ok(OriginOutcome::Set { origin: o }),
+                Some(o) => other = Some(o),
+                None => {}
             }
         }
-        Err(OriginError::NotConfirmed { attempts })
+        match other {
+            Some(current) => Ok(OriginOutcome::KeptAutopilot { current, requested: origin }),
+            None => Err(OriginError::NotConfirmed { attempts }),
+        }
+    }
+
+    /// Asks the autopilot for its EKF origin and waits up to `timeout` for an answer.
+    pub fn query_ekf_origin(&self, timeout: Duration) -> Option<GeoPoint> {
+        let seq0 = self.shared.tel().origin_seq();
+        self.request_message(49);
+        self.shared.wait_for(self.shared.clock.now() + timeout, |t| {
+            (t.origin_seq() > seq0).then(|| t.state_ref().ekf_origin).flatten()
+        })
     }
 
     /// Starts the setpoint stream, holding the current position. One stream per bridge.
@@ -832,34 +626,78 @@ impl Bridge {
         Ok(())
     }
 
-    fn ensure_origin(&self) -> Result<(), OriginError> {
+    /// ArduPilot: makes sure the EKF has an origin before LOCAL_NED setpoints mean anything.
+    /// The autopilot is asked first: one it already has (from GPS) is kept, and a configured
+    /// `ekf_origin` that differs is reported ([`OriginOutcome::KeptAutopilot`], also a
+    /// [`BridgeEvent::OriginKept`]), not forced; without one, the configured origin is set.
+    pub fn ensure_origin(&self) -> Result<OriginOutcome, OriginError> {
         if self.autopilot != Autopilot::ArduPilot {
-            return Ok(());
+            return Ok(OriginOutcome::NotNeeded);
         }
-        if let Some(o) = self.shared.config.ekf_origin {
-            if self.state().ekf_origin.is_none() {
-                self.set_ekf_origin(o)?;
-            }
-            return Ok(());
-        }
-        // No origin configured: fine only if the autopilot has one (GPS).
         let t = BridgeConfig::secs(self.shared.config.command_timeout_s);
-        let _ = self.shared.link.send(&self.command_message(
-            mav::MavCmd::MAV_CMD_REQUEST_MESSAGE,
-            [49.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-            0,
-        ));
-        match self.wait_state(t, |s| s.ekf_origin.is_some()) {
-            Some(_) => Ok(()),
-            None => Err(OriginError::Missing),
+        let current = self.state().ekf_origin.or_else(|| self.query_ekf_origin(t));
+        let outcome = match (current, self.shared.config.ekf_origin) {
+            (Some(current), None) => OriginOutcome::FromAutopilot { current },
+            (Some(current), Some(requested)) if close_to(&current, &requested) => {
+                OriginOutcome::Set { origin: current }
+            }
+            (Some(current), Some(requested)) => OriginOutcome::KeptAutopilot { current, requested },
+            (None, Some(requested)) => self.set_ekf_origin(requested)?,
+            (None, None) => return Err(OriginError::Missing),
+        };
+        if let OriginOutcome::KeptAutopilot { current, requested } = outcome {
+            tracing::warn!(
+                ?current,
+                ?requested,
+                "the autopilot keeps its own EKF origin; the configured one is not used"
+            );
+            self.shared.emit(BridgeEvent::OriginKept { current, requested });
+        }
+        Ok(outcome)
+    }
+
+    /// Waits (bridge clock, up to `timeout`) until the autopilot reports it can arm: a
+    /// position estimate (EKF_STATUS_REPORT on ArduPilot) and its pre-arm checks passing
+    /// (SYS_STATUS `MAV_SYS_STATUS_PREARM_CHECK`, where reported). On ArduPilot the EKF
+    /// origin is seen to first ([`Bridge::ensure_origin`]): without GPS the EKF has no
+    /// position until it has an origin. `progress` is called with each new readiness.
+    pub fn wait_ready(&self, timeout: Duration, mut progress: impl FnMut(&Readiness)) -> Result<Readiness, ReadyError> {
+        let deadline = self.shared.clock.now() + timeout;
+        // A configured origin is for a vehicle without GPS; one with a GPS fix gets its
+        // origin from it (and keeps it: `ensure_origin` then reports ours unused).
+        if self.autopilot == Autopilot::ArduPilot && self.shared.config.ekf_origin.is_some() {
+            let t = BridgeConfig::secs(self.shared.config.command_timeout_s) * 2;
+            let fix = self.wait_state(t, |s| s.gps_fix_type.is_some()).and_then(|s| s.gps_fix_type);
+            if fix.is_none_or(|f| f < 3) {
+                self.ensure_origin()?;
+            }
+        }
+        let mut last: Option<Readiness> = None;
+        let mut stall = StallGuard::new(&self.shared);
+        loop {
+            let r = Readiness::of(&self.state());
+            if last.as_ref() != Some(&r) {
+                progress(&r);
+                last = Some(r.clone());
+            }
+            if r.ready() {
+                return Ok(r);
+            }
+            let now = self.shared.clock.now();
+            if now >= deadline || self.shared.stop.load(Ordering::Acquire) || stall.stalled(now) {
+                return Err(ReadyError::NotReady { waited: timeout, missing: r.missing() });
+            }
+            self.shared.sleep(Duration::from_millis(100));
         }
     }
 
-    /// The whole launch in the flavour's order, to `altitude_m` (None: the configured one):
+    /// The whole launch in the flavour's order, to `altitude_m` above home (None: the
+    /// configured one):
     /// * PX4: stream (hold) → > 2 Hz for > 1 s → OFFBOARD → arm → climb by setpoints.
-    /// * ArduPilot: EKF origin (if no GPS) → GUIDED → arm → `MAV_CMD_NAV_TAKEOFF` → stream (hold).
+    /// * ArduPilot: EKF origin (if no GPS) → GUIDED → arm → `MAV_CMD_NAV_TAKEOFF` → stream
+    ///   holding the requested height.
     ///
-    /// Returns the running stream, holding at the take-off altitude.
+    /// Returns the running stream, holding at the take-off height.
     pub fn launch(&self, altitude_m: Option<f32>) -> Result<SetpointStreamer, TakeoffError> {
         let alt = altitude_m.unwrap_or(self.shared.config.takeoff_altitude_m);
         let stream_cfg = self.shared.config.stream;
@@ -880,65 +718,136 @@ impl Bridge {
                 self.engage()?;
                 self.arm()?;
                 self.takeoff(alt)?;
-                match self.streamer() {
-                    Some(s) if s.status() != StreamStatus::Closed => {
-                        s.resume();
-                        s.hold();
-                        Ok(s)
-                    }
-                    _ => Ok(self.start_streaming(stream_cfg)?),
-                }
+                // `takeoff` left the stream holding the requested height.
+                self.streamer().ok_or(TakeoffError::Engage(EngageError::NoStream))
             }
         }
     }
 
-    /// Climbs to `altitude_m` above the local origin and waits until within 0.3 m.
-    /// PX4: the stream's hold target is raised (vehicle armed in OFFBOARD).
-    /// ArduPilot: `MAV_CMD_NAV_TAKEOFF` in GUIDED (a running stream is paused meanwhile).
-    pub fn takeoff(&self, altitude_m: f32) -> Result<(), TakeoffError> {
+    /// The requested take-off height as a local pose: here horizontally, `height_m` above
+    /// home (the origin without HOME_POSITION), clamped to the altitude band.
+    fn takeoff_pose(&self, height_m: f32) -> Pose {
         let st = self.state();
         let limits = &self.shared.config.limits;
+        let here = st.pose().unwrap_or_default();
+        let down = st.down_at_height(height_m).clamp(-limits.max_altitude_m, -limits.min_altitude_m);
+        Pose { position: Ned::new(here.position.north, here.position.east, down), yaw_rad: here.yaw_rad }
+    }
+
+    /// Climbs to `altitude_m` above home (the autopilot's take-off reference; above the
+    /// local origin where it reports no HOME_POSITION) and waits until within
+    /// [`TAKEOFF_TOLERANCE_M`], holding exactly that height afterwards.
+    /// PX4: the stream's hold target is raised (vehicle armed in OFFBOARD).
+    /// ArduPilot: `MAV_CMD_NAV_TAKEOFF` in GUIDED (a running stream is paused meanwhile);
+    /// once the climb is over, the stream holds the requested height — not wherever the
+    /// vehicle is when it came within tolerance.
+    pub fn takeoff(&self, altitude_m: f32) -> Result<(), TakeoffError> {
+        let limits = self.shared.config.limits;
+        // Home moves to where the vehicle armed: ask for the new one.
+        let home_seq = self.shared.tel().home_seq();
+        self.request_message(242);
+        let t = BridgeConfig::secs(self.shared.config.command_timeout_s);
+        let _ = self.shared.wait_for(self.shared.clock.now() + t, |t| (t.home_seq() > home_seq).then_some(()));
+        let st = self.state();
         let alt = altitude_m.clamp(limits.min_altitude_m, limits.max_altitude_m);
+        let climb = (alt - st.height_m().unwrap_or(0.0)).abs();
+        let waited = Duration::from_secs_f32(climb / limits.max_vertical_speed_mps.min(1.0) * 2.0 + 10.0);
+        let near = |s: &VehicleState| s.height_m().is_some_and(|h| (h - alt).abs() < TAKEOFF_TOLERANCE_M);
+        let not_reached = |this: &Self| TakeoffError::AltitudeNotReached {
+            target_m: alt,
+            reached_m: this.state().height_m().unwrap_or(0.0),
+            waited,
+        };
         match self.autopilot {
             Autopilot::Px4 => {
                 let s = self.streamer().ok_or(EngageError::NoStream)?;
                 if !(st.armed && st.mode == Some(FlightMode::External)) {
                     return Err(TakeoffError::NotReady { mode: "OFFBOARD".into() });
                 }
-                let here = st.pose().unwrap_or_default();
-                s.set_target(MotionTarget::HoldAt(Pose {
-                    position: Ned::new(here.position.north, here.position.east, -alt),
-                    yaw_rad: here.yaw_rad,
-                }));
+                s.set_target(MotionTarget::HoldAt(self.takeoff_pose(alt)));
             }
             Autopilot::ArduPilot => {
                 if let Some(s) = self.streamer() {
                     s.pause();
                 }
+                // param7: altitude above home (`ModeGuided::do_user_takeoff_start`).
                 self.command(mav::MavCmd::MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, f32::NAN, 0.0, 0.0, alt])?;
+                // The autopilot's climb is over: within tolerance, or no longer climbing
+                // near the top (ArduCopter ends its take-off a little short of the target).
+                let mut still_since: Option<Duration> = None;
+                let done = self.wait_state(waited, |s| {
+                    let now = self.shared.clock.now();
+                    let still = s.velocity.is_some_and(|v| v.down.abs() < TAKEOFF_STILL_MPS)
+                        && s.height_m().is_some_and(|h| h >= alt * TAKEOFF_DONE_FRACTION);
+                    still_since = if still { still_since.or(Some(now)) } else { None };
+                    near(s) || still_since.is_some_and(|t0| now >= t0 + Duration::from_secs(1))
+                });
+                if done.is_none() {
+                    return Err(not_reached(self));
+                }
+                let target = MotionTarget::HoldAt(self.takeoff_pose(alt));
+                match self.streamer() {
+                    Some(s) if s.status() != StreamStatus::Closed => {
+                        s.resume();
+                        s.set_target(target);
+                    }
+                    _ => self.start_streaming(self.shared.config.stream)?.set_target(target),
+                }
             }
         }
-        let climb = (alt - st.altitude_m().unwrap_or(0.0)).abs();
-        let waited = Duration::from_secs_f32(climb / limits.max_vertical_speed_mps.min(1.0) * 2.0 + 10.0);
-        match self.wait_state(waited, |s| s.altitude_m().is_some_and(|a| (a - alt).abs() < 0.3)) {
+        match self.wait_state(waited, near) {
             Some(_) => Ok(()),
-            None => Err(TakeoffError::AltitudeNotReached {
-                target_m: alt,
-                reached_m: self.state().altitude_m().unwrap_or(0.0),
-                waited,
-            }),
+            None => Err(not_reached(self)),
         }
     }
 
-    /// Explicit hold: with a running stream, hold the current position in OFFBOARD/GUIDED;
-    /// otherwise the autopilot's own hold mode (PX4 AUTO.LOITER, ArduPilot LOITER).
-    pub fn hold(&self) -> Result<(), ModeError> {
-        match self.streamer() {
-            Some(s) if s.status() == StreamStatus::Sending && self.state().mode == Some(FlightMode::External) => {
+    /// Sends one position + yaw target outside any stream (projected into the limits).
+    fn send_position_target(&self, pose: Pose) -> Result<(), HoldError> {
+        let position = self.shared.config.limits.project(pose.position);
+        let sp = Setpoint::Position { position, yaw_rad: pose.yaw_rad };
+        let ms = self.shared.clock.now().as_millis() as u32;
+        let (ts, tc) = self.shared.target;
+        self.shared.link.send(&sp.to_message(ms, ts, tc)).map(|_| ()).map_err(|e| HoldError::Send(e.to_string()))
+    }
+
+    /// Holds where the vehicle is, without depending on the pilot's sticks (see the
+    /// module's table): a running stream in OFFBOARD / GUIDED holds the current position;
+    /// otherwise ArduPilot gets GUIDED with a position target at the current position
+    /// (`hold = "position"`, refreshed a few times) or BRAKE (`hold = "autopilot"`), and PX4
+    /// AUTO.LOITER. Never ArduPilot LOITER.
+    pub fn hold(&self) -> Result<HoldHow, HoldError> {
+        if let Some(s) = self.streamer() {
+            if s.status() == StreamStatus::Sending && self.state().mode == Some(FlightMode::External) {
                 s.hold();
-                Ok(())
+                return Ok(HoldHow::Stream);
             }
-            _ => self.set_mode(FlightMode::Hold),
+        }
+        match (self.autopilot, self.shared.config.hold) {
+            (Autopilot::ArduPilot, HoldChoice::Position) => {
+                let waited = BridgeConfig::secs(self.shared.config.confirm_timeout_s);
+                let pose = self
+                    .wait_state(waited, |s| s.pose().is_some())
+                    .and_then(|s| s.pose())
+                    .ok_or(HoldError::NoPosition { waited })?;
+                if self.state().mode != Some(FlightMode::External) {
+                    self.ensure_origin()?;
+                    // Entering GUIDED already holds the stopping point; the target pins
+                    // the hold to where the vehicle is now.
+                    self.set_mode(FlightMode::External)?;
+                }
+                // The target, refreshed: one lost datagram must not leave GUIDED on the
+                // stopping point it chose itself.
+                let period = self.shared.config.stream.period();
+                for _ in 0..5 {
+                    self.send_position_target(pose)?;
+                    self.shared.sleep(period);
+                }
+                Ok(HoldHow::PositionTarget)
+            }
+            _ => {
+                self.set_mode(FlightMode::Hold)?;
+                Ok(HoldHow::AutopilotMode)
+            }
         }
     }
 
@@ -972,113 +881,6 @@ impl Bridge {
 impl Drop for Bridge {
     fn drop(&mut self) {
         self.shutdown();
-    }
-}
-
-pub(crate) fn our_heartbeat() -> mav::MavMessage {
-    mav::MavMessage::HEARTBEAT(mav::HEARTBEAT_DATA {
-        custom_mode: 0,
-        mavtype: mav::MavType::MAV_TYPE_ONBOARD_CONTROLLER,
-        autopilot: mav::MavAutopilot::MAV_AUTOPILOT_INVALID,
-        base_mode: mav::MavModeFlag::empty(),
-        system_status: mav::MavState::MAV_STATE_ACTIVE,
-        mavlink_version: 3,
-    })
-}
-
-fn rx_loop(s: &Shared) {
-    let mut events = Vec::new();
-    let mut closed_reported = false;
-    while !s.stop.load(Ordering::Acquire) {
-        match s.link.recv() {
-            Recv::Message(h, m) => {
-                closed_reported = false;
-                let now = s.clock.now();
-                let (outcome, pose) = {
-                    let mut t = s.tel();
-                    let o = t.ingest(&h, &m, now, &mut events);
-                    (o, t.state_ref().pose())
-                };
-                if outcome.accepted {
-                    if let Some(ms) = outcome.fc_time_boot_ms {
-                        s.clock.observe_fc_time(ms);
-                    }
-                    if let Ok(mut w) = s.last_frame_wall.lock() {
-                        *w = Instant::now();
-                    }
-                    if let Ok(mut k) = s.kin.lock() {
-                        k.pose = pose;
-                    }
-                }
-                s.changed.notify_all();
-                for e in events.drain(..) {
-                    s.emit(BridgeEvent::Telemetry(e));
-                }
-            }
-            Recv::Idle => {}
-            Recv::Bad => {
-                s.rx_bad.fetch_add(1, Ordering::Relaxed);
-            }
-            Recv::Closed(reason) => {
-                if !closed_reported {
-                    s.emit(BridgeEvent::LinkClosed { reason });
-                    closed_reported = true;
-                }
-                std::thread::sleep(Duration::from_millis(100));
-            }
-        }
-    }
-}
-
-fn heartbeat_loop(s: &Shared) {
-    let cfg = &s.config;
-    let hb_period = Duration::from_secs_f64(1.0 / cfg.heartbeat_rate_hz);
-    let fc_timeout = BridgeConfig::secs(cfg.fc_heartbeat_period_s + cfg.fc_heartbeat_timeout_s);
-    let silence = cfg.link_silence_timeout_s.map(BridgeConfig::secs);
-    let tick = Duration::from_millis(20).min(hb_period);
-    let msg = our_heartbeat();
-    let mut next_hb = s.clock.now();
-    let mut next_tick = s.clock.now();
-    while !s.stop.load(Ordering::Acquire) {
-        if s.clock.now() < next_tick {
-            s.clock.sleep_until(next_tick);
-            // A frozen simulated clock must not freeze the watchdog's wall-clock half.
-            if s.clock.now() < next_tick {
-                check_watchdog(s, fc_timeout, silence);
-                continue;
-            }
-        }
-        let now = s.clock.now();
-        next_tick = now + tick;
-        if now >= next_hb {
-            let _ = s.link.send(&msg);
-            next_hb += hb_period;
-            if next_hb < now {
-                next_hb = now + hb_period;
-            }
-        }
-        check_watchdog(s, fc_timeout, silence);
-    }
-}
-
-fn check_watchdog(s: &Shared, fc_timeout: Duration, silence: Option<Duration>) {
-    let now = s.clock.now();
-    let hb_at = s.tel().state_ref().heartbeat_at_s;
-    let age = hb_at.map(|t| now.as_secs_f64() - t);
-    let clock_lost = age.is_none_or(|a| a > fc_timeout.as_secs_f64());
-    let wall_lost = match (silence, s.last_frame_wall.lock()) {
-        (Some(limit), Ok(w)) => w.elapsed() > limit,
-        _ => false,
-    };
-    let lost = clock_lost || wall_lost;
-    let was = s.fc_lost.swap(lost, Ordering::AcqRel);
-    if lost && !was {
-        tracing::warn!(?age, wall_lost, "flight-controller heartbeat lost");
-        s.emit(BridgeEvent::FcHeartbeatLost { age_s: age });
-        s.changed.notify_all();
-    } else if !lost && was {
-        tracing::info!("flight-controller heartbeat regained");
-        s.emit(BridgeEvent::FcHeartbeatRegained);
     }
 }
 

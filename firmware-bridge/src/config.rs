@@ -197,6 +197,23 @@ pub enum ClockChoice {
     FlightController,
 }
 
+/// How [`crate::Bridge::hold`] holds when no setpoint stream is flying the vehicle (with
+/// one, the stream holds the current position in OFFBOARD / GUIDED). Neither choice depends
+/// on the pilot's sticks: ArduPilot's LOITER, whose climb rate follows the throttle stick,
+/// is never used (with no RC, or the stick low, it sinks into the ground).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HoldChoice {
+    /// A position target at the current position in the external-control mode: ArduPilot
+    /// GUIDED (entered if needed; ArduCopter keeps a position target with no timeout, unlike
+    /// a velocity target's `GUID_TIMEOUT`). PX4 holds a position target only while a stream
+    /// runs (`COM_OF_LOSS_T`), so without one PX4 uses AUTO.LOITER, as for `autopilot`.
+    #[default]
+    Position,
+    /// The autopilot's own stick-free hold mode: ArduPilot BRAKE, PX4 AUTO.LOITER.
+    Autopilot,
+}
+
 /// A geodetic point (EKF origin for ArduPilot without GPS).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct GeoPoint {
@@ -302,9 +319,14 @@ pub struct BridgeConfig {
     /// EKF origin to set on ArduPilot without GPS before GUIDED.
     #[serde(default)]
     pub ekf_origin: Option<GeoPoint>,
-    /// Take-off altitude above the local origin, m.
+    /// Take-off altitude above home (the autopilot's own reference for a take-off: ArduCopter's
+    /// `MAV_CMD_NAV_TAKEOFF` altitude is relative to home), m. Where the autopilot reports no
+    /// HOME_POSITION, above the local (EKF) origin.
     #[serde(default = "d_takeoff")]
     pub takeoff_altitude_m: f32,
+    /// How `hold` holds without a running stream.
+    #[serde(default)]
+    pub hold: HoldChoice,
     /// Limits that clamp every setpoint.
     #[serde(default)]
     pub limits: Limits,
@@ -404,6 +426,7 @@ impl BridgeConfig {
             confirm_timeout_s: d_confirm(),
             ekf_origin: None,
             takeoff_altitude_m: d_takeoff(),
+            hold: HoldChoice::default(),
             limits: Limits::default(),
             stream: StreamConfig::default(),
         }

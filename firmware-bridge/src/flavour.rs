@@ -66,8 +66,15 @@ impl fmt::Display for Autopilot {
 pub enum FlightMode {
     /// External control: PX4 OFFBOARD, ArduPilot GUIDED.
     External,
-    /// The autopilot holds position on its own: PX4 AUTO.LOITER, ArduPilot LOITER.
+    /// The autopilot holds position and altitude on its own, whatever the sticks say:
+    /// PX4 AUTO.LOITER, ArduPilot BRAKE. (ArduPilot's LOITER is *not* this: see
+    /// [`FlightMode::Loiter`].)
     Hold,
+    /// ArduPilot LOITER: position hold whose climb rate comes from the pilot's throttle
+    /// stick (`ArduCopter/mode_loiter.cpp`, `get_pilot_desired_climb_rate()`), so with no RC,
+    /// or the stick low, the vehicle descends. The bridge reports it and never asks for it.
+    /// PX4 has no such mode.
+    Loiter,
     /// Land where the vehicle is: PX4 AUTO.LAND, ArduPilot LAND.
     Land,
     /// The autopilot's own take-off mode: PX4 AUTO.TAKEOFF (ArduPilot takes off inside GUIDED).
@@ -93,6 +100,7 @@ const APM_LOITER: u32 = 5;
 const APM_RTL: u32 = 6;
 const APM_LAND: u32 = 9;
 const APM_POSHOLD: u32 = 16;
+const APM_BRAKE: u32 = 17;
 
 /// PX4 `custom_mode` from main and sub mode.
 pub const fn px4_custom_mode(main: u32, sub: u32) -> u32 {
@@ -118,7 +126,8 @@ impl FlightMode {
             }
             Autopilot::ArduPilot => match custom_mode {
                 APM_GUIDED => FlightMode::External,
-                APM_LOITER => FlightMode::Hold,
+                APM_BRAKE => FlightMode::Hold,
+                APM_LOITER => FlightMode::Loiter,
                 APM_LAND => FlightMode::Land,
                 APM_RTL => FlightMode::ReturnToLaunch,
                 APM_POSHOLD => FlightMode::Position,
@@ -138,11 +147,13 @@ impl FlightMode {
                 FlightMode::Land => px4_custom_mode(PX4_MAIN_AUTO, PX4_AUTO_LAND),
                 FlightMode::Takeoff => px4_custom_mode(PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF),
                 FlightMode::ReturnToLaunch => px4_custom_mode(PX4_MAIN_AUTO, PX4_AUTO_RTL),
+                FlightMode::Loiter => return None,
                 FlightMode::Other(raw) => raw,
             }),
             Autopilot::ArduPilot => match self {
                 FlightMode::External => Some(APM_GUIDED),
-                FlightMode::Hold => Some(APM_LOITER),
+                FlightMode::Hold => Some(APM_BRAKE),
+                FlightMode::Loiter => Some(APM_LOITER),
                 FlightMode::Land => Some(APM_LAND),
                 FlightMode::ReturnToLaunch => Some(APM_RTL),
                 FlightMode::Position => Some(APM_POSHOLD),
@@ -172,7 +183,9 @@ impl FlightMode {
             (Autopilot::Px4, FlightMode::ReturnToLaunch) => "AUTO.RTL".into(),
             (Autopilot::Px4, FlightMode::Position) => "POSCTL".into(),
             (Autopilot::ArduPilot, FlightMode::External) => "GUIDED".into(),
-            (Autopilot::ArduPilot, FlightMode::Hold) => "LOITER".into(),
+            (Autopilot::ArduPilot, FlightMode::Hold) => "BRAKE".into(),
+            (Autopilot::ArduPilot, FlightMode::Loiter) => "LOITER".into(),
+            (Autopilot::Px4, FlightMode::Loiter) => "LOITER (ArduPilot only)".into(),
             (Autopilot::ArduPilot, FlightMode::Land) => "LAND".into(),
             (Autopilot::ArduPilot, FlightMode::Takeoff) => "TAKEOFF".into(),
             (Autopilot::ArduPilot, FlightMode::ReturnToLaunch) => "RTL".into(),
@@ -205,6 +218,20 @@ mod tests {
     }
 
     #[test]
+    fn ardupilot_hold_is_brake_never_the_stick_driven_loiter() {
+        // LOITER (5) takes its climb rate from the throttle stick: with no RC the vehicle
+        // sinks. The stick-free hold is BRAKE (17).
+        assert_eq!(FlightMode::Hold.custom_mode(Autopilot::ArduPilot), Some(17));
+        assert_eq!(FlightMode::Hold.set_mode_params(Autopilot::ArduPilot), Some([1.0, 17.0, 0.0]));
+        assert_eq!(FlightMode::decode(Autopilot::ArduPilot, 5), FlightMode::Loiter);
+        assert_eq!(FlightMode::decode(Autopilot::ArduPilot, 5).label(Autopilot::ArduPilot), "LOITER");
+        assert_eq!(FlightMode::decode(Autopilot::ArduPilot, 17).label(Autopilot::ArduPilot), "BRAKE");
+        // PX4's AUTO.LOITER holds altitude without sticks; PX4 has no stick-climb loiter.
+        assert_eq!(FlightMode::Hold.set_mode_params(Autopilot::Px4), Some([1.0, 4.0, 3.0]));
+        assert_eq!(FlightMode::Loiter.custom_mode(Autopilot::Px4), None);
+    }
+
+    #[test]
     fn every_named_mode_round_trips() {
         for ap in [Autopilot::Px4, Autopilot::ArduPilot] {
             for m in [
@@ -214,6 +241,7 @@ mod tests {
                 FlightMode::Takeoff,
                 FlightMode::ReturnToLaunch,
                 FlightMode::Position,
+                FlightMode::Loiter,
             ] {
                 if let Some(c) = m.custom_mode(ap) {
                     assert_eq!(FlightMode::decode(ap, c), m, "{ap} {m:?}");

@@ -34,28 +34,34 @@
 pub mod bridge;
 pub mod clock;
 pub mod config;
+pub mod error;
 pub mod flavour;
 pub mod limits;
 mod link;
 pub mod setpoint;
+mod shared;
 pub mod streamer;
 pub mod telemetry;
 
-pub use bridge::{
-    ArmError, Bridge, BridgeEvent, CommandError, CommandReport, ConnectError, EngageError, ModeError, OriginError,
-    StreamError, TakeoffError,
-};
+pub use bridge::{Bridge, HoldHow, OriginOutcome, Readiness};
 pub use clock::{Clock, FcClock, ManualClock, WallClock};
 pub use config::{
-    AddressError, AutopilotChoice, BridgeConfig, ClockChoice, ConfigError, GeoPoint, LinkAddress, Signing,
+    AddressError, AutopilotChoice, BridgeConfig, ClockChoice, ConfigError, GeoPoint, HoldChoice, LinkAddress, Signing,
     SigningKeyError, StreamConfig,
+};
+pub use error::{
+    ArmError, CommandError, CommandReport, ConnectError, EngageError, HoldError, ModeError, OriginError, ReadyError,
+    StreamError, TakeoffError,
 };
 pub use flavour::{Autopilot, FlightMode};
 pub use limits::{Geofence, Limits, LimitsError, SetpointLimiter};
 pub use link::{LinkError, RECV_POLL};
 pub use setpoint::{BodyVelocity, MotionPlan, MotionTarget, Setpoint};
+pub use shared::{BridgeEvent, EVENT_QUEUE};
 pub use streamer::{SetpointStreamer, StreamCore, StreamEvent, StreamStats, StreamStatus};
-pub use telemetry::{Attitude, BytesReport, MessageCount, StatusText, Telemetry, TelemetryEvent, VehicleState};
+pub use telemetry::{
+    Attitude, BytesReport, Home, MessageCount, SensorBits, StatusText, Telemetry, TelemetryEvent, VehicleState,
+};
 
 /// The MAVLink dialect the bridge speaks (ardupilotmega, a superset of common).
 pub use mavlink::dialects::ardupilotmega as dialect;

@@ -6,10 +6,10 @@
 //! holds. The runtime never blocks the stream: the stream thread only `try_lock`s the slot
 //! the runtime writes, and on contention flies the target it already has.
 
-use crate::bridge::{BridgeEvent, Shared};
 use crate::config::StreamConfig;
 use crate::limits::{Limits, SetpointLimiter};
 use crate::setpoint::{BodyVelocity, MotionPlan, MotionTarget, Setpoint};
+use crate::shared::{BridgeEvent, Shared};
 use aerodpo_core::Pose;
 use serde::Serialize;
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};

@@ -40,6 +40,45 @@ pub struct StatusText {
     pub at_s: f64,
 }
 
+/// HOME_POSITION: where the autopilot's take-off and return altitudes are measured from.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Home {
+    /// Home in the local (EKF-origin) NED frame, m.
+    pub local: Ned,
+    /// Home as latitude, longitude, altitude AMSL.
+    pub geo: GeoPoint,
+}
+
+/// `MAV_SYS_STATUS_PREARM_CHECK`: the SYS_STATUS sensor bit whose health says the
+/// autopilot's pre-arm checks pass (ArduPilot and PX4 both report it).
+pub const SENSOR_PREARM_CHECK: u32 = 0x1000_0000;
+
+/// EKF_STATUS_REPORT flags that mean a horizontal position estimate, as ArduCopter's
+/// `position_ok()` reads them on the ground: `EKF_POS_HORIZ_REL` (8), `EKF_POS_HORIZ_ABS`
+/// (16), `EKF_PRED_POS_HORIZ_ABS` (512). Without them the arming check says
+/// "Need Position Estimate" (`AP_Arming_Copter::mandatory_position_checks()`).
+pub const EKF_POS_HORIZ: u16 = 8 | 16 | 512;
+/// `EKF_CONST_POS_MODE` (128): no position source; the filter assumes the vehicle is still.
+pub const EKF_CONST_POS_MODE: u16 = 128;
+/// `EKF_UNINITIALIZED` (1024).
+pub const EKF_UNINITIALIZED: u16 = 1024;
+
+/// Messages that come once or on events, never at a rate: the probe counts them instead.
+pub const EVENT_MESSAGES: &[&str] = &[
+    "COMMAND_ACK",
+    "STATUSTEXT",
+    "GPS_GLOBAL_ORIGIN",
+    "HOME_POSITION",
+    "PARAM_VALUE",
+    "AUTOPILOT_VERSION",
+    "MISSION_ACK",
+    "MISSION_COUNT",
+    "MISSION_CURRENT",
+    "MISSION_ITEM_REACHED",
+    "PROTOCOL_VERSION",
+    "TIMESYNC",
+];
+
 /// One COMMAND_ACK.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Ack {
@@ -94,11 +133,62 @@ pub struct VehicleState {
     pub battery_remaining_pct: Option<i8>,
     /// GPS_GLOBAL_ORIGIN (the EKF origin), once reported.
     pub ekf_origin: Option<GeoPoint>,
+    /// HOME_POSITION, once reported.
+    pub home: Option<Home>,
+    /// SYS_STATUS sensors present / enabled / healthy (`MAV_SYS_STATUS_SENSOR` bits).
+    pub sensors: Option<SensorBits>,
+    /// EKF_STATUS_REPORT `flags` (ArduPilot), once reported.
+    pub ekf_flags: Option<u16>,
+    /// GPS_RAW_INT `fix_type` (0–1 no fix, 2 2D, 3 3D, …), once reported.
+    pub gps_fix_type: Option<u8>,
     /// The last [`STATUS_TEXT_HISTORY`] STATUSTEXTs, oldest first.
     pub status_texts: Vec<StatusText>,
 }
 
+/// SYS_STATUS sensor words.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct SensorBits {
+    /// `onboard_control_sensors_present`.
+    pub present: u32,
+    /// `onboard_control_sensors_enabled`.
+    pub enabled: u32,
+    /// `onboard_control_sensors_health`.
+    pub health: u32,
+}
+
+impl SensorBits {
+    /// Whether the autopilot says its pre-arm checks pass (`None`: it does not report them,
+    /// or they are disabled: ArduPilot marks the bit present but not enabled when
+    /// `ARMING_CHECK` is 0, `GCS::update_sensor_status_flags()`).
+    pub fn prearm_ok(&self) -> Option<bool> {
+        let on = self.present & self.enabled & SENSOR_PREARM_CHECK != 0;
+        on.then_some(self.health & SENSOR_PREARM_CHECK != 0)
+    }
+}
+
 impl VehicleState {
+    /// Height above home (the autopilot's take-off reference), else above the local
+    /// origin while no HOME_POSITION arrived, m.
+    pub fn height_m(&self) -> Option<f32> {
+        let p = self.position?;
+        Some(self.home.map_or(p.altitude(), |h| h.local.down - p.down))
+    }
+
+    /// The local NED `down` of a point `height_m` above home (above the origin without home).
+    pub fn down_at_height(&self, height_m: f32) -> f32 {
+        self.home.map_or(0.0, |h| h.local.down) - height_m
+    }
+
+    /// Whether the EKF has a horizontal position estimate (`None`: no EKF_STATUS_REPORT).
+    pub fn ekf_has_position(&self) -> Option<bool> {
+        self.ekf_flags.map(|f| f & EKF_POS_HORIZ != 0 && f & EKF_UNINITIALIZED == 0)
+    }
+
+    /// STATUSTEXTs that arrived at or after `since_s` (bridge clock), oldest first.
+    pub fn status_texts_since(&self, since_s: f64) -> impl Iterator<Item = &StatusText> {
+        self.status_texts.iter().filter(move |t| t.at_s >= since_s)
+    }
+
     /// Position and heading, once both LOCAL_POSITION_NED and ATTITUDE arrived.
     pub fn pose(&self) -> Option<Pose> {
         Some(Pose { position: self.position?, yaw_rad: self.attitude?.yaw_rad })
@@ -123,15 +213,21 @@ pub struct MessageCount {
     pub last_s: f64,
 }
 
+/// The shortest span of arrivals that makes a rate: a burst of frames (five COMMAND_ACKs
+/// in a millisecond) is not a 5 kHz stream.
+pub const MIN_RATE_SPAN_S: f64 = 0.5;
+
 impl MessageCount {
-    /// Mean rate between first and last arrival, Hz (0 with fewer than two frames).
-    pub fn rate_hz(&self) -> f64 {
+    /// Whether this message is one that comes on events, never at a rate.
+    pub fn is_event(&self) -> bool {
+        EVENT_MESSAGES.contains(&self.name)
+    }
+
+    /// Mean rate between first and last arrival, Hz: `None` for an event message, for
+    /// fewer than two frames, or for arrivals spanning less than [`MIN_RATE_SPAN_S`].
+    pub fn rate_hz(&self) -> Option<f64> {
         let span = self.last_s - self.first_s;
-        if self.count >= 2 && span > 0.0 {
-            (self.count - 1) as f64 / span
-        } else {
-            0.0
-        }
+        (!self.is_event() && self.count >= 2 && span >= MIN_RATE_SPAN_S).then(|| (self.count - 1) as f64 / span)
     }
 }
 
@@ -196,6 +292,8 @@ pub struct Telemetry {
     acks: VecDeque<Ack>,
     ack_seq: u64,
     status: VecDeque<StatusText>,
+    origin_seq: u64,
+    home_seq: u64,
     /// Frames from other systems/components, ignored.
     pub foreign_frames: u64,
     /// Values dropped for not being finite.
@@ -225,6 +323,8 @@ impl Telemetry {
             acks: VecDeque::with_capacity(ACK_HISTORY),
             ack_seq: 0,
             status: VecDeque::with_capacity(STATUS_TEXT_HISTORY),
+            origin_seq: 0,
+            home_seq: 0,
             foreign_frames: 0,
             invalid_values: 0,
         }
@@ -255,6 +355,21 @@ impl Telemetry {
     /// Acks newer than `after_seq` for `command`, newest last.
     pub fn acks_after(&self, after_seq: u64, command: mav::MavCmd) -> impl Iterator<Item = &Ack> {
         self.acks.iter().filter(move |a| a.seq > after_seq && a.command == command)
+    }
+
+    /// GPS_GLOBAL_ORIGIN frames received so far (to tell an answer from an older report).
+    pub fn origin_seq(&self) -> u64 {
+        self.origin_seq
+    }
+
+    /// HOME_POSITION frames received so far.
+    pub fn home_seq(&self) -> u64 {
+        self.home_seq
+    }
+
+    /// STATUSTEXTs that arrived at or after `since_s` (bridge clock), oldest first.
+    pub fn status_since(&self, since_s: f64) -> impl Iterator<Item = &StatusText> {
+        self.status.iter().filter(move |t| t.at_s >= since_s)
     }
 
     /// The sequence number of the latest ack (0 before any).
@@ -360,13 +475,41 @@ impl Telemetry {
                 out.fc_time_boot_ms = Some(t.time_boot_ms);
                 self.state.fc_time_unix_us = (t.time_unix_usec > 0).then_some(t.time_unix_usec);
             }
+            mav::MavMessage::HOME_POSITION(h) => {
+                self.home_seq += 1;
+                match finite3(h.x, h.y, h.z) {
+                    Some(local) => {
+                        self.state.home = Some(Home {
+                            local,
+                            geo: GeoPoint {
+                                lat_deg: h.latitude as f64 * 1e-7,
+                                lon_deg: h.longitude as f64 * 1e-7,
+                                alt_m: h.altitude as f64 * 1e-3,
+                            },
+                        })
+                    }
+                    None => self.invalid_values += 1,
+                }
+            }
+            mav::MavMessage::EKF_STATUS_REPORT(e) => {
+                self.state.ekf_flags = Some(e.flags.bits());
+            }
+            mav::MavMessage::GPS_RAW_INT(g) => {
+                self.state.gps_fix_type = Some(g.fix_type as u8);
+            }
             mav::MavMessage::SYS_STATUS(s) => {
+                self.state.sensors = Some(SensorBits {
+                    present: s.onboard_control_sensors_present.bits(),
+                    enabled: s.onboard_control_sensors_enabled.bits(),
+                    health: s.onboard_control_sensors_health.bits(),
+                });
                 // UINT16_MAX / -1 mean "unknown".
                 self.state.battery_voltage_v =
                     (s.voltage_battery != u16::MAX).then(|| s.voltage_battery as f32 / 1000.0);
                 self.state.battery_remaining_pct = (s.battery_remaining >= 0).then_some(s.battery_remaining);
             }
             mav::MavMessage::GPS_GLOBAL_ORIGIN(o) => {
+                self.origin_seq += 1;
                 self.state.ekf_origin = Some(GeoPoint {
                     lat_deg: o.latitude as f64 * 1e-7,
                     lon_deg: o.longitude as f64 * 1e-7,

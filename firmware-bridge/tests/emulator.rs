@@ -388,3 +388,183 @@ fn serial_transport_over_a_pseudo_terminal() {
     no_violations(&r);
     assert!(r["setpoints"]["count"].as_u64().unwrap() >= 15, "{}", r["setpoints"]);
 }
+
+// --- Findings against a real ArduCopter SITL: each test fails on the bridge before the fix.
+
+fn cli(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_aerodpo-bridge")).args(args).output().expect("run the CLI")
+}
+
+fn cli_ok(args: &[&str]) -> String {
+    let out = cli(args);
+    assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).to_string()
+}
+
+fn height(r: &serde_json::Value) -> f64 {
+    r["vehicle"]["height_above_home"].as_f64().unwrap()
+}
+
+#[test]
+fn emulated_loiter_sinks_with_the_throttle_stick_at_its_minimum() {
+    // The emulator must show what the real autopilot did: LOITER with SITL's RC throttle at
+    // 1000 us descends at PILOT_SPEED_DN (2.5 m/s) into the ground.
+    let mut emu = Emu::spawn(&["--flavour", "ardupilot", "--gps", "--time-scale", "2"]);
+    let bridge = Bridge::connect(cfg(&emu.udp())).expect("connect");
+    bridge.launch(Some(5.0)).expect("launch");
+    bridge.set_mode(FlightMode::Loiter).expect("LOITER");
+    assert!(eventually(Duration::from_secs(6), || !emu.report()["hit_ground_mps"].as_array().unwrap().is_empty()));
+    let r = emu.report();
+    let v = r["hit_ground_mps"][0].as_f64().unwrap();
+    assert!((v - 2.5).abs() < 0.1, "hit the ground at {v} m/s");
+    // A centred stick holds the altitude.
+    drop(bridge);
+    let mut emu = Emu::spawn(&["--flavour", "ardupilot", "--gps", "--rc-throttle", "1500"]);
+    let bridge = Bridge::connect(cfg(&emu.udp())).expect("connect");
+    bridge.launch(Some(5.0)).expect("launch");
+    bridge.set_mode(FlightMode::Loiter).expect("LOITER");
+    std::thread::sleep(Duration::from_secs(2));
+    let r = emu.report();
+    assert!((height(&r) - 5.0).abs() < 0.3, "{}", r["vehicle"]);
+}
+
+#[test]
+fn hold_on_ardupilot_keeps_altitude_without_sticks() {
+    // `aerodpo-bridge hold` switched to LOITER and the vehicle fell. Now: GUIDED with a
+    // position target at the current position, or BRAKE; the stick never matters.
+    let mut emu = Emu::spawn(&["--flavour", "ardupilot", "--gps", "--time-scale", "2"]);
+    let addr = emu.udp();
+    cli_ok(&["takeoff", &addr, "--alt", "5", "--hold-for", "0.2", "--json"]);
+    let out: serde_json::Value = serde_json::from_str(&cli_ok(&["hold", &addr, "--json"])).unwrap();
+    assert_eq!(out["hold"], "position_target", "{out}");
+    assert_eq!(out["mode"], "GUIDED", "{out}");
+    // 10 s of simulated time (5 s of wall time at 2x) with nobody streaming.
+    std::thread::sleep(Duration::from_secs(5));
+    let r = emu.report();
+    assert!(r["hit_ground_mps"].as_array().unwrap().is_empty(), "{}", r["events"]);
+    assert!((height(&r) - 5.0).abs() < 0.5, "{}", r["vehicle"]);
+    assert_eq!(r["vehicle"]["mode"], 4, "{}", r["events"]);
+    assert!(event_index(&r, "mode 0x5").is_none(), "asked for LOITER: {}", r["events"]);
+    no_violations(&r);
+
+    // `hold = "autopilot"`: BRAKE, which holds on its own.
+    let mut c = cfg(&addr);
+    c.hold = aerodpo_bridge::HoldChoice::Autopilot;
+    let bridge = Bridge::connect(c).expect("connect");
+    assert_eq!(bridge.hold().expect("hold"), aerodpo_bridge::HoldHow::AutopilotMode);
+    assert_eq!(bridge.state().mode_label.as_deref(), Some("BRAKE"));
+    std::thread::sleep(Duration::from_secs(2));
+    let r = emu.report();
+    assert!(r["hit_ground_mps"].as_array().unwrap().is_empty(), "{}", r["events"]);
+    assert!((height(&r) - 5.0).abs() < 0.5, "{}", r["vehicle"]);
+    assert_eq!(r["vehicle"]["mode"], 17);
+}
+
+#[test]
+fn takeoff_ends_at_the_requested_height_above_home() {
+    // Home (where it armed) is 0.6 m above the EKF origin, as a drifting baro leaves it;
+    // ArduCopter's take-off altitude is above home. The bridge used to stop at the first
+    // sample within 0.3 m of the height above the *origin*, and hold there.
+    let mut emu = Emu::spawn(&["--flavour", "ardupilot", "--gps", "--ground-z", "-0.6"]);
+    let bridge = Bridge::connect(cfg(&emu.udp())).expect("connect");
+    let stream = bridge.launch(Some(6.0)).expect("launch");
+    assert!(bridge.state().home.is_some(), "HOME_POSITION was asked for");
+    std::thread::sleep(Duration::from_secs(2));
+    let r = emu.report();
+    assert!((height(&r) - 6.0).abs() < 0.1, "settled at {} m above home: {}", height(&r), r["vehicle"]);
+    let s = bridge.state();
+    assert!((s.height_m().unwrap() - 6.0).abs() < 0.1, "{s:?}");
+    assert_eq!(stream.status(), StreamStatus::Sending);
+    no_violations(&r);
+}
+
+#[test]
+fn probe_gives_rates_only_to_streams() {
+    let emu = Emu::spawn(&["--flavour", "ardupilot", "--gps"]);
+    let v: serde_json::Value =
+        serde_json::from_str(&cli_ok(&["probe", &emu.udp(), "--json", "--duration", "2"])).unwrap();
+    let rates = v["message_rates_hz"].as_object().unwrap();
+    let seen = v["messages_seen"].as_object().unwrap();
+    // COMMAND_ACKs answer our interval requests in a burst: not a 230 kHz stream.
+    assert!(!rates.contains_key("COMMAND_ACK"), "{v}");
+    assert!(seen["COMMAND_ACK"]["count"].as_u64().unwrap() >= 5, "{v}");
+    // GPS_GLOBAL_ORIGIN came once (or a few times on request): seen, with when, not "0 Hz".
+    assert!(!rates.contains_key("GPS_GLOBAL_ORIGIN"), "{v}");
+    assert!(seen["GPS_GLOBAL_ORIGIN"]["count"].as_u64().unwrap() >= 1, "{v}");
+    assert!(seen["GPS_GLOBAL_ORIGIN"]["first_s"].is_number(), "{v}");
+    let lp = rates["LOCAL_POSITION_NED"].as_f64().unwrap();
+    assert!((15.0..45.0).contains(&lp), "{v}");
+    assert!(rates.values().all(|r| r.as_f64().unwrap() > 0.0 && r.as_f64().unwrap() < 1000.0), "{v}");
+}
+
+#[test]
+fn every_refused_arm_names_the_autopilots_reason_once() {
+    // ArduPilot sends the FAILED ack at once and the "Arm: …" text after it: the reason was
+    // in 2 of 4 attempts, and the CLI printed the error chain three times over.
+    let emu = Emu::spawn(&["--flavour", "ardupilot", "--gps", "--position-after", "1000"]);
+    let bridge = Bridge::connect(cfg(&emu.udp())).expect("connect");
+    for attempt in 0..4 {
+        let e = bridge.arm().unwrap_err().to_string();
+        assert!(e.contains("Need Position Estimate"), "attempt {attempt}: {e}");
+        assert!(!e.contains("PreArm"), "an older periodic text is not this attempt's reason: {e}");
+    }
+    drop(bridge);
+    let out = cli(&["takeoff", &emu.udp(), "--alt", "3"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.matches("Need Position Estimate").count(), 1, "{err}");
+    assert_eq!(err.matches("MAV_CMD_COMPONENT_ARM_DISARM").count(), 1, "{err}");
+}
+
+#[test]
+fn takeoff_wait_ready_waits_for_a_position_estimate_or_names_what_is_missing() {
+    // Not ready for 3 s of simulated time: --wait-ready waits, then takes off.
+    let mut emu = Emu::spawn(&["--flavour", "ardupilot", "--gps", "--position-after", "3"]);
+    let addr = emu.udp();
+    let s: serde_json::Value = serde_json::from_str(&cli_ok(&[
+        "takeoff",
+        &addr,
+        "--wait-ready",
+        "20",
+        "--alt",
+        "3",
+        "--hold-for",
+        "0.2",
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(s["armed"], true, "{s}");
+    let r = emu.report();
+    // Armed once, after the estimate: no refused attempt on the way.
+    let arms: Vec<_> = r["commands"].as_array().unwrap().iter().filter(|c| c["command"] == 400).collect();
+    assert_eq!(arms.len(), 1, "{arms:?}");
+    assert!(arms[0]["t"].as_f64().unwrap() >= 3.0, "{arms:?}");
+    no_violations(&r);
+
+    // Never ready: the error says what it still waits for, in the autopilot's words too.
+    let emu = Emu::spawn(&["--flavour", "ardupilot", "--gps", "--position-after", "1000"]);
+    let out = cli(&["takeoff", &emu.udp(), "--wait-ready", "2.5", "--alt", "3"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("not ready to arm"), "{err}");
+    assert!(err.contains("no position estimate"), "{err}");
+    assert!(err.contains("PreArm: Need Position Estimate"), "{err}");
+}
+
+#[test]
+fn an_origin_from_gps_is_kept_and_reported_not_a_failed_confirmation() {
+    // ArduPilot with GPS ignores SET_GPS_GLOBAL_ORIGIN without a word.
+    let mut emu = Emu::spawn(&["--flavour", "ardupilot", "--gps"]);
+    let addr = emu.udp();
+    let out = cli(&["takeoff", &addr, "--origin", "47.397742,8.545594,488", "--alt", "3", "--hold-for", "0.2"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("already has an EKF origin") && err.contains("is not used"), "{err}");
+    // Set directly, the answer is the autopilot's own origin: kept, not an error.
+    let bridge = Bridge::connect(cfg(&addr)).expect("connect");
+    let o = bridge.set_ekf_origin(GeoPoint { lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0 }).expect("no error");
+    let aerodpo_bridge::OriginOutcome::KeptAutopilot { current, .. } = o else { panic!("{o:?}") };
+    assert!((current.lat_deg + 35.3632621).abs() < 1e-6, "{current:?}");
+    let r = emu.report();
+    assert!(event_index(&r, "origin ignored").is_some(), "{}", r["events"]);
+}

@@ -8,6 +8,27 @@ coordinate frame, addressing, setpoint and heartbeat rates, and the mode-switch 
 (PX4: setpoints at > 2 Hz for > 1 s before OFFBOARD; ArduPilot: EKF origin before GUIDED
 and arming when there is no GPS, take-off only armed in GUIDED).
 
+ArduCopter behaviour modelled after its source (the source wins where they disagree):
+  * LOITER takes its climb rate from the throttle stick (`ArduCopter/mode_loiter.cpp`,
+    `Copter::get_pilot_desired_climb_rate()` in `Attitude.cpp`: THR_DZ 100 around mid-stick,
+    PILOT_SPEED_UP / _DN 250 cm/s). SITL feeds RC at 50 Hz with the throttle at 1000 us
+    (`AP_RCProtocol_UDP::set_default_pwm_input_values()`), so by default LOITER sinks at
+    2.5 m/s and "hits the ground" (`--rc-throttle` sets the stick).
+  * BRAKE (17) holds position and altitude with no pilot input (`mode_brake.cpp`).
+  * GUIDED keeps a position target with no timeout; GUID_TIMEOUT (3 s) stops velocity
+    targets only (`ModeGuided::get_timeout_ms()`).
+  * MAV_CMD_NAV_TAKEOFF's altitude is above home (`ModeGuided::do_user_takeoff_start`);
+    home moves to where the vehicle arms (`AP_Arming_Copter::arm()`); LOCAL_POSITION_NED is
+    from the EKF origin, so home's `z` need not be 0 (`--ground-z`).
+  * Arming needs a position estimate ("Need Position Estimate",
+    `AP_Arming_Copter::mandatory_position_checks()`); until `--position-after` seconds the
+    EKF_STATUS_REPORT flags lack one, SYS_STATUS's pre-arm health bit is clear and a
+    "PreArm: ..." text repeats every 30 s. The FAILED COMMAND_ACK goes out at once; the
+    "Arm: ..." STATUSTEXT is queued and follows it (`GCS::service_statustext()`).
+  * With GPS (`--gps`) the EKF origin comes from the GPS, and SET_GPS_GLOBAL_ORIGIN is then
+    ignored without any answer (`GCS_MAVLINK::set_ekf_origin()` refuses, the handler drops
+    the result).
+
 Protocol with the test (stdin/stdout, one JSON object per line):
   stdout, first line:  {"port": N, "device": PATH|null}   loopback port (udp/tcp) or pty (serial)
   stdin commands:      report | stop_heartbeat | start_heartbeat | silence | quit
@@ -35,7 +56,11 @@ PX4_LOITER = (4 << 16) | (3 << 24)
 PX4_LAND = (4 << 16) | (6 << 24)
 PX4_TAKEOFF = (4 << 16) | (2 << 24)
 PX4_POSCTL = 3 << 16
-APM_GUIDED, APM_LOITER, APM_LAND, APM_STABILIZE = 4, 5, 9, 0
+APM_GUIDED, APM_LOITER, APM_LAND, APM_STABILIZE, APM_BRAKE = 4, 5, 9, 0, 17
+SENSOR_PREARM_CHECK = 0x10000000
+EKF_READY = 1 | 2 | 4 | 8 | 16 | 32 | 256 | 512
+EKF_NO_POSITION = 1 | 2 | 4 | 128  # attitude and velocities, constant-position mode
+GPS_ORIGIN = (-353632621, 1491652374, 584090)  # the GPS's origin (lat, lon 1e-7 deg; alt mm)
 
 MASK_POS_YAW = 0x09F8
 MASK_VEL_YAWRATE = 0x05C7
@@ -100,14 +125,18 @@ class Emulator:
         if args.sign_key:
             key = bytes.fromhex(args.sign_key)
             self.conn.setup_signing(key, sign_outgoing=not args.send_unsigned, allow_unsigned_callback=None, link_id=7)
-        # Vehicle.
-        self.pos = [0.0, 0.0, 0.0]
+        # Vehicle. The ground (and home, until arming) is at z = ground_z from the origin.
+        self.pos = [0.0, 0.0, args.ground_z]
         self.vel = [0.0, 0.0, 0.0]
         self.yaw = 0.3
         self.armed = False
         self.mode = PX4_POSCTL if self.px4 else APM_STABILIZE
-        self.origin = None
+        self.origin = GPS_ORIGIN if (args.gps and not self.px4) else None
+        self.home = list(self.pos)
         self.takeoff_alt = None
+        self.pending_texts = []  # (send at sim time, severity, text)
+        self.last_prearm_text = -1e9
+        self.hit_ground = []
         # Setpoints.
         self.sp = None  # (kind, values, sim time)
         self.sp_times = []
@@ -170,9 +199,42 @@ class Emulator:
         self.conn.mav.local_position_ned_send(t, *self.pos, *self.vel)
         self.conn.mav.attitude_send(t, 0.0, 0.0, self.yaw, 0.0, 0.0, 0.0)
 
+    def position_estimate(self):
+        """ArduCopter's position_ok(): a GPS (or, without one, an origin) and the EKF settled."""
+        if self.now() < self.a.position_after:
+            return False
+        return self.px4 or self.a.gps or self.origin is not None
+
     def slow_telemetry(self):
         self.conn.mav.system_time_send(0, self.boot_ms())
-        self.conn.mav.sys_status_send(0, 0, 0, 100, 16200, 100, 0, 0, 0, 0, 0, 0, 87)
+        ready = self.position_estimate()
+        health = SENSOR_PREARM_CHECK if (ready or self.armed) else 0
+        self.conn.mav.sys_status_send(
+            SENSOR_PREARM_CHECK, SENSOR_PREARM_CHECK, health, 100, 16200, 100, 0, 0, 0, 0, 0, 0, 87
+        )
+        if not self.px4:
+            self.conn.mav.ekf_status_report_send(EKF_READY if ready else EKF_NO_POSITION, 0.1, 0.1, 0.1, 0.1, 0.0)
+            self.conn.mav.gps_raw_int_send(0, 3 if self.a.gps else 0, 0, 0, 0, 0, 0, 0, 0, 10 if self.a.gps else 0)
+            if not ready and not self.armed and self.now() - self.last_prearm_text >= 30.0:
+                self.last_prearm_text = self.now()
+                self.queue_text("PreArm: Need Position Estimate", mavlink.MAV_SEVERITY_CRITICAL)
+
+    def home_position(self):
+        lat, lon, alt = self.origin if self.origin is not None else GPS_ORIGIN
+        self.conn.mav.home_position_send(
+            lat, lon, int(alt - self.home[2] * 1000), self.home[0], self.home[1], self.home[2],
+            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+        )
+
+    def queue_text(self, s, severity=mavlink.MAV_SEVERITY_WARNING, delay=0.05):
+        """ArduPilot queues STATUSTEXT and sends it on a later GCS update, after any ACK."""
+        self.pending_texts.append((self.now() + delay, severity, s))
+
+    def send_pending_texts(self):
+        due = [p for p in self.pending_texts if p[0] <= self.now()]
+        self.pending_texts = [p for p in self.pending_texts if p[0] > self.now()]
+        for _, severity, s in due:
+            self.text(s, severity)
 
     def ack(self, cmd, result):
         self.conn.mav.command_ack_send(cmd, result)
@@ -216,6 +278,9 @@ class Emulator:
         elif typ == "SET_GPS_GLOBAL_ORIGIN":
             if m.target_system != self.a.sysid:
                 self.violations.append("SET_GPS_GLOBAL_ORIGIN to system %d" % m.target_system)
+            if self.origin is not None and not self.px4:
+                self.event("origin ignored")  # no ACK, no text: the handler drops the refusal
+                return
             self.origin = (m.latitude, m.longitude, m.altitude)
             self.event("origin")
             self.conn.mav.gps_global_origin_send(m.latitude, m.longitude, m.altitude)
@@ -295,6 +360,8 @@ class Emulator:
         if cmd == A.MAV_CMD_REQUEST_MESSAGE:
             if int(m.param1) == 49 and self.origin is not None:
                 self.conn.mav.gps_global_origin_send(*self.origin)
+            if int(m.param1) == 242:
+                self.home_position()
             return A.MAV_RESULT_ACCEPTED
         if cmd == A.MAV_CMD_DO_SET_MODE:
             if self.px4:
@@ -309,12 +376,16 @@ class Emulator:
                     return A.MAV_RESULT_DENIED
                 if not self.px4 and self.origin is None and not self.a.gps:
                     self.violations.append("arm before EKF origin")
-                    self.text("PreArm: Need Position Estimate")
+                    self.queue_text("Arm: Need Position Estimate", mavlink.MAV_SEVERITY_CRITICAL)
+                    return A.MAV_RESULT_FAILED
+                if not self.position_estimate():
+                    self.queue_text("Arm: Need Position Estimate", mavlink.MAV_SEVERITY_CRITICAL)
                     return A.MAV_RESULT_FAILED
                 if self.px4 and self.mode == PX4_OFFBOARD and not self.stream_warm():
                     self.violations.append("arm in OFFBOARD without a warm stream")
                     return A.MAV_RESULT_TEMPORARILY_REJECTED
                 self.armed = True
+                self.home = list(self.pos)  # home moves to where the vehicle arms
                 self.event("arm")
             else:
                 self.armed = False
@@ -326,7 +397,7 @@ class Emulator:
             if not (self.armed and self.mode == APM_GUIDED):
                 self.violations.append("takeoff when not armed in GUIDED")
                 return A.MAV_RESULT_FAILED
-            self.takeoff_alt = m.param7
+            self.takeoff_alt = m.param7  # above home
             self.event("takeoff %.1f" % m.param7)
             return A.MAV_RESULT_ACCEPTED
         if cmd == A.MAV_CMD_NAV_LAND:
@@ -365,8 +436,12 @@ class Emulator:
             return
         if self.mode == (PX4_LAND if self.px4 else APM_LAND):
             target_v = [0.0, 0.0, 1.0]
+        elif not self.px4 and self.mode == APM_LOITER:
+            target_v = [0.0, 0.0, -self.pilot_climb_rate()]
+        elif not self.px4 and self.mode == APM_BRAKE:
+            target_v = [0.0, 0.0, 0.0]
         elif not self.px4 and self.takeoff_alt is not None and self.mode == APM_GUIDED and self.sp is None:
-            err = -self.takeoff_alt - self.pos[2]
+            err = (self.home[2] - self.takeoff_alt) - self.pos[2]
             target_v = [0.0, 0.0, max(-1.0, min(1.0, 2.0 * err))]
         elif self.external() and self.sp is not None and not self.guided_stopped:
             kind, v, at = self.sp
@@ -380,17 +455,34 @@ class Emulator:
                     target_v = [v[0] * c - v[1] * s, v[0] * s + v[1] * c, v[2]]
                     yaw_rate = v[3]
         sp = math.sqrt(sum(x * x for x in target_v))
-        if sp > 3.0:
+        if sp > 3.0 and not (not self.px4 and self.mode == APM_LOITER):
             target_v = [x * 3.0 / sp for x in target_v]
         self.vel = target_v
         for i in range(3):
             self.pos[i] += self.vel[i] * dt
         self.yaw = wrap(self.yaw + yaw_rate * dt)
-        if self.pos[2] >= 0.0:
-            self.pos[2] = 0.0
-            if self.mode == (PX4_LAND if self.px4 else APM_LAND) and self.armed:
+        if self.pos[2] >= self.a.ground_z:
+            if self.vel[2] > 1.0:
+                # ArduPilot SITL's own words for a touchdown this hard.
+                self.hit_ground.append(round(self.vel[2], 2))
+                self.event("hit ground at %.2f m/s" % self.vel[2])
+                self.queue_text("SIM Hit ground at %.2f m/s" % self.vel[2], mavlink.MAV_SEVERITY_INFO, 0.0)
+            self.pos[2] = self.a.ground_z
+            self.vel[2] = 0.0
+            if self.mode in ((PX4_LAND,) if self.px4 else (APM_LAND, APM_LOITER)) and self.armed:
                 self.armed = False
                 self.event("landed")
+
+    def pilot_climb_rate(self):
+        """Copter::get_pilot_desired_climb_rate(): m/s up from the throttle stick."""
+        control_in = max(0.0, min(1000.0, self.a.rc_throttle - 1000.0))
+        mid, dz, speed = 500.0, 100.0, 2.5  # THR_DZ 100, PILOT_SPEED_UP / _DN 250 cm/s
+        bottom, top = mid - dz, mid + dz
+        if control_in < bottom:
+            return speed * (control_in - bottom) / bottom
+        if control_in > top:
+            return speed * (control_in - top) / (1000.0 - top)
+        return 0.0
 
     # -- report -------------------------------------------------------------------------
     def report(self):
@@ -432,7 +524,10 @@ class Emulator:
             "bad_data": self.bad_data,
             "intervals": {str(k): v for k, v in self.intervals.items()},
             "offboard_losses": self.offboard_losses,
+            "hit_ground_mps": self.hit_ground,
             "vehicle": {
+                "home": self.home,
+                "height_above_home": self.home[2] - self.pos[2],
                 "position": self.pos,
                 "yaw": self.yaw,
                 "armed": self.armed,
@@ -506,6 +601,7 @@ class Emulator:
                 if t - self.last_slow >= 1.0:
                     self.slow_telemetry()
                     self.last_slow = t
+                self.send_pending_texts()
             time.sleep(0.002)
 
 
@@ -519,7 +615,10 @@ def main():
     p.add_argument("--time-scale", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--telemetry-hz", type=float, default=30.0, help="LOCAL_POSITION_NED/ATTITUDE rate (sim time)")
     p.add_argument("--deny-arm", action="store_true", help="refuse arming with MAV_RESULT_DENIED")
-    p.add_argument("--gps", action="store_true", help="ArduPilot: has GPS (no EKF origin needed)")
+    p.add_argument("--gps", action="store_true", help="ArduPilot: has GPS, which sets the EKF origin")
+    p.add_argument("--rc-throttle", type=float, default=1000.0, help="RC throttle, us (SITL's default: 1000)")
+    p.add_argument("--ground-z", type=float, default=0.0, help="the ground (home before arming), m down from the origin")
+    p.add_argument("--position-after", type=float, default=0.0, help="seconds until the EKF has a position estimate")
     p.add_argument("--drop-acks", action="append", help="CMD:N - ignore the first N COMMAND_LONGs of CMD")
     Emulator(p.parse_args()).run()
 

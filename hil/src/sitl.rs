@@ -14,6 +14,18 @@
 //!   other frame stops guided control (hold); `GUID_TIMEOUT` (3 s) without a new target
 //!   zeroes a velocity target and stops a yaw rate, while a position target is held
 //!   (ArduPilot applies the timeout to velocity, acceleration, angle and rate targets only).
+//!   Modes as ArduCopter has them: BRAKE (17) holds without pilot input (`mode_brake.cpp`);
+//!   LOITER (5) takes its climb rate from the throttle stick (`mode_loiter.cpp`,
+//!   `Copter::get_pilot_desired_climb_rate()`: `THR_DZ` 100 around mid-stick, `PILOT_SPEED_DN`
+//!   2.5 m/s), and the stick is [`SitlConfig::rc_throttle_us`] — 1000 µs by default, as SITL
+//!   feeds it (`AP_RCProtocol_UDP::set_default_pwm_input_values()`) — so LOITER sinks to the
+//!   surface and reports `SIM Hit ground at … m/s` (a policy flight cannot go on under it).
+//!   Home is the local origin (on the ground under the map origin) and HOME_POSITION says so;
+//!   the EKF origin is the world's fixed one, and `SET_GPS_GLOBAL_ORIGIN` is ignored without
+//!   an answer (`GCS_MAVLINK::set_ekf_origin()` refuses once an origin exists). Until
+//!   [`SitlConfig::position_after_s`] the EKF has no position estimate (EKF_STATUS_REPORT,
+//!   SYS_STATUS pre-arm health, a "PreArm: Need Position Estimate" text) and arming is
+//!   refused with FAILED, its "Arm: …" reason following the ACK as ArduPilot queues it.
 //! * **Landing.** LAND (commanded, or a failsafe's) descends at the stack's default rates —
 //!   PX4 `MPC_Z_V_AUTO_DN` 1.5 m/s above `MPC_LAND_ALT1` (10 m), blending to
 //!   `MPC_LAND_SPEED` 0.7 m/s at `MPC_LAND_ALT2` (5 m); ArduPilot `WPNAV_SPEED_DN` 1.5 m/s
@@ -181,6 +193,31 @@ pub struct SitlConfig {
     pub result: Option<PathBuf>,
     /// Print one JSON line per finished step on stdout (for the orchestrator).
     pub progress: bool,
+    /// ArduPilot flavour: the RC throttle stick, µs (SITL's default 1000: LOITER sinks).
+    pub rc_throttle_us: f32,
+    /// Simulated seconds from boot until the EKF has a position estimate (arming is refused
+    /// before), s.
+    pub position_after_s: f64,
+}
+
+/// ArduCopter `THR_DZ`: the throttle dead zone around mid-stick, in control units (0–1000).
+pub const THR_DZ: f32 = 100.0;
+/// ArduCopter `PILOT_SPEED_UP` / `PILOT_SPEED_DN` (0 = up's), m/s.
+pub const PILOT_SPEED_MPS: f32 = 2.5;
+/// The world's EKF origin (it has no geodesy): ArduPilot's SITL home, CMAC.
+pub const EKF_ORIGIN: (i32, i32, i32) = (-353_632_621, 1_491_652_374, 584_090);
+
+/// `Copter::get_pilot_desired_climb_rate()`: the climb rate the throttle stick asks for, m/s up.
+pub fn pilot_climb_rate_mps(throttle_us: f32) -> f32 {
+    let control = (throttle_us - 1000.0).clamp(0.0, 1000.0);
+    let (bottom, top) = (500.0 - THR_DZ, 500.0 + THR_DZ);
+    if control < bottom {
+        PILOT_SPEED_MPS * (control - bottom) / bottom
+    } else if control > top {
+        PILOT_SPEED_MPS * (control - top) / (1000.0 - top)
+    } else {
+        0.0
+    }
 }
 
 /// Why the endpoint could not run.
@@ -298,6 +335,8 @@ pub struct SitlStats {
     /// Times the lockstep was released (time ran at 1×: the runtime silent, or a frame
     /// unanswered, for `lockstep_timeout` of wall time).
     pub lockstep_releases: u64,
+    /// Touchdowns faster than 1 m/s (LOITER with the stick low): `SIM Hit ground`.
+    pub hard_touchdowns: u64,
     /// Simulated seconds at the end.
     pub sim_time_s: f64,
     /// Wall seconds of the whole run.
@@ -362,6 +401,8 @@ struct Landing {
     from_agl_m: f32,
     rate_mps: f32,
     touchdown_ms: Option<u64>,
+    /// LOITER's stick-driven descent at this rate, not LAND's schedule.
+    stick_mps: Option<f32>,
 }
 
 /// The vehicle at the end.
@@ -381,8 +422,10 @@ enum Mode {
     Manual,
     /// OFFBOARD / GUIDED.
     External,
-    /// AUTO.LOITER / LOITER.
+    /// AUTO.LOITER / BRAKE: holds without pilot input.
     Hold,
+    /// ArduPilot LOITER: climb rate from the throttle stick.
+    Loiter,
     /// AUTO.LAND / LAND.
     Land,
 }
@@ -395,9 +438,12 @@ impl Mode {
             (Flavour::Px4, Mode::External) => px4(6, 0),
             (Flavour::Px4, Mode::Hold) => px4(4, 3),
             (Flavour::Px4, Mode::Land) => px4(4, 6),
+            // Never entered on PX4 (no such mode); reported as AUTO.LOITER if it were.
+            (Flavour::Px4, Mode::Loiter) => px4(4, 3),
             (Flavour::Ardupilot, Mode::Manual) => 0,
             (Flavour::Ardupilot, Mode::External) => 4,
-            (Flavour::Ardupilot, Mode::Hold) => 5,
+            (Flavour::Ardupilot, Mode::Hold) => 17,
+            (Flavour::Ardupilot, Mode::Loiter) => 5,
             (Flavour::Ardupilot, Mode::Land) => 9,
         }
     }
@@ -407,9 +453,11 @@ impl Mode {
             (Flavour::Px4, Mode::External) => "OFFBOARD",
             (Flavour::Px4, Mode::Hold) => "AUTO.LOITER",
             (Flavour::Px4, Mode::Land) => "AUTO.LAND",
+            (Flavour::Px4, Mode::Loiter) => "AUTO.LOITER",
             (Flavour::Ardupilot, Mode::Manual) => "STABILIZE",
             (Flavour::Ardupilot, Mode::External) => "GUIDED",
-            (Flavour::Ardupilot, Mode::Hold) => "LOITER",
+            (Flavour::Ardupilot, Mode::Hold) => "BRAKE",
+            (Flavour::Ardupilot, Mode::Loiter) => "LOITER",
             (Flavour::Ardupilot, Mode::Land) => "LAND",
         }
     }
@@ -426,7 +474,8 @@ impl Mode {
             },
             Flavour::Ardupilot => match main {
                 4 => Some(Mode::External),
-                5 => Some(Mode::Hold),
+                17 => Some(Mode::Hold),
+                5 => Some(Mode::Loiter),
                 9 => Some(Mode::Land),
                 0 | 2 => Some(Mode::Manual),
                 _ => None,
@@ -498,6 +547,9 @@ struct Sitl<'a> {
     interval_wall_ms: Vec<f64>,
     faults: Faults,
     ended_at_wall: Option<Instant>,
+    /// A STATUSTEXT queued to follow an ACK: (due, simulated ms).
+    pending_text: Option<(u64, &'static str)>,
+    last_prearm_text_ms: Option<u64>,
 }
 
 fn unix_ns() -> u64 {
@@ -600,6 +652,8 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
         interval_wall_ms: Vec::new(),
         faults: cfg.faults.clone(),
         ended_at_wall: None,
+        pending_text: None,
+        last_prearm_text_ms: None,
     };
     let start = Instant::now();
     let mut wall_anchor = (Instant::now(), 0u64);
@@ -624,8 +678,10 @@ pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlE
         if s.phase == Phase::Ended {
             let quiet = s.last_rx_wall.elapsed() > Duration::from_millis(1500);
             // The autopilot still flying on its own: a landing, or a failsafe hold that lands.
-            let autopilot_busy =
-                s.armed && (s.mode == Mode::Land || (s.mode == Mode::Hold && s.loss_hold_since.is_some()));
+            let autopilot_busy = s.armed
+                && (s.mode == Mode::Land
+                    || (s.mode == Mode::Loiter && s.landing.is_some())
+                    || (s.mode == Mode::Hold && s.loss_hold_since.is_some()));
             let since = s.ended_at_wall.get_or_insert_with(Instant::now).elapsed();
             if (!autopilot_busy && quiet && since > Duration::from_millis(300)) || since > Duration::from_secs(300) {
                 break;
@@ -809,7 +865,7 @@ impl Sitl<'_> {
             None => {
                 let surface = self.surface_m(l.pose.position);
                 let agl = l.pose.position.altitude() - surface;
-                l.rate_mps = land_rate_mps(flavour, agl);
+                l.rate_mps = l.stick_mps.unwrap_or_else(|| land_rate_mps(flavour, agl));
                 if agl <= l.rate_mps * dt {
                     l.pose.position.down = -surface;
                     l.touchdown_ms = Some(self.now_ms);
@@ -826,6 +882,12 @@ impl Sitl<'_> {
                         "touchdown on {on} after {:.1} s of descent from {:.1} m",
                         td.descent_s, td.from_agl_m
                     ));
+                    if l.rate_mps > 1.0 {
+                        // ArduPilot SITL's words for a touchdown this hard.
+                        self.stats.hard_touchdowns += 1;
+                        let text = format!("SIM Hit ground at {:.2} m/s", l.rate_mps);
+                        self.status_text(mav::MavSeverity::MAV_SEVERITY_CRITICAL, &text);
+                    }
                 } else {
                     l.pose.position.down += l.rate_mps * dt;
                 }
@@ -865,6 +927,43 @@ impl Sitl<'_> {
         }));
     }
 
+    fn position_estimate(&self) -> bool {
+        self.now_ms as f64 / 1e3 >= self.cfg.position_after_s
+    }
+
+    /// SYS_STATUS with the pre-arm health bit, EKF_STATUS_REPORT (ArduPilot), and the
+    /// periodic pre-arm complaint while there is no position estimate.
+    fn send_health(&mut self) {
+        const PREARM: u32 = 0x1000_0000;
+        let ready = self.position_estimate() || self.armed;
+        let bits = mav::MavSysStatusSensor::from_bits_retain(PREARM);
+        self.send(&mav::MavMessage::SYS_STATUS(mav::SYS_STATUS_DATA {
+            onboard_control_sensors_present: bits,
+            onboard_control_sensors_enabled: bits,
+            onboard_control_sensors_health: if ready { bits } else { mav::MavSysStatusSensor::empty() },
+            battery_remaining: -1,
+            voltage_battery: u16::MAX,
+            ..Default::default()
+        }));
+        if self.cfg.flavour == Flavour::Ardupilot {
+            // With: attitude, velocities, horizontal position (rel, abs, predicted), vertical.
+            // Without: attitude and velocities in constant-position mode.
+            let flags: u16 = if ready { 1 | 2 | 4 | 8 | 16 | 32 | 256 | 512 } else { 1 | 2 | 4 | 128 };
+            self.send(&mav::MavMessage::EKF_STATUS_REPORT(mav::EKF_STATUS_REPORT_DATA {
+                flags: mav::EkfStatusFlags::from_bits_retain(flags),
+                ..Default::default()
+            }));
+        }
+        if !ready && self.last_prearm_text_ms.is_none_or(|t| self.now_ms >= t + 30_000) {
+            self.last_prearm_text_ms = Some(self.now_ms);
+            let text = match self.cfg.flavour {
+                Flavour::Ardupilot => "PreArm: Need Position Estimate",
+                Flavour::Px4 => "Preflight Fail: No valid position estimate",
+            };
+            self.status_text(mav::MavSeverity::MAV_SEVERITY_CRITICAL, text);
+        }
+    }
+
     fn status_text(&mut self, severity: mav::MavSeverity, text: &str) {
         let msg = mav::MavMessage::STATUSTEXT(mav::STATUSTEXT_DATA { severity, text: text.into() });
         self.send(&msg);
@@ -884,8 +983,28 @@ impl Sitl<'_> {
                 let pose = self.ep.pose();
                 let agl = pose.position.altitude() - self.surface_m(pose.position);
                 let rate_mps = land_rate_mps(self.cfg.flavour, agl);
-                self.landing =
-                    Some(Landing { pose, since_ms: self.now_ms, from_agl_m: agl, rate_mps, touchdown_ms: None });
+                self.landing = Some(Landing {
+                    pose,
+                    since_ms: self.now_ms,
+                    from_agl_m: agl,
+                    rate_mps,
+                    touchdown_ms: None,
+                    stick_mps: None,
+                });
+            }
+            let climb = pilot_climb_rate_mps(self.cfg.rc_throttle_us);
+            if m == Mode::Loiter && self.armed && self.landing.is_none() && climb < 0.0 {
+                // LOITER with the stick low: a descent at the stick's rate, to the surface.
+                let pose = self.ep.pose();
+                let agl = pose.position.altitude() - self.surface_m(pose.position);
+                self.landing = Some(Landing {
+                    pose,
+                    since_ms: self.now_ms,
+                    from_agl_m: agl,
+                    rate_mps: -climb,
+                    touchdown_ms: None,
+                    stick_mps: Some(-climb),
+                });
             }
             if m != Mode::Hold {
                 self.loss_hold_since = None;
@@ -932,12 +1051,10 @@ impl Sitl<'_> {
         match m {
             mav::MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) => self.on_setpoint(&d),
             mav::MavMessage::COMMAND_LONG(c) => self.on_command(&c),
+            // The world's EKF origin is fixed: like ArduPilot with an origin, ignore it
+            // without an answer (PX4 sets its own origin and ignores the message too).
             #[allow(deprecated)]
-            mav::MavMessage::SET_GPS_GLOBAL_ORIGIN(o) => {
-                let origin =
-                    mav::GPS_GLOBAL_ORIGIN_DATA { latitude: o.latitude, longitude: o.longitude, altitude: o.altitude };
-                self.send(&mav::MavMessage::GPS_GLOBAL_ORIGIN(origin));
-            }
+            mav::MavMessage::SET_GPS_GLOBAL_ORIGIN(_) => self.event("SET_GPS_GLOBAL_ORIGIN ignored: origin set".into()),
             _ => {}
         }
     }
@@ -1054,6 +1171,13 @@ impl Sitl<'_> {
                 if m == Mode::Land && matches!(self.phase, Phase::Await | Phase::Acting) {
                     self.stop_decision();
                 }
+                if m == Mode::Loiter && matches!(self.phase, Phase::Await | Phase::Acting) {
+                    // The stick flies now, not the policy.
+                    if self.phase == Phase::Acting {
+                        self.finish_action("the autopilot took over");
+                    }
+                    self.end_episode();
+                }
                 if m == Mode::External && self.armed && self.phase == Phase::Preflight {
                     self.start_mission();
                 }
@@ -1062,6 +1186,16 @@ impl Sitl<'_> {
                 let arm = c.param1 > 0.5;
                 if arm && self.phase == Phase::Ended {
                     return self.ack(c.command, R::MAV_RESULT_DENIED);
+                }
+                if arm && !self.armed && !self.position_estimate() {
+                    // The ACK at once, the reason queued after it (ArduPilot's order).
+                    self.ack(c.command, R::MAV_RESULT_FAILED);
+                    let text = match self.cfg.flavour {
+                        Flavour::Ardupilot => "Arm: Need Position Estimate",
+                        Flavour::Px4 => "Preflight Fail: No valid position estimate",
+                    };
+                    self.pending_text = Some((self.now_ms + SUBSTEP_MS, text));
+                    return;
                 }
                 self.ack(c.command, R::MAV_RESULT_ACCEPTED);
                 self.set_armed(arm, "commanded");
@@ -1081,11 +1215,21 @@ impl Sitl<'_> {
             C::MAV_CMD_SET_MESSAGE_INTERVAL => self.ack(c.command, R::MAV_RESULT_ACCEPTED),
             C::MAV_CMD_REQUEST_MESSAGE => {
                 self.ack(c.command, R::MAV_RESULT_ACCEPTED);
+                let (latitude, longitude, altitude) = EKF_ORIGIN;
                 if c.param1 as u32 == 49 && self.cfg.flavour == Flavour::Ardupilot {
                     // A fixed EKF origin (the world has no geodesy).
-                    let o =
-                        mav::GPS_GLOBAL_ORIGIN_DATA { latitude: 473_977_000, longitude: 85_456_000, altitude: 488_000 };
+                    let o = mav::GPS_GLOBAL_ORIGIN_DATA { latitude, longitude, altitude };
                     self.send(&mav::MavMessage::GPS_GLOBAL_ORIGIN(o));
+                }
+                if c.param1 as u32 == 242 {
+                    // Home: the local origin, on the ground under the map origin.
+                    self.send(&mav::MavMessage::HOME_POSITION(mav::HOME_POSITION_DATA {
+                        latitude,
+                        longitude,
+                        altitude,
+                        q: [1.0, 0.0, 0.0, 0.0],
+                        ..Default::default()
+                    }));
                 }
             }
             cmd if cmd == ANNOUNCE_COMMAND => self.on_announce(c),
@@ -1198,20 +1342,27 @@ impl Sitl<'_> {
                         }
                     }
                 }
-                (_, Mode::Land) => self.land_tick(),
+                (_, Mode::Land) | (_, Mode::Loiter) => self.land_tick(),
                 _ => {}
             }
         }
         if self.phase == Phase::Acting {
             self.act();
         }
-        // Telemetry every sub-step (50 Hz), heartbeat and time at 1 Hz.
+        // Telemetry every sub-step (50 Hz), heartbeat, time and health at 1 Hz.
         self.send_state();
         if self.last_hb_ms.is_none_or(|t| self.now_ms >= t + 1000) {
             self.last_hb_ms = Some(self.now_ms);
             self.send_heartbeat();
             let t = self.boot_ms();
             self.send(&mav::MavMessage::SYSTEM_TIME(mav::SYSTEM_TIME_DATA { time_unix_usec: 0, time_boot_ms: t }));
+            self.send_health();
+        }
+        if let Some((due, text)) = self.pending_text {
+            if self.now_ms >= due {
+                self.pending_text = None;
+                self.status_text(mav::MavSeverity::MAV_SEVERITY_CRITICAL, text);
+            }
         }
         // The camera at its rate when time is not locked to the decisions.
         if let Speed::Factor(_) = self.cfg.speed {

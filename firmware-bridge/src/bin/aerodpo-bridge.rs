@@ -46,9 +46,15 @@ enum Cmd {
     Takeoff {
         #[command(flatten)]
         link: LinkArgs,
-        /// Take-off altitude above the local origin, m (default: the config's `takeoff_altitude_m`).
+        /// Take-off height above home, m (the autopilot's take-off reference; above the EKF
+        /// origin where it reports no home). Default: the config's `takeoff_altitude_m`.
         #[arg(long)]
         alt: Option<f32>,
+        /// First wait until the autopilot reports it can arm (position estimate, pre-arm
+        /// checks), with progress, for at most TIMEOUT seconds (default 120); otherwise
+        /// name what it still lacks.
+        #[arg(long, value_name = "TIMEOUT", num_args = 0..=1, default_missing_value = "120")]
+        wait_ready: Option<f64>,
         /// Seconds to keep holding with the stream before handing over to the autopilot's hold and exiting.
         #[arg(long, default_value_t = 5.0)]
         hold_for: f64,
@@ -85,10 +91,15 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Switch the autopilot to its own hold mode (PX4 AUTO.LOITER, ArduPilot LOITER).
+    /// Hold where the vehicle is, whatever the sticks say: ArduPilot GUIDED with a position
+    /// target at the current position (config `hold = "autopilot"`: BRAKE), PX4 AUTO.LOITER.
+    /// Never ArduPilot LOITER, whose climb follows the throttle stick.
     Hold {
         #[command(flatten)]
         link: LinkArgs,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
     },
     /// Land where the vehicle is (PX4 AUTO.LAND, ArduPilot LAND).
     Land {
@@ -225,17 +236,71 @@ fn main() -> std::process::ExitCode {
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("aerodpo-bridge: {e:#}");
+            eprintln!("aerodpo-bridge: {}", error_chain(&e));
             std::process::ExitCode::FAILURE
         }
     }
 }
 
+/// The error and its causes as one line, each text once: an error whose message already
+/// quotes its cause (`take-off: arming: …`) does not repeat it.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
+/// Prints what the bridge decided about the EKF origin, if it is worth saying.
+fn report_origin(outcome: &aerodpo_bridge::OriginOutcome) {
+    if let aerodpo_bridge::OriginOutcome::KeptAutopilot { current, requested } = outcome {
+        eprintln!(
+            "note: the autopilot already has an EKF origin ({:.7}, {:.7}, {:.1} m) and ignores SET_GPS_GLOBAL_ORIGIN; \
+             --origin {:.7},{:.7},{:.1} is not used",
+            current.lat_deg, current.lon_deg, current.alt_m, requested.lat_deg, requested.lon_deg, requested.alt_m
+        );
+    }
+}
+
+/// Waits until the autopilot can arm, showing what it still lacks.
+fn wait_ready(bridge: &Bridge, timeout_s: f64) -> Result<()> {
+    if !(timeout_s.is_finite() && timeout_s > 0.0) {
+        bail!("--wait-ready needs a positive number of seconds, got {timeout_s}");
+    }
+    let pb = indicatif::ProgressBar::new_spinner();
+    pb.enable_steady_tick(Duration::from_millis(200));
+    pb.set_message("waiting for the autopilot to be ready to arm");
+    let r = bridge.wait_ready(Duration::from_secs_f64(timeout_s), |r| {
+        let missing = r.missing();
+        if missing.is_empty() {
+            pb.set_message("ready to arm");
+        } else {
+            pb.set_message(format!("waiting: {}", missing.join("; ")));
+        }
+    });
+    pb.finish_and_clear();
+    let r = r?;
+    eprintln!("ready to arm (EKF flags {:#06x})", r.ekf_flags.unwrap_or(0));
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Probe { link, duration, json } => probe(&link, duration, json),
-        Cmd::Takeoff { link, alt, hold_for, json } => {
+        Cmd::Takeoff { link, alt, wait_ready: ready, hold_for, json } => {
             let bridge = link.connect()?;
+            if let Some(t) = ready {
+                wait_ready(&bridge, t)?;
+            }
+            report_origin(&bridge.ensure_origin()?);
             let stream = bridge.launch(alt)?;
             hold_then_hand_over(&bridge, &stream, hold_for)?;
             report_state(&bridge, json, "took off")
@@ -270,10 +335,24 @@ fn run(cli: Cli) -> Result<()> {
             hold_then_hand_over(&bridge, &stream, hold_for)?;
             report_state(&bridge, json, "reached")
         }
-        Cmd::Hold { link } => {
+        Cmd::Hold { link, json } => {
             let bridge = link.connect()?;
-            bridge.set_mode(FlightMode::Hold)?;
-            eprintln!("holding ({})", bridge.state().mode_label.unwrap_or_default());
+            let how = bridge.hold()?;
+            let s = bridge.state();
+            let mode = s.mode_label.clone().unwrap_or_default();
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({ "hold": how, "mode": mode, "position": s.position, "height_m": s.height_m() })
+                );
+            } else {
+                let what = match how {
+                    aerodpo_bridge::HoldHow::Stream => "the setpoint stream holds the current position",
+                    aerodpo_bridge::HoldHow::PositionTarget => "a position target at the current position",
+                    aerodpo_bridge::HoldHow::AutopilotMode => "the autopilot's own hold",
+                };
+                eprintln!("holding in {mode}: {what} (height {:.2} m)", s.height_m().unwrap_or(f32::NAN));
+            }
             Ok(())
         }
         Cmd::Land { link, wait, timeout } => {
@@ -334,10 +413,24 @@ fn probe(link: &LinkArgs, duration: f64, json: bool) -> Result<()> {
     }
     pb.finish_and_clear();
     let s = bridge.state();
-    let rates: serde_json::Map<String, serde_json::Value> = bridge
-        .message_counts()
+    let counts = bridge.message_counts();
+    // A rate needs a stream: one-off and event messages (COMMAND_ACK, GPS_GLOBAL_ORIGIN, …)
+    // are reported as seen, with when.
+    let rates: serde_json::Map<String, serde_json::Value> = counts
         .values()
-        .map(|c| (c.name.to_string(), serde_json::json!((c.rate_hz() * 100.0).round() / 100.0)))
+        .filter_map(|c| c.rate_hz().map(|r| (c.name.to_string(), serde_json::json!((r * 100.0).round() / 100.0))))
+        .collect();
+    let t0 = counts.values().map(|c| c.first_s).fold(f64::INFINITY, f64::min);
+    let seen: serde_json::Map<String, serde_json::Value> = counts
+        .values()
+        .filter(|c| c.rate_hz().is_none())
+        .map(|c| {
+            let r3 = |x: f64| ((x - t0) * 1000.0).round() / 1000.0;
+            (
+                c.name.to_string(),
+                serde_json::json!({ "count": c.count, "first_s": r3(c.first_s), "last_s": r3(c.last_s) }),
+            )
+        })
         .collect();
     let (sys, comp) = bridge.target();
     let out = serde_json::json!({
@@ -358,6 +451,11 @@ fn probe(link: &LinkArgs, duration: f64, json: bool) -> Result<()> {
         "ekf_origin": s.ekf_origin,
         "status_texts": s.status_texts,
         "message_rates_hz": rates,
+        "messages_seen": seen,
+        "home": s.home,
+        "height_m": s.height_m(),
+        "ekf_flags": s.ekf_flags,
+        "readiness": aerodpo_bridge::Readiness::of(&s),
         "bad_frames": bridge.bad_frames(),
         "fc_lost": bridge.fc_lost(),
         "listened_s": duration,
@@ -371,6 +469,12 @@ fn probe(link: &LinkArgs, duration: f64, json: bool) -> Result<()> {
         println!("attitude    {:?}", s.attitude);
         for (name, r) in out["message_rates_hz"].as_object().into_iter().flatten() {
             println!("  {name:<28} {r} Hz");
+        }
+        for (name, v) in out["messages_seen"].as_object().into_iter().flatten() {
+            match v["count"].as_u64() {
+                Some(1) => println!("  {name:<28} seen once at {} s", v["first_s"]),
+                n => println!("  {name:<28} seen {} times, {}–{} s", n.unwrap_or(0), v["first_s"], v["last_s"]),
+            }
         }
     }
     Ok(())

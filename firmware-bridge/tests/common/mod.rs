@@ -34,21 +34,24 @@ pub fn python() -> PathBuf {
     );
 }
 
-/// A running emulator.
-pub struct Emu {
+/// A Python peer speaking one JSON object per line on stdin/stdout.
+pub struct JsonPeer {
     child: Child,
     stdin: ChildStdin,
     lines: Receiver<String>,
-    /// The loopback port it listens on.
-    pub port: u16,
-    /// The pseudo-terminal standing in for a UART (`--transport serial`).
-    pub device: Option<String>,
+    what: &'static str,
 }
 
-impl Emu {
-    /// Starts `fc_emulator.py` with `args` and waits (≤ 20 s) for its port.
-    pub fn spawn(args: &[&str]) -> Emu {
-        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fc_emulator.py");
+impl JsonPeer {
+    /// Starts `tests/<script>` with `args`; returns it and its first line as JSON (waiting
+    /// up to `first_within`).
+    pub fn spawn(
+        what: &'static str,
+        script: &str,
+        args: &[&str],
+        first_within: Duration,
+    ) -> (JsonPeer, serde_json::Value) {
+        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests").join(script);
         let mut child = Command::new(python())
             .arg("-u")
             .arg(&script)
@@ -57,7 +60,7 @@ impl Emu {
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
-            .expect("start the emulator");
+            .unwrap_or_else(|e| panic!("start the {what} {}: {e}", script.display()));
         let stdin = child.stdin.take().expect("stdin");
         let stdout = child.stdout.take().expect("stdout");
         let (tx, rx) = std::sync::mpsc::channel();
@@ -69,12 +72,11 @@ impl Emu {
                 }
             }
         });
-        let mut emu = Emu { child, stdin, lines: rx, port: 0, device: None };
-        let first = emu.line(Duration::from_secs(20)).expect("emulator printed no port within 20 s");
-        let v: serde_json::Value = serde_json::from_str(&first).expect("port line is JSON");
-        emu.port = v["port"].as_u64().expect("port") as u16;
-        emu.device = v["device"].as_str().map(str::to_string);
-        emu
+        let peer = JsonPeer { child, stdin, lines: rx, what };
+        let first =
+            peer.line(first_within).unwrap_or_else(|| panic!("the {what} printed nothing within {first_within:?}"));
+        let v = serde_json::from_str(&first).unwrap_or_else(|e| panic!("the {what}'s first line {first:?}: {e}"));
+        (peer, v)
     }
 
     fn line(&self, timeout: Duration) -> Option<String> {
@@ -86,7 +88,7 @@ impl Emu {
 
     /// Sends one command line.
     pub fn send(&mut self, cmd: &str) {
-        writeln!(self.stdin, "{cmd}").expect("write to emulator");
+        writeln!(self.stdin, "{cmd}").unwrap_or_else(|e| panic!("write to the {}: {e}", self.what));
         self.stdin.flush().expect("flush");
     }
 
@@ -103,21 +105,11 @@ impl Emu {
                 }
             }
         }
-        panic!("no report from the emulator within 10 s");
-    }
-
-    /// `udpout:` / `tcpout:` address of the emulator for the bridge.
-    pub fn udp(&self) -> String {
-        format!("udpout:127.0.0.1:{}", self.port)
-    }
-
-    /// `tcpout:` address.
-    pub fn tcp(&self) -> String {
-        format!("tcpout:127.0.0.1:{}", self.port)
+        panic!("no report from the {} within 10 s", self.what);
     }
 }
 
-impl Drop for Emu {
+impl Drop for JsonPeer {
     fn drop(&mut self) {
         let _ = writeln!(self.stdin, "quit");
         let deadline = Instant::now() + Duration::from_secs(2);
@@ -129,6 +121,44 @@ impl Drop for Emu {
         }
         let _ = self.child.kill();
         let _ = self.child.wait();
+    }
+}
+
+/// A running flight-controller emulator (`tests/fc_emulator.py`).
+pub struct Emu {
+    peer: JsonPeer,
+    /// The loopback port it listens on.
+    pub port: u16,
+    /// The pseudo-terminal standing in for a UART (`--transport serial`).
+    pub device: Option<String>,
+}
+
+impl Emu {
+    /// Starts `fc_emulator.py` with `args` and waits (≤ 20 s) for its port.
+    pub fn spawn(args: &[&str]) -> Emu {
+        let (peer, v) = JsonPeer::spawn("emulator", "fc_emulator.py", args, Duration::from_secs(20));
+        let port = v["port"].as_u64().expect("port") as u16;
+        Emu { peer, port, device: v["device"].as_str().map(str::to_string) }
+    }
+
+    /// Sends one command line.
+    pub fn send(&mut self, cmd: &str) {
+        self.peer.send(cmd)
+    }
+
+    /// Asks for and returns the report (≤ 10 s).
+    pub fn report(&mut self) -> serde_json::Value {
+        self.peer.report()
+    }
+
+    /// `udpout:` / `tcpout:` address of the emulator for the bridge.
+    pub fn udp(&self) -> String {
+        format!("udpout:127.0.0.1:{}", self.port)
+    }
+
+    /// `tcpout:` address.
+    pub fn tcp(&self) -> String {
+        format!("tcpout:127.0.0.1:{}", self.port)
     }
 }
 

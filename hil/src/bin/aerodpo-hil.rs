@@ -92,6 +92,13 @@ struct SitlArgs {
     /// Give up after this many wall seconds.
     #[arg(long, default_value_t = 900)]
     wall_limit_s: u64,
+    /// ArduPilot flavour: the RC throttle stick, µs (1000 as SITL feeds it: LOITER sinks;
+    /// 1500 centres it).
+    #[arg(long, default_value_t = 1000.0)]
+    rc_throttle_us: f32,
+    /// Simulated seconds until the EKF has a position estimate; arming is refused before.
+    #[arg(long, default_value_t = 0.0)]
+    position_after_s: f64,
     /// Write the episode record (result, trajectory, events, measurements) as JSON here.
     #[arg(long)]
     result: Option<PathBuf>,
@@ -238,6 +245,12 @@ fn sitl(a: SitlArgs) -> Result<()> {
     if !(a.lockstep_timeout_s > 0.0 && a.lockstep_timeout_s.is_finite()) {
         bail!("--lockstep-timeout-s must be positive");
     }
+    if !(800.0..=2200.0).contains(&a.rc_throttle_us) {
+        bail!("--rc-throttle-us {} is outside 800..=2200 µs", a.rc_throttle_us);
+    }
+    if !(a.position_after_s >= 0.0 && a.position_after_s.is_finite()) {
+        bail!("--position-after-s must be a finite number of seconds >= 0");
+    }
     let cfg = SitlConfig {
         split: parse_split(&a.split)?,
         route: a.route,
@@ -260,6 +273,8 @@ fn sitl(a: SitlArgs) -> Result<()> {
         ),
         result: a.result,
         progress: a.progress,
+        rc_throttle_us: a.rc_throttle_us,
+        position_after_s: a.position_after_s,
     };
     let stop = AtomicBool::new(false);
     let rec = aerodpo_hil::run_sitl(&cfg, &stop)?;
@@ -282,6 +297,12 @@ fn run(a: RunArgs) -> Result<()> {
     }
     if !(a.lockstep_timeout_s > 0.0 && a.lockstep_timeout_s.is_finite()) {
         bail!("--lockstep-timeout-s must be positive");
+    }
+    if !(800.0..=2200.0).contains(&a.rc_throttle_us) {
+        bail!("--rc-throttle-us {} is outside 800..=2200 µs", a.rc_throttle_us);
+    }
+    if !(a.position_after_s >= 0.0 && a.position_after_s.is_finite()) {
+        bail!("--position-after-s must be a finite number of seconds >= 0");
     }
     let split = parse_split(&a.split)?;
     let exe = std::env::current_exe().context("locating this binary")?;
