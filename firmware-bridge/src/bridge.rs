@@ -383,7 +383,11 @@ impl Bridge {
     }
 
     fn command_message(&self, command: mav::MavCmd, p: [f32; 7], confirmation: u8) -> mav::MavMessage {
-        let (ts, tc) = self.shared.target;
+        self.command_message_to(self.shared.target.1, command, p, confirmation)
+    }
+
+    fn command_message_to(&self, tc: u8, command: mav::MavCmd, p: [f32; 7], confirmation: u8) -> mav::MavMessage {
+        let ts = self.shared.target.0;
         mav::MavMessage::COMMAND_LONG(mav::COMMAND_LONG_DATA {
             param1: p[0],
             param2: p[1],
@@ -403,13 +407,24 @@ impl Bridge {
     /// up to `command_retries` more times (with `confirmation` counting up), a final refusal
     /// (`DENIED`, `UNSUPPORTED`, `FAILED`, …) is returned at once.
     pub fn command(&self, command: mav::MavCmd, params: [f32; 7]) -> Result<CommandReport, CommandError> {
+        self.command_to(self.shared.target.1, command, params)
+    }
+
+    /// [`Bridge::command`] addressed to another component of the vehicle's system (a camera,
+    /// a payload: the autopilot routes it there and the answer back).
+    pub fn command_to(
+        &self,
+        component: u8,
+        command: mav::MavCmd,
+        params: [f32; 7],
+    ) -> Result<CommandReport, CommandError> {
         let cfg = &self.shared.config;
         let timeout = BridgeConfig::secs(cfg.command_timeout_s);
         let attempts_max = cfg.command_retries + 1;
         let mut last_result = None;
         for attempt in 1..=attempts_max {
             let seq0 = self.shared.tel().ack_seq();
-            let msg = self.command_message(command, params, (attempt - 1).min(255) as u8);
+            let msg = self.command_message_to(component, command, params, (attempt - 1).min(255) as u8);
             self.shared.link.send(&msg).map_err(|e| CommandError::Send { command, reason: e.to_string() })?;
             let deadline = self.shared.clock.now() + timeout;
             let ack = self.shared.wait_for(deadline, |t| t.acks_after(seq0, command).last().copied());

@@ -102,6 +102,32 @@ const APM_LAND: u32 = 9;
 const APM_POSHOLD: u32 = 16;
 const APM_BRAKE: u32 = 17;
 
+/// ArduCopter's name of a mode number the bridge does not fly (`ArduCopter/mode.h`).
+pub fn ardupilot_mode_name(raw: u32) -> Option<&'static str> {
+    Some(match raw {
+        0 => "STABILIZE",
+        1 => "ACRO",
+        2 => "ALT_HOLD",
+        3 => "AUTO",
+        7 => "CIRCLE",
+        11 => "DRIFT",
+        13 => "SPORT",
+        14 => "FLIP",
+        15 => "AUTOTUNE",
+        18 => "THROW",
+        19 => "AVOID_ADSB",
+        20 => "GUIDED_NOGPS",
+        21 => "SMART_RTL",
+        22 => "FLOWHOLD",
+        23 => "FOLLOW",
+        24 => "ZIGZAG",
+        25 => "SYSTEMID",
+        26 => "AUTOROTATE",
+        27 => "AUTO_RTL",
+        _ => return None,
+    })
+}
+
 /// PX4 `custom_mode` from main and sub mode.
 pub const fn px4_custom_mode(main: u32, sub: u32) -> u32 {
     (main << 16) | (sub << 24)
@@ -190,6 +216,10 @@ impl FlightMode {
             (Autopilot::ArduPilot, FlightMode::Takeoff) => "TAKEOFF".into(),
             (Autopilot::ArduPilot, FlightMode::ReturnToLaunch) => "RTL".into(),
             (Autopilot::ArduPilot, FlightMode::Position) => "POSHOLD".into(),
+            (Autopilot::ArduPilot, FlightMode::Other(raw)) => match ardupilot_mode_name(raw) {
+                Some(n) => n.into(),
+                None => format!("custom({raw:#x})"),
+            },
             (_, FlightMode::Other(raw)) => format!("custom({raw:#x})"),
         }
     }
@@ -229,6 +259,9 @@ mod tests {
         // PX4's AUTO.LOITER holds altitude without sticks; PX4 has no stick-climb loiter.
         assert_eq!(FlightMode::Hold.set_mode_params(Autopilot::Px4), Some([1.0, 4.0, 3.0]));
         assert_eq!(FlightMode::Loiter.custom_mode(Autopilot::Px4), None);
+        // Modes the bridge does not fly still read as ground stations show them.
+        assert_eq!(FlightMode::decode(Autopilot::ArduPilot, 0).label(Autopilot::ArduPilot), "STABILIZE");
+        assert_eq!(FlightMode::decode(Autopilot::ArduPilot, 99).label(Autopilot::ArduPilot), "custom(0x63)");
     }
 
     #[test]

@@ -64,6 +64,9 @@ pub(crate) struct Link {
     header: MavHeader,
 }
 
+/// Pause between `tcpout:` attempts while the peer refuses.
+const RETRY: Duration = Duration::from_millis(250);
+
 fn open_err(address: &LinkAddress) -> impl Fn(io::Error) -> LinkError + '_ {
     move |source| LinkError::Open { address: address.to_string(), source }
 }
@@ -115,7 +118,24 @@ impl Link {
                 udp_conn(sock, mavlink::UdpMode::Udpout).map_err(&err)?
             }
             LinkAddress::TcpOut(a) => {
-                let stream = TcpStream::connect_timeout(&resolve(a).map_err(&err)?, accept_timeout).map_err(&err)?;
+                // A flight controller still booting refuses connections (SITL listens a few
+                // seconds after it starts): retry until the connect timeout, then report the
+                // last refusal.
+                let peer = resolve(a).map_err(&err)?;
+                let start = Instant::now();
+                let stream = loop {
+                    let left = accept_timeout.saturating_sub(start.elapsed()).max(Duration::from_millis(10));
+                    match TcpStream::connect_timeout(&peer, left) {
+                        Ok(s) => break s,
+                        Err(e)
+                            if e.kind() == io::ErrorKind::ConnectionRefused
+                                && start.elapsed() + RETRY < accept_timeout =>
+                        {
+                            std::thread::sleep(RETRY);
+                        }
+                        Err(e) => return Err(err(e)),
+                    }
+                };
                 tcp_conn(stream).map_err(&err)?
             }
             LinkAddress::TcpIn(a) => {

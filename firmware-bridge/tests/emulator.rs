@@ -476,6 +476,18 @@ fn takeoff_ends_at_the_requested_height_above_home() {
     assert!((s.height_m().unwrap() - 6.0).abs() < 0.1, "{s:?}");
     assert_eq!(stream.status(), StreamStatus::Sending);
     no_violations(&r);
+    drop(stream);
+    drop(bridge);
+
+    // The CLI the same way: it hands over holding the requested height, not where the
+    // vehicle was when it came within tolerance.
+    let mut emu = Emu::spawn(&["--flavour", "ardupilot", "--gps", "--ground-z", "-0.6"]);
+    let s: serde_json::Value =
+        serde_json::from_str(&cli_ok(&["takeoff", &emu.udp(), "--alt", "6", "--hold-for", "1.5", "--json"])).unwrap();
+    assert!((s["height_m"].as_f64().unwrap() - 6.0).abs() < 0.1, "{s}");
+    std::thread::sleep(Duration::from_secs(1));
+    let r = emu.report();
+    assert!((height(&r) - 6.0).abs() < 0.1, "settled at {} m above home: {}", height(&r), r["vehicle"]);
 }
 
 #[test]

@@ -201,6 +201,20 @@ fn arducopter_sitl_probe_takeoff_goto_hold_velocity_loss_land() {
     assert!(v_kept > 1.0, "stopped before GUID_TIMEOUT: {v_kept} m/s");
     let v_after = between(t_loss + GUID_TIMEOUT_S + 2.5, t_loss + GUID_TIMEOUT_S + 4.0).map(speed).fold(0.0, f64::max);
     assert!(v_after < 0.3, "still moving after GUID_TIMEOUT: {v_after} m/s");
+    let hold_span = between(t0, t1).map(|s| (s[3] - h0).abs()).fold(0.0, f64::max);
+    eprintln!(
+        "observed: height after take-off {:.2} m; goto at ({:.2}, {:.2}); hold: {} samples within {:.2} m of {:.2} m; \
+         velocity {:.2} m/s before the loss, {:.2} m/s kept for GUID_TIMEOUT, {:.2} m/s after",
+        at_takeoff[3],
+        at_goto[4],
+        at_goto[5],
+        between(t0, t1).count(),
+        hold_span,
+        h0,
+        v_before,
+        v_kept,
+        v_after
+    );
     // Land: on the ground, disarmed.
     let last = all.last().unwrap();
     assert!(last[2] == 0.0 && last[3].abs() < 0.5, "after land {last:?}");

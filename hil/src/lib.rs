@@ -8,14 +8,20 @@
 //!   accelerated or lockstep time.
 //! * [`run`] — the orchestration of world + runtime as two processes per episode, with
 //!   process faults (kill, stall), per-episode logs, metrics and trajectory pictures.
+//! * [`camera`] — the world as the cameras of a real autopilot (ArduCopter SITL flies the
+//!   dynamics; the world renders and judges at the pose the autopilot reports).
 //! * [`faults`] — seeded frame and MAVLink faults inside the endpoint.
 #![warn(missing_docs)]
 
+pub mod camera;
 pub mod faults;
+pub mod real;
 pub mod run;
 pub mod sitl;
 
+pub use camera::{run_camera, CameraConfig, FrameMap, CAMERA_COMPONENT};
 pub use faults::Faults;
+pub use real::ArduCopterSitl;
 pub use run::{run_episodes, EpisodeRun, Measurements, RunConfig, RunError, RunReport};
 pub use sitl::{decision_for, run_sitl, Drive, Flavour, SitlConfig, SitlError, SitlRecord, Speed};
 

@@ -70,6 +70,9 @@ pub struct RunConfig {
     pub seed: u64,
     /// In lockstep, wall seconds of runtime silence after which the world's time runs at 1×.
     pub lockstep_timeout_s: f64,
+    /// Fly a real ArduCopter SITL instead of the world's own flight controller: the world
+    /// is its camera ([`crate::camera`]).
+    pub arducopter: Option<crate::real::ArduCopterSitl>,
 }
 
 /// One episode's summary.
@@ -167,24 +170,24 @@ pub enum RunError {
     NoResults(PathBuf),
 }
 
-fn io_err(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> RunError {
+pub(crate) fn io_err(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> RunError {
     let what = what.into();
     move |source| RunError::Io { what, source }
 }
 
 /// A child process killed (and reaped) when dropped.
-struct Reaped {
-    child: Option<Child>,
+pub(crate) struct Reaped {
+    pub(crate) child: Option<Child>,
 }
 
 impl Reaped {
-    fn pid(&self) -> Option<i32> {
+    pub(crate) fn pid(&self) -> Option<i32> {
         self.child.as_ref().map(|c| c.id() as i32)
     }
-    fn try_wait(&mut self) -> Option<std::process::ExitStatus> {
+    pub(crate) fn try_wait(&mut self) -> Option<std::process::ExitStatus> {
         self.child.as_mut().and_then(|c| c.try_wait().ok().flatten())
     }
-    fn wait_timeout(&mut self, d: Duration) -> Option<std::process::ExitStatus> {
+    pub(crate) fn wait_timeout(&mut self, d: Duration) -> Option<std::process::ExitStatus> {
         let t0 = Instant::now();
         loop {
             if let Some(s) = self.try_wait() {
@@ -196,7 +199,7 @@ impl Reaped {
             std::thread::sleep(Duration::from_millis(20));
         }
     }
-    fn kill(&mut self) -> Option<std::process::ExitStatus> {
+    pub(crate) fn kill(&mut self) -> Option<std::process::ExitStatus> {
         let c = self.child.as_mut()?;
         // SIGCONT first: a stopped process cannot die of SIGKILL until it runs... it can,
         // but be explicit so no stopped child is ever left behind.
@@ -235,18 +238,18 @@ fn toml_str(s: &str) -> String {
 }
 
 /// The world's own wall-clock limit inside an episode's: 10 s (or a quarter) earlier.
-fn world_wall_limit(episode: Duration) -> Duration {
+pub(crate) fn world_wall_limit(episode: Duration) -> Duration {
     episode.saturating_sub(Duration::from_secs(10)).max(episode * 3 / 4)
 }
 
 /// The fly.toml for one episode.
 #[allow(clippy::too_many_arguments)]
-fn fly_toml(
+pub(crate) fn fly_toml(
     model: &Path,
     threads: Option<u32>,
     service: &str,
     view: u32,
-    port: u16,
+    address: &str,
     flavour: Flavour,
     target: [f32; 3],
     description: &str,
@@ -264,13 +267,14 @@ fn fly_toml(
     let frame_ms = 1_000;
     format!(
         "[model]\ndir = {}\n{threads}decode = \"fast\"\n\n[camera]\nservice = {}\nview_size = {view}\ndepth = false\n\n\
-         [mavlink]\naddress = \"udpin:127.0.0.1:{port}\"\nautopilot = \"{ap}\"\nsetpoint_hz = 20.0\n\n\
+         [mavlink]\naddress = {}\nautopilot = \"{ap}\"\nsetpoint_hz = 20.0\n\n\
          [mission]\ntarget_ned = [{}, {}, {}]\ndescription = {}\n\n\
          [limits]\nclock = \"flight_controller\"\ndecision_timeout_ms = {decision_ms}\nstall_land_ms = {stall_land_ms}\n\
          frame_timeout_ms = {frame_ms}\nmax_missed_frames = 10\n\
          settle_timeout_ms = 30000\nmax_steps = 200\nmax_altitude_m = 1000.0\ngeofence_radius_m = 5000.0\n",
         toml_str(&model.display().to_string()),
         toml_str(service),
+        toml_str(address),
         target[0],
         target[1],
         target[2],
@@ -303,7 +307,10 @@ pub fn run_episodes(cfg: &RunConfig, mut progress: impl FnMut(u32, &EpisodeRun))
             route: route_id,
             what: e.to_string(),
         })?;
-        let run = run_one(cfg, &model, route_id, &route, &mut m)?;
+        let run = match &cfg.arducopter {
+            Some(ap) => crate::real::run_one(cfg, ap, &model, route_id, &route, &mut m)?,
+            None => run_one(cfg, &model, route_id, &route, &mut m)?,
+        };
         if let (Some(r), Some(dir)) = (run.result, &cfg.plot) {
             if let Some(traj) = &m.last_trajectory {
                 if let Err(e) = plot(&catalog, &route, traj, &r, dir) {
@@ -330,7 +337,7 @@ pub fn run_episodes(cfg: &RunConfig, mut progress: impl FnMut(u32, &EpisodeRun))
 }
 
 #[derive(Default)]
-struct Samples {
+pub(crate) struct Samples {
     world: Vec<f64>,
     wall: Vec<f64>,
     sim: Vec<f64>,
@@ -338,7 +345,7 @@ struct Samples {
     jit: Vec<f64>,
     intv: Vec<f64>,
     send_jit: Vec<f64>,
-    last_trajectory: Option<Vec<aerodpo_core::Pose>>,
+    pub(crate) last_trajectory: Option<Vec<aerodpo_core::Pose>>,
 }
 
 impl Samples {
@@ -381,7 +388,7 @@ fn run_one(
         cfg.threads,
         &service,
         cfg.view_size,
-        port,
+        &format!("udpin:127.0.0.1:{port}"),
         cfg.flavour,
         [t.north, t.east, t.down],
         &route.description,
@@ -508,6 +515,19 @@ fn run_one(
         }
     }
     sitl.kill();
+    Ok(collect(&dir, route_id, fly_status, notes, t0, m))
+}
+
+/// Reads the world's record and the runtime's log of one episode into its summary and the
+/// run's samples.
+pub(crate) fn collect(
+    dir: &Path,
+    route_id: u32,
+    fly_status: Option<std::process::ExitStatus>,
+    mut notes: Vec<String>,
+    t0: Instant,
+    m: &mut Samples,
+) -> EpisodeRun {
     let world: Option<serde_json::Value> =
         std::fs::read(dir.join("world.json")).ok().and_then(|b| serde_json::from_slice(&b).ok());
     let rt: Option<serde_json::Value> =
@@ -538,7 +558,7 @@ fn run_one(
     if world.is_none() {
         notes.push("the world wrote no record (see sitl.log)".into());
     }
-    Ok(EpisodeRun {
+    EpisodeRun {
         route: route_id,
         result,
         runtime_exit: fly_status.and_then(|s| s.code()),
@@ -547,9 +567,9 @@ fn run_one(
         final_state: world.as_ref().map(|w| w["final_state"].clone()),
         events,
         notes,
-        log_dir: dir,
+        log_dir: dir.to_path_buf(),
         wall_s: t0.elapsed().as_secs_f64(),
-    })
+    }
 }
 
 fn plot(

@@ -39,6 +39,10 @@ const SETTLE_YAW_RAD: f32 = 0.01;
 pub struct SinkOptions {
     /// Announce each primitive with [`ANNOUNCE_COMMAND`] and wait for its completion.
     pub announce: bool,
+    /// The component the announcement goes to: `None` the autopilot itself (a world that
+    /// is the flight controller); `Some(100)` a world that is the vehicle's camera behind a
+    /// real autopilot, which routes the command there.
+    pub announce_component: Option<u8>,
 }
 
 /// [`MotionSink`] + [`VehicleStateSource`] over a connected, launched bridge.
@@ -103,9 +107,10 @@ impl MotionSink for BridgeSink {
         *self.target.lock().unwrap_or_else(|p| p.into_inner()) = Some(*motion);
         self.stream.set_target(MotionTarget::Primitive(*motion));
         if self.opts.announce {
+            let component = self.opts.announce_component.unwrap_or(self.bridge.target().1);
             let r = self
                 .bridge
-                .command(ANNOUNCE_COMMAND, announce_params(motion))
+                .command_to(component, ANNOUNCE_COMMAND, announce_params(motion))
                 .map_err(|e| SinkError(format!("announcing the primitive: {e}")))?;
             if r.result == mav::MavResult::MAV_RESULT_ACCEPTED {
                 self.finished.store(true, Ordering::Release);
@@ -122,11 +127,11 @@ impl MotionSink for BridgeSink {
         }
         if let Some(mode) = s.mode.filter(|m| *m != FlightMode::External) {
             // The autopilot has taken over (a failsafe's hold or landing, an operator): a hold
-            // from here must not override it — a LOITER would abort a failsafe landing.
+            // from here must not override it — a mode switch would abort a failsafe landing.
             tracing::warn!(mode = %mode.label(self.bridge.autopilot()), "not holding: the vehicle is not under external control");
             return Ok(());
         }
-        self.bridge.hold().map_err(|e| SinkError(e.to_string()))
+        self.bridge.hold().map(|how| tracing::debug!(?how, "holding")).map_err(|e| SinkError(e.to_string()))
     }
 
     fn land(&self) -> Result<(), SinkError> {

@@ -538,6 +538,44 @@ impl Episode {
         Ok(None)
     }
 
+    /// Moves the vehicle to `pose` (with `velocity`) as an outside dynamics model reports it —
+    /// a real autopilot's estimate in hardware-in-the-loop — instead of integrating a
+    /// setpoint, and checks the swept body for contact exactly as [`Episode::substep`] does
+    /// (the episode then ends in a collision). Inside an action only, like `substep`.
+    pub fn follow(&mut self, pose: Pose, velocity: Ned) -> Result<Option<Contact>, StepError> {
+        if let Status::Ended(r) = self.s.status {
+            return Err(StepError::Ended(r));
+        }
+        let Some(active) = &mut self.s.active else {
+            return Err(StepError::Sequence("follow called without begin_action"));
+        };
+        if !(pose.position.is_finite() && pose.yaw_rad.is_finite() && velocity.is_finite()) {
+            return Err(StepError::Sequence("follow called with a pose or velocity that is not finite"));
+        }
+        active.substeps += 1;
+        self.s.substeps += 1;
+        let p0 = self.s.vehicle.p();
+        let p1 = to_v3(pose.position);
+        let mut next = VehicleState::at(pose);
+        next.vel = to_v3(velocity).into();
+        let contact = self.world.sweep(p0, p1, self.params.radius_m, &self.route.objects);
+        if let Some(c) = contact {
+            let at = p0 + (p1 - p0) * c.fraction;
+            self.s.path_length_m += (at - p0).length();
+            self.s.vehicle = VehicleState { pos: at.into(), vel: [0.0; 3], yaw_rad: next.yaw_rad };
+            self.s.contact = Some(c);
+            self.s.status = Status::Ended(EndReason::Collision);
+            return Ok(Some(c));
+        }
+        self.s.path_length_m += (p1 - p0).length();
+        self.s.vehicle = next;
+        let h = self.world.half_size() + OUT_OF_BOUNDS_MARGIN_M;
+        if p1.x.abs() > h || p1.y.abs() > h || p1.z > MAX_ALTITUDE_M {
+            self.s.status = Status::Ended(EndReason::OutOfBounds);
+        }
+        Ok(None)
+    }
+
     /// Ends the current action: counts the step and applies the termination rules.
     pub fn end_action(&mut self) -> Result<StepOutcome, StepError> {
         let Some(active) = self.s.active.take() else {

@@ -162,3 +162,47 @@ fn snapshots_survive_serialization() {
     ep.restore(&back).unwrap();
     assert_eq!(run(&mut ep, &ds[1..]), a);
 }
+
+#[test]
+fn following_an_outside_pose_stream_equals_integrating_it() {
+    // The poses a real autopilot would report (here: the world's own integration, sub-step
+    // by sub-step) drive a second episode through `follow`: the same path, steps, contact
+    // and result — collisions included.
+    let ds: Vec<Decision> = ["98 49 52", "98 49 49", "98 49 60", "98 49 49", "98 49 49", "98 49 49", "98 49 49"]
+        .iter()
+        .map(|s| s.parse().unwrap())
+        .collect();
+    for route in [4, 11] {
+        let mut a = episode(Split::Seen, route);
+        let mut b = episode(Split::Seen, route);
+        for d in &ds {
+            if a.is_done() {
+                break;
+            }
+            let pa = a.begin_action(d).unwrap();
+            let pb = b.begin_action(d).unwrap();
+            assert_eq!(pa, pb);
+            if let Some(prim) = pa {
+                let mut tr = PrimitiveTracker::new(prim);
+                let mut n = 0u32;
+                while !tr.done() && (n as f32) * a.params().dt_s < a.params().max_action_time_s && !a.is_done() {
+                    let sp = tr.setpoint(a.vehicle());
+                    let ca = a.substep(&sp).unwrap();
+                    // What the autopilot reports after the sub-step: where the integration
+                    // would have gone (the collision point is found again by the sweep).
+                    let cb = b.follow(a.vehicle().pose(), a.vehicle().velocity()).unwrap();
+                    assert_eq!(ca.map(|c| c.kind), cb.map(|c| c.kind), "route {route}");
+                    n += 1;
+                }
+            }
+            assert_eq!(a.end_action().unwrap().status, b.end_action().unwrap().status);
+        }
+        let (ra, rb) = (a.result(), b.result());
+        assert_eq!(ra.steps, rb.steps);
+        assert_eq!(ra.end, rb.end);
+        assert!((ra.path_length_m - rb.path_length_m).abs() < 1e-3, "{ra:?} {rb:?}");
+    }
+    // Misuse is an error, not a panic.
+    let mut c = episode(Split::Seen, 4);
+    assert!(c.follow(c.pose(), aerodpo_core::Ned::ZERO).is_err());
+}

@@ -370,11 +370,11 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
-/// Keeps the stream holding for `secs`, then hands over so that exiting does not trip the
+/// Keeps the stream on its target (the take-off height, the goto point: not wherever the
+/// vehicle happens to be) for `secs`, then hands over so that exiting does not trip the
 /// offboard-loss failsafe: PX4 switches to AUTO.LOITER; ArduPilot stays in GUIDED, which
 /// keeps holding its last position target without a stream.
 fn hold_then_hand_over(bridge: &Bridge, stream: &aerodpo_bridge::SetpointStreamer, secs: f64) -> Result<()> {
-    stream.hold();
     std::thread::sleep(Duration::from_secs_f64(secs.max(0.0)));
     if bridge.autopilot() == aerodpo_bridge::Autopilot::Px4 {
         bridge.set_mode(FlightMode::Hold)?;
@@ -386,13 +386,17 @@ fn hold_then_hand_over(bridge: &Bridge, stream: &aerodpo_bridge::SetpointStreame
 fn report_state(bridge: &Bridge, json: bool, what: &str) -> Result<()> {
     let s = bridge.state();
     if json {
-        println!("{}", serde_json::to_string(&s)?);
+        let mut v = serde_json::to_value(&s)?;
+        v["height_m"] = serde_json::json!(s.height_m());
+        println!("{v}");
     } else {
         println!(
-            "{what}: mode {} armed {} position {:?}",
-            s.mode_label.unwrap_or_default(),
+            "{what}: mode {} armed {} position {:?} height {:.2} m above {}",
+            s.mode_label.clone().unwrap_or_default(),
             s.armed,
-            s.position.unwrap_or_default()
+            s.position.unwrap_or_default(),
+            s.height_m().unwrap_or(f32::NAN),
+            if s.home.is_some() { "home" } else { "the EKF origin" }
         );
     }
     Ok(())

@@ -9,7 +9,7 @@ use aerodpo_hil::{run_episodes, Faults, RunConfig};
 use aerodpo_sim::Split;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
@@ -29,8 +29,40 @@ struct Cli {
 enum Cmd {
     /// Serve one route of the world as a MAVLink vehicle with a camera over iceoryx2.
     Sitl(SitlArgs),
-    /// Fly a model through HIL over routes of a split: world and runtime as two processes.
+    /// Fly a model through HIL over routes of a split: world and runtime as two processes
+    /// (with `--arducopter`: a real ArduCopter SITL flies, the world is its camera).
     Run(RunArgs),
+    /// Be the cameras of a real autopilot for one route: render and judge collisions at the
+    /// pose it reports (joins its second MAVLink port as component 100).
+    Camera(CameraArgs),
+}
+
+#[derive(Args)]
+struct CameraArgs {
+    /// Split: train, seen, unseen-object, unseen-map.
+    #[arg(long)]
+    split: String,
+    /// Route index within the split.
+    #[arg(long)]
+    route: u32,
+    /// The autopilot's second MAVLink port (ArduCopter SITL: SERIAL1, TCP 5762).
+    #[arg(long, default_value = "tcpout:127.0.0.1:5762")]
+    autopilot: String,
+    /// Camera view size in px.
+    #[arg(long, default_value_t = 96)]
+    view: u32,
+    /// iceoryx2 camera service.
+    #[arg(long, default_value = "aerodpo/camera/mosaic")]
+    service: String,
+    /// Give up after this many wall seconds.
+    #[arg(long, default_value_t = 900)]
+    wall_limit_s: u64,
+    /// Write the episode record as JSON here.
+    #[arg(long)]
+    result: Option<PathBuf>,
+    /// Print one JSON line per finished step on stdout.
+    #[arg(long)]
+    progress: bool,
 }
 
 #[derive(Args)]
@@ -181,6 +213,17 @@ struct RunArgs {
     /// runtime meets its own simulated-time deadlines and the vehicle's failsafes).
     #[arg(long, default_value_t = 5.0)]
     lockstep_timeout_s: f64,
+    /// Fly a real ArduCopter SITL (this binary, built from ArduPilot's source) instead of the
+    /// world's own flight controller; the world renders and judges at the pose it reports.
+    #[arg(long)]
+    arducopter: Option<PathBuf>,
+    /// ArduCopter's default parameters (default: Tools/autotest/default_params/copter.parm of
+    /// the source tree the binary was built in).
+    #[arg(long)]
+    arducopter_defaults: Option<PathBuf>,
+    /// SITL's speed-up with `--arducopter` (simulated seconds per wall second).
+    #[arg(long, default_value_t = 4.0)]
+    arducopter_speedup: f64,
     /// Print the full report as JSON on stdout (metrics under "report", as `aerodpo-sim fly --json`).
     #[arg(long)]
     json: bool,
@@ -204,6 +247,7 @@ fn main() -> ExitCode {
     let r = match cli.cmd {
         Cmd::Sitl(a) => sitl(a),
         Cmd::Run(a) => run(a),
+        Cmd::Camera(a) => camera(a),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,
@@ -298,12 +342,6 @@ fn run(a: RunArgs) -> Result<()> {
     if !(a.lockstep_timeout_s > 0.0 && a.lockstep_timeout_s.is_finite()) {
         bail!("--lockstep-timeout-s must be positive");
     }
-    if !(800.0..=2200.0).contains(&a.rc_throttle_us) {
-        bail!("--rc-throttle-us {} is outside 800..=2200 µs", a.rc_throttle_us);
-    }
-    if !(a.position_after_s >= 0.0 && a.position_after_s.is_finite()) {
-        bail!("--position-after-s must be a finite number of seconds >= 0");
-    }
     let split = parse_split(&a.split)?;
     let exe = std::env::current_exe().context("locating this binary")?;
     let dir = exe.parent().map(PathBuf::from).unwrap_or_default();
@@ -336,6 +374,27 @@ fn run(a: RunArgs) -> Result<()> {
         episode_timeout: Duration::from_secs(a.episode_timeout_s.max(10)),
         seed: a.faults.seed,
         lockstep_timeout_s: a.lockstep_timeout_s,
+        arducopter: match &a.arducopter {
+            Some(bin) => {
+                let defaults = a.arducopter_defaults.clone().unwrap_or_else(|| {
+                    bin.ancestors().nth(4).unwrap_or(Path::new("/")).join("Tools/autotest/default_params/copter.parm")
+                });
+                if !bin.is_file() {
+                    bail!("--arducopter {}: no such file", bin.display());
+                }
+                if !defaults.is_file() {
+                    bail!(
+                        "ArduCopter's default parameters {}: no such file (--arducopter-defaults)",
+                        defaults.display()
+                    );
+                }
+                if !(a.arducopter_speedup > 0.0 && a.arducopter_speedup <= 20.0) {
+                    bail!("--arducopter-speedup {} is outside (0, 20]", a.arducopter_speedup);
+                }
+                Some(aerodpo_hil::ArduCopterSitl { bin: bin.clone(), defaults, speedup: a.arducopter_speedup })
+            }
+            None => None,
+        },
     };
     let n = a.episodes.min(split.len().saturating_sub(a.first_route));
     let bar = indicatif::ProgressBar::new(n as u64);
@@ -359,14 +418,11 @@ fn run(a: RunArgs) -> Result<()> {
         return Ok(());
     }
     let r = &rep.report;
-    println!(
-        "{} on {} through HIL ({} episodes, speed {:?}): {}",
-        rep.model.display(),
-        split,
-        r.episodes,
-        rep.speed,
-        r.summary_line()
-    );
+    let how = match &cfg.arducopter {
+        Some(ap) => format!("a real ArduCopter SITL at {}x, the world as its camera", ap.speedup),
+        None => format!("speed {:?}", rep.speed),
+    };
+    println!("{} on {} through HIL ({} episodes, {how}): {}", rep.model.display(), split, r.episodes, r.summary_line());
     for e in &rep.episodes {
         let res = e.result.map(|r| format!("{:?} after {} steps, NE {:.1} m", r.end, r.steps, r.ne_m));
         println!(
@@ -391,5 +447,24 @@ fn run(a: RunArgs) -> Result<()> {
         m.frame_to_decision_ms.p99,
         m.setpoint_jitter_sim_ms.p99
     );
+    Ok(())
+}
+
+fn camera(a: CameraArgs) -> Result<()> {
+    if a.view == 0 || a.view > aerodpo_core::frame::MAX_VIEW_SIZE {
+        bail!("--view {} is outside 1..={}", a.view, aerodpo_core::frame::MAX_VIEW_SIZE);
+    }
+    let cfg = aerodpo_hil::CameraConfig {
+        split: parse_split(&a.split)?,
+        route: a.route,
+        autopilot: a.autopilot,
+        view_size: a.view,
+        camera_service: a.service,
+        wall_limit: Duration::from_secs(a.wall_limit_s),
+        result: a.result,
+        progress: a.progress,
+    };
+    let stop = AtomicBool::new(false);
+    aerodpo_hil::run_camera(&cfg, &stop)?;
     Ok(())
 }

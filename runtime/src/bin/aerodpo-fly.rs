@@ -110,11 +110,20 @@ struct RunArgs {
     /// vehicle to report it finished, so a simulated world steps exactly with the policy.
     #[arg(long)]
     announce: bool,
+    /// Announce to this component of the vehicle instead of the autopilot (implies
+    /// `--announce`): 100 for a world that is the camera behind a real autopilot.
+    #[arg(long, value_name = "COMPID")]
+    announce_to: Option<u8>,
+    /// Before launching, wait up to this many seconds for the autopilot to report it can
+    /// arm (a position estimate, pre-arm checks passing), as a real vehicle needs after boot.
+    #[arg(long, value_name = "SECONDS")]
+    wait_ready: Option<f64>,
     /// Write the flight log (every step, why it ended, frame counters, frame-to-decision
     /// latency, setpoint stream counters) as JSON to this file (written atomically).
     #[arg(long)]
     report: Option<PathBuf>,
-    /// Take-off altitude in m above the local origin; default: the altitude the vehicle is at.
+    /// Take-off height in m above home (the autopilot's take-off reference; above the local
+    /// origin where it reports no home); default: the height the vehicle is at.
     #[arg(long)]
     takeoff_alt: Option<f32>,
     /// Decisions on a grey mosaic right after loading, before connecting to the vehicle, so
@@ -277,9 +286,23 @@ fn run(args: RunArgs) -> Result<ExitCode> {
     };
     let bridge = Bridge::connect_with_clock(bcfg, clock.clone())
         .with_context(|| format!("connecting to the flight controller at {}", cfg.mavlink.address))?;
-    let here = bridge.wait_state(Duration::from_secs(5), |s| s.pose().is_some()).and_then(|s| s.altitude_m());
+    // The height the vehicle is at, in the take-off's own reference (above home).
+    let here = bridge.wait_state(Duration::from_secs(5), |s| s.pose().is_some()).and_then(|s| s.height_m());
+    if let Some(secs) = args.wait_ready {
+        if !(secs.is_finite() && secs > 0.0) {
+            anyhow::bail!("--wait-ready needs a positive number of seconds, got {secs}");
+        }
+        bridge
+            .wait_ready(
+                Duration::from_secs_f64(secs),
+                |r| tracing::info!(missing = ?r.missing(), "waiting to be ready"),
+            )
+            .context("waiting for the autopilot to be ready to arm")?;
+    }
     let stream = bridge.launch(args.takeoff_alt.or(here)).context("launch (stream, external mode, arm, take-off)")?;
-    let sink = BridgeSink::new(bridge, stream, SinkOptions { announce: args.announce });
+    let announce =
+        SinkOptions { announce: args.announce || args.announce_to.is_some(), announce_component: args.announce_to };
+    let sink = BridgeSink::new(bridge, stream, announce);
     let mut frames = TimedFrames { inner: frames, latency_ms: Vec::new() };
     let cancel = AtomicBool::new(false);
     let mut policy =
@@ -348,7 +371,7 @@ fn bridge_config(
     b.limits.min_altitude_m = 0.1;
     b.limits.geofence =
         Geofence::Cylinder { center_north_m: 0.0, center_east_m: 0.0, radius_m: cfg.limits.geofence_radius_m };
-    if args.announce {
+    if args.announce || args.announce_to.is_some() {
         // The announcement is answered when the primitive is finished (up to the world's
         // longest action); wait for that on the vehicle's clock.
         b.confirm_timeout_s = b.confirm_timeout_s.max(cfg.limits.settle_timeout_ms as f64 / 1e3 + 5.0);
