@@ -52,6 +52,9 @@ pub const TAKEOFF_TOLERANCE_M: f32 = 0.3;
 pub const TAKEOFF_STILL_MPS: f32 = 0.1;
 /// See [`TAKEOFF_TOLERANCE_M`].
 pub const TAKEOFF_DONE_FRACTION: f32 = 0.9;
+/// Armed and this high above home counts as flying: a take-off then goes to the height
+/// with a position target instead of `MAV_CMD_NAV_TAKEOFF`, m.
+pub const AIRBORNE_M: f32 = 1.0;
 
 /// How [`Bridge::hold`] held.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -780,6 +783,18 @@ impl Bridge {
                     return Err(TakeoffError::NotReady { mode: "OFFBOARD".into() });
                 }
                 s.set_target(MotionTarget::HoldAt(self.takeoff_pose(alt)));
+            }
+            Autopilot::ArduPilot if st.armed && st.height_m().is_some_and(|h| h > AIRBORNE_M) => {
+                // Already flying: ArduCopter refuses a take-off unless landed
+                // (`Mode::do_user_takeoff`), so go to the height with a position target.
+                let target = MotionTarget::HoldAt(self.takeoff_pose(alt));
+                match self.streamer() {
+                    Some(s) if s.status() != StreamStatus::Closed => {
+                        s.resume();
+                        s.set_target(target);
+                    }
+                    _ => self.start_streaming(self.shared.config.stream)?.set_target(target),
+                }
             }
             Autopilot::ArduPilot => {
                 if let Some(s) = self.streamer() {

@@ -4,7 +4,6 @@
 use crate::clock::Clock;
 use crate::config::{BridgeConfig, GeoPoint};
 use crate::link::{Link, Recv};
-use crate::streamer::StreamEvent;
 use crate::telemetry::{Telemetry, TelemetryEvent};
 use aerodpo_core::Pose;
 use mavlink::dialects::ardupilotmega as mav;
@@ -13,6 +12,21 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{SyncSender, TrySendError};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
+
+/// What the stream core noticed on a tick.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum StreamEvent {
+    /// No new decision within the decision timeout: now holding this pose.
+    DecisionTimeout {
+        /// The hold pose.
+        hold: Pose,
+    },
+    /// The flight controller's heartbeat was lost: the stream stopped.
+    StoppedFcLost,
+    /// The stream resumed (holding the current position).
+    Resumed,
+}
 
 /// Events queued for the user (bounded; when nobody reads, further events are dropped and
 /// counted, see [`Bridge::events_dropped`]).

@@ -20,20 +20,7 @@ use std::time::Duration;
 /// Send times kept for rate and jitter statistics.
 pub const SEND_HISTORY: usize = 4096;
 
-/// What the stream core noticed on a tick.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-#[serde(tag = "event", rename_all = "snake_case")]
-pub enum StreamEvent {
-    /// No new decision within the decision timeout: now holding this pose.
-    DecisionTimeout {
-        /// The hold pose.
-        hold: Pose,
-    },
-    /// The flight controller's heartbeat was lost: the stream stopped.
-    StoppedFcLost,
-    /// The stream resumed (holding the current position).
-    Resumed,
-}
+pub use crate::shared::StreamEvent;
 
 #[derive(Debug, Clone, Copy)]
 enum Active {

@@ -488,6 +488,14 @@ fn takeoff_ends_at_the_requested_height_above_home() {
     std::thread::sleep(Duration::from_secs(1));
     let r = emu.report();
     assert!((height(&r) - 6.0).abs() < 0.1, "settled at {} m above home: {}", height(&r), r["vehicle"]);
+    // Again while flying (ArduCopter refuses MAV_CMD_NAV_TAKEOFF unless landed): the bridge
+    // goes to the new height with a position target.
+    let s: serde_json::Value =
+        serde_json::from_str(&cli_ok(&["takeoff", &emu.udp(), "--alt", "8", "--hold-for", "1.5", "--json"])).unwrap();
+    assert!((s["height_m"].as_f64().unwrap() - 8.0).abs() < 0.1, "{s}");
+    let r = emu.report();
+    assert!(event_index(&r, "takeoff refused").is_none(), "{}", r["events"]);
+    no_violations(&r);
 }
 
 #[test]

@@ -397,6 +397,10 @@ class Emulator:
             if not (self.armed and self.mode == APM_GUIDED):
                 self.violations.append("takeoff when not armed in GUIDED")
                 return A.MAV_RESULT_FAILED
+            if self.pos[2] < self.home[2] - 0.2:
+                # Mode::do_user_takeoff refuses unless landed.
+                self.event("takeoff refused: flying")
+                return A.MAV_RESULT_FAILED
             self.takeoff_alt = m.param7  # above home
             self.event("takeoff %.1f" % m.param7)
             return A.MAV_RESULT_ACCEPTED

@@ -188,7 +188,7 @@ fn arducopter_sitl_probe_takeoff_goto_hold_velocity_loss_land() {
     assert!((at_goto[4] - 10.0).abs() < 0.8 && (at_goto[5] - 5.0).abs() < 0.8, "after goto {at_goto:?}");
     // Hold: every sample of the 10 s within 0.5 m of the height at the start, in GUIDED.
     let (t0, t1) = (mark(&r, "hold"), mark(&r, "hold_end"));
-    let h0 = between(t0 - 0.5, t0).last().expect("sample at hold")[3];
+    let h0 = between(t0 - 0.5, t0).next_back().expect("sample at hold")[3];
     for s in between(t0, t1) {
         assert!((s[3] - h0).abs() < 0.5, "hold lost height: {s:?} (from {h0})");
         assert_eq!(s[1], 4.0, "hold left GUIDED: {s:?}");

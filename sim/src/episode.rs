@@ -521,13 +521,20 @@ impl Episode {
         // distance query) the segment cannot touch anything: skip the shape cast there.
         let safe = (p0 - start).length() < free && (p1 - start).length() < free;
         let contact = if safe { None } else { self.world.sweep(p0, p1, self.params.radius_m, &self.route.objects) };
+        Ok(self.arrive(p0, next, contact))
+    }
+
+    /// The vehicle goes from `p0` to `next`, stopping at `contact` if there is one (the
+    /// episode then ends in a collision); the path grows and the bounds are checked.
+    fn arrive(&mut self, p0: V3, next: VehicleState, contact: Option<Contact>) -> Option<Contact> {
+        let p1 = next.p();
         if let Some(c) = contact {
             let at = p0 + (p1 - p0) * c.fraction;
             self.s.path_length_m += (at - p0).length();
             self.s.vehicle = VehicleState { pos: at.into(), vel: [0.0; 3], yaw_rad: next.yaw_rad };
             self.s.contact = Some(c);
             self.s.status = Status::Ended(EndReason::Collision);
-            return Ok(Some(c));
+            return Some(c);
         }
         self.s.path_length_m += (p1 - p0).length();
         self.s.vehicle = next;
@@ -535,7 +542,7 @@ impl Episode {
         if p1.x.abs() > h || p1.y.abs() > h || p1.z > MAX_ALTITUDE_M {
             self.s.status = Status::Ended(EndReason::OutOfBounds);
         }
-        Ok(None)
+        None
     }
 
     /// Moves the vehicle to `pose` (with `velocity`) as an outside dynamics model reports it —
@@ -559,21 +566,7 @@ impl Episode {
         let mut next = VehicleState::at(pose);
         next.vel = to_v3(velocity).into();
         let contact = self.world.sweep(p0, p1, self.params.radius_m, &self.route.objects);
-        if let Some(c) = contact {
-            let at = p0 + (p1 - p0) * c.fraction;
-            self.s.path_length_m += (at - p0).length();
-            self.s.vehicle = VehicleState { pos: at.into(), vel: [0.0; 3], yaw_rad: next.yaw_rad };
-            self.s.contact = Some(c);
-            self.s.status = Status::Ended(EndReason::Collision);
-            return Ok(Some(c));
-        }
-        self.s.path_length_m += (p1 - p0).length();
-        self.s.vehicle = next;
-        let h = self.world.half_size() + OUT_OF_BOUNDS_MARGIN_M;
-        if p1.x.abs() > h || p1.y.abs() > h || p1.z > MAX_ALTITUDE_M {
-            self.s.status = Status::Ended(EndReason::OutOfBounds);
-        }
-        Ok(None)
+        Ok(self.arrive(p0, next, contact))
     }
 
     /// Ends the current action: counts the step and applies the termination rules.

@@ -97,6 +97,7 @@ fn config(split: Split, episodes: u32, logs: &Path, kill_at: Option<u32>, faults
         // A loaded CI machine must not make a slow decision look like a dead runtime; the
         // kill test wants the failsafes soon.
         lockstep_timeout_s: if kill_at.is_some() || faults.2 > 0.0 { 2.0 } else { 30.0 },
+        arducopter: None,
     }
 }
 
