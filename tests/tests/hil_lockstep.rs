@@ -273,3 +273,32 @@ fn a_policy_stall_past_the_simulated_deadline_at_4x_holds_then_lands() {
     assert!(p["north"].as_f64().unwrap().abs() < 5000.0 && p["east"].as_f64().unwrap().abs() < 5000.0);
     let _ = std::fs::remove_dir_all(&logs);
 }
+
+#[test]
+fn real_arducopter_sitl_flies_a_seen_route_with_the_world_as_its_camera() {
+    // Opt-in: a real ArduCopter SITL flies the dynamics; the world renders and judges at
+    // the pose it reports (`aerodpo-hil run --arducopter`).
+    let Some(bin) = std::env::var_os("AERODPO_ARDUCOPTER_SITL").map(PathBuf::from) else {
+        eprintln!(
+            "skipped: AERODPO_ARDUCOPTER_SITL is not set (the path of an ArduCopter SITL binary built from \
+             ArduPilot's source; see firmware-bridge/README.md, \"Real autopilots\")"
+        );
+        return;
+    };
+    let defaults = std::env::var_os("AERODPO_ARDUCOPTER_DEFAULTS").map(PathBuf::from).unwrap_or_else(|| {
+        bin.ancestors().nth(4).unwrap_or(Path::new("/")).join("Tools/autotest/default_params/copter.parm")
+    });
+    let logs = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("hil-real-arducopter");
+    let _ = std::fs::remove_dir_all(&logs);
+    let mut cfg = config(Split::Seen, 1, &logs, None, (0.0, 0, 0.0));
+    cfg.model = workspace_root().join("models/aerodpo-tiny-sft");
+    cfg.episode_timeout = Duration::from_secs(600);
+    cfg.arducopter = Some(aerodpo_hil::ArduCopterSitl { bin, defaults, speedup: 4.0 });
+    let rep = run_episodes(&cfg, |_, _| {}).expect("HIL run against the real SITL");
+    let e = &rep.episodes[0];
+    let r = e.result.expect("the camera's record");
+    eprintln!("real ArduCopter SITL, seen 0: {:?} after {} steps, NE {:.1} m; {:?}", r.end, r.steps, r.ne_m, e.notes);
+    assert!(r.end.is_some() && r.steps > 0, "{e:?}");
+    assert!(rep.measurements.frame_to_decision_ms.n as u32 >= r.steps, "{:?}", rep.measurements);
+    assert!(r.path_length_m > 1.0, "the world followed the real vehicle: {r:?}");
+}
