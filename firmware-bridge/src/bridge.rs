@@ -661,7 +661,7 @@ impl Bridge {
             }
             (Some(current), Some(requested)) => OriginOutcome::KeptAutopilot { current, requested },
             (None, Some(requested)) => self.set_ekf_origin(requested)?,
-            (None, None) => return Err(OriginError::Missing),
+            (None, None) => return Err(OriginError::Missing { gps_fix_type: self.state().gps_fix_type }),
         };
         if let OriginOutcome::KeptAutopilot { current, requested } = outcome {
             tracing::warn!(
@@ -924,6 +924,18 @@ mod tests {
         send_sync::<Bridge>();
         send_sync::<SetpointStreamer>();
         send_sync::<BridgeEvent>();
+    }
+
+    #[test]
+    fn a_missing_origin_says_when_the_gps_will_bring_one() {
+        // A GPS without a 3D fix yet (booting SITL): the origin comes with the fix.
+        let e = OriginError::Missing { gps_fix_type: Some(1) }.to_string();
+        assert!(e.contains("ekf_origin") && e.contains("--wait-ready") && e.contains("fix type 1"), "{e}");
+        // No GPS at all (fix type 0), or none reported: only `ekf_origin` helps.
+        for fix in [Some(0), None, Some(3)] {
+            let e = OriginError::Missing { gps_fix_type: fix }.to_string();
+            assert!(e.contains("ekf_origin") && !e.contains("--wait-ready"), "{e}");
+        }
     }
 
     #[test]

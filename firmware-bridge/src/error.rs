@@ -168,9 +168,12 @@ pub enum OriginError {
         /// Attempts made.
         attempts: u32,
     },
-    /// ArduPilot reports no EKF origin (no GPS) and none is configured.
-    #[error("ArduPilot reports no EKF origin and none is configured (set `ekf_origin`): LOCAL_NED setpoints would be meaningless")]
-    Missing,
+    /// ArduPilot reports no EKF origin (no GPS, or no fix yet) and none is configured.
+    #[error("ArduPilot reports no EKF origin and none is configured (set `ekf_origin`): LOCAL_NED setpoints would be meaningless{}", gps_hint(*gps_fix_type))]
+    Missing {
+        /// GPS_RAW_INT fix type, if the autopilot reports a GPS.
+        gps_fix_type: Option<u8>,
+    },
 }
 
 /// Why [`crate::Bridge::hold`] could not hold.
@@ -207,6 +210,16 @@ pub enum ReadyError {
     /// ArduPilot: the EKF origin is missing or could not be set.
     #[error("waiting to be ready: {0}")]
     Origin(#[from] OriginError),
+}
+
+fn gps_hint(fix: Option<u8>) -> String {
+    match fix {
+        // 0 is `GPS_FIX_TYPE_NO_GPS`: a vehicle without GPS needs `ekf_origin`, nothing else.
+        Some(f) if (1..3).contains(&f) => format!(
+            "; its GPS has no 3D fix yet (fix type {f}): the origin comes with the fix (`takeoff --wait-ready` waits for it)"
+        ),
+        _ => String::new(),
+    }
 }
 
 /// Why the stream could not start.

@@ -149,7 +149,7 @@ fn ardupilot_without_gps_or_origin_is_refused_before_guided() {
     let mut emu = Emu::spawn(&["--flavour", "ardupilot"]);
     let bridge = Bridge::connect(cfg(&emu.udp())).expect("connect");
     let e = bridge.launch(Some(3.0)).unwrap_err();
-    assert!(matches!(e, TakeoffError::Engage(EngageError::Origin(OriginError::Missing))), "{e}");
+    assert!(matches!(e, TakeoffError::Engage(EngageError::Origin(OriginError::Missing { .. }))), "{e}");
     assert!(e.to_string().contains("ekf_origin"), "{e}");
     let r = emu.report();
     no_violations(&r);
