@@ -104,9 +104,11 @@ fn speed(s: &Vec<f64>) -> f64 {
 #[test]
 fn arducopter_sitl_probe_takeoff_goto_hold_velocity_loss_land() {
     let Some(bin) = std::env::var_os("AERODPO_ARDUCOPTER_SITL").map(PathBuf::from) else {
-        eprintln!(
-            "skipped: AERODPO_ARDUCOPTER_SITL is not set (the path of an ArduCopter SITL binary built from \
-             ArduPilot's source; see firmware-bridge/README.md, \"Real autopilots\")"
+        // Straight to the process's stderr, past the test harness's capture: a skip must show.
+        let _ = std::io::Write::write_all(
+            &mut std::io::stderr(),
+            b"skipped: AERODPO_ARDUCOPTER_SITL is not set (the path of an ArduCopter SITL binary built from \
+              ArduPilot's source; see firmware-bridge/README.md, \"Real autopilots\")\n",
         );
         return;
     };

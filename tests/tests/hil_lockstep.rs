@@ -279,9 +279,11 @@ fn real_arducopter_sitl_flies_a_seen_route_with_the_world_as_its_camera() {
     // Opt-in: a real ArduCopter SITL flies the dynamics; the world renders and judges at
     // the pose it reports (`aerodpo-hil run --arducopter`).
     let Some(bin) = std::env::var_os("AERODPO_ARDUCOPTER_SITL").map(PathBuf::from) else {
-        eprintln!(
-            "skipped: AERODPO_ARDUCOPTER_SITL is not set (the path of an ArduCopter SITL binary built from \
-             ArduPilot's source; see firmware-bridge/README.md, \"Real autopilots\")"
+        // Straight to the process's stderr, past the test harness's capture: a skip must show.
+        let _ = std::io::Write::write_all(
+            &mut std::io::stderr(),
+            b"skipped: AERODPO_ARDUCOPTER_SITL is not set (the path of an ArduCopter SITL binary built from \
+              ArduPilot's source; see firmware-bridge/README.md, \"Real autopilots\")\n",
         );
         return;
     };
