@@ -7,7 +7,7 @@ use crate::streamer::StreamStatus;
 use mavlink::dialects::ardupilotmega as mav;
 use std::time::Duration;
 
-/// Why [`Bridge::connect`] failed.
+/// Why [`crate::Bridge::connect`] failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ConnectError {
     /// The configuration is invalid.

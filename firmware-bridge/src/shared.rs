@@ -29,7 +29,7 @@ pub enum StreamEvent {
 }
 
 /// Events queued for the user (bounded; when nobody reads, further events are dropped and
-/// counted, see [`Bridge::events_dropped`]).
+/// counted, see [`crate::Bridge::events_dropped`]).
 pub const EVENT_QUEUE: usize = 1024;
 
 /// Something the bridge reports.
