@@ -1,5 +1,9 @@
 //! The [`Bridge`]: commands with bounded retries, mode switches, arming, readiness,
-//! take-off, hold and land, per autopilot flavour. The link threads and the state they
+//! take-off, hold and land, per autopilot flavour.
+//!
+//! Why one file of ~950 lines: every method here is one step of the flavours' command
+//! sequences (origin → mode → arm → take-off → hold → land) and they call each other; the
+//! link threads, the shared state and the errors already live in their own modules. The link threads and the state they
 //! share live in [`crate::shared`], the errors in [`crate::error`].
 //!
 //! Hold, per flavour (what [`Bridge::hold`] does, and why):
@@ -787,14 +791,7 @@ impl Bridge {
             Autopilot::ArduPilot if st.armed && st.height_m().is_some_and(|h| h > AIRBORNE_M) => {
                 // Already flying: ArduCopter refuses a take-off unless landed
                 // (`Mode::do_user_takeoff`), so go to the height with a position target.
-                let target = MotionTarget::HoldAt(self.takeoff_pose(alt));
-                match self.streamer() {
-                    Some(s) if s.status() != StreamStatus::Closed => {
-                        s.resume();
-                        s.set_target(target);
-                    }
-                    _ => self.start_streaming(self.shared.config.stream)?.set_target(target),
-                }
+                self.stream_to(MotionTarget::HoldAt(self.takeoff_pose(alt)))?;
             }
             Autopilot::ArduPilot => {
                 if let Some(s) = self.streamer() {
@@ -815,20 +812,25 @@ impl Bridge {
                 if done.is_none() {
                     return Err(not_reached(self));
                 }
-                let target = MotionTarget::HoldAt(self.takeoff_pose(alt));
-                match self.streamer() {
-                    Some(s) if s.status() != StreamStatus::Closed => {
-                        s.resume();
-                        s.set_target(target);
-                    }
-                    _ => self.start_streaming(self.shared.config.stream)?.set_target(target),
-                }
+                self.stream_to(MotionTarget::HoldAt(self.takeoff_pose(alt)))?;
             }
         }
         match self.wait_state(waited, near) {
             Some(_) => Ok(()),
             None => Err(not_reached(self)),
         }
+    }
+
+    /// Puts `target` on the stream: the running one (resumed if paused), else a new one.
+    fn stream_to(&self, target: MotionTarget) -> Result<(), StreamError> {
+        match self.streamer() {
+            Some(s) if s.status() != StreamStatus::Closed => {
+                s.resume();
+                s.set_target(target);
+            }
+            _ => self.start_streaming(self.shared.config.stream)?.set_target(target),
+        }
+        Ok(())
     }
 
     /// Sends one position + yaw target outside any stream (projected into the limits).

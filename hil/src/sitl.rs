@@ -1,6 +1,10 @@
 //! `aerodpo-hil sitl`: one route of the world behind a MAVLink endpoint with PX4-like
 //! (or ArduPilot-Copter-like) semantics, and its camera over iceoryx2.
 //!
+//! Why one file of ~1 600 lines: the endpoint's flight-controller state machine, its
+//! MAVLink I/O and its pacing are still one struct; splitting the state machine out as a
+//! pure, socket-free type is planned work (the "one inference layer" issue's item 5).
+//!
 //! * **Link.** HEARTBEAT with `custom_mode` (PX4 main/sub modes, ArduPilot plain numbers),
 //!   COMMAND_LONG for modes, arming, take-off, message intervals; SET_POSITION_TARGET_LOCAL_NED
 //!   in LOCAL_NED and BODY_NED honouring `type_mask` (other frames are dropped, as PX4 does);
