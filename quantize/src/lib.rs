@@ -17,11 +17,9 @@ pub mod report;
 use aerodpo_runtime::gguf::{GgufError, GgufHeader};
 use serde::Serialize;
 use std::collections::BTreeMap;
-use std::ffi::{c_char, c_void, CStr, CString};
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
-use std::sync::Mutex;
 
 /// A quantization target.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
@@ -102,16 +100,7 @@ pub fn parse_types(list: &str) -> Result<Vec<QuantType>, UnknownType> {
 
 /// The name of a ggml tensor type id, as llama.cpp spells it.
 pub fn ggml_type_name(id: u32) -> String {
-    // SAFETY: ggml_type_name returns a pointer to a static string for every id
-    // below GGML_TYPE_COUNT, and we check the bound first.
-    if id >= llama_cpp_sys_2::GGML_TYPE_COUNT {
-        return format!("type#{id}");
-    }
-    let p = unsafe { llama_cpp_sys_2::ggml_type_name(id) };
-    if p.is_null() {
-        return format!("type#{id}");
-    }
-    unsafe { CStr::from_ptr(p) }.to_string_lossy().into_owned()
+    aerodpo_runtime::infer::ggml_type_name(id)
 }
 
 /// Why a quantization failed.
@@ -227,26 +216,6 @@ impl QuantizeReport {
     }
 }
 
-/// Collected llama.cpp log text during one quantization. llama.cpp's log hook is
-/// process-global, so quantizations are serialised through this lock.
-static LOG: Mutex<Option<String>> = Mutex::new(None);
-static QUANTIZE_LOCK: Mutex<()> = Mutex::new(());
-
-unsafe extern "C" fn collect_log(_level: u32, text: *const c_char, _user: *mut c_void) {
-    if text.is_null() {
-        return;
-    }
-    // SAFETY: llama.cpp passes a NUL-terminated string valid for the call.
-    let t = unsafe { CStr::from_ptr(text) }.to_string_lossy();
-    if let Ok(mut g) = LOG.lock() {
-        if let Some(buf) = g.as_mut() {
-            buf.push_str(&t);
-        }
-    }
-}
-
-unsafe extern "C" fn silent_log(_level: u32, _text: *const c_char, _user: *mut c_void) {}
-
 /// Parses llama.cpp's fallback warnings:
 /// `warning: NAME - ncols N not divisible by B (required for type T) -> falling back to U`.
 fn parse_fallbacks(log: &str) -> Vec<Fallback> {
@@ -315,39 +284,20 @@ pub fn quantize_file(
         });
     }
     let tmp = temp_path_for(output);
-    let c_in = CString::new(input.as_os_str().as_encoded_bytes()).map_err(|_| QuantizeError::Output {
-        path: input.to_path_buf(),
-        source: std::io::Error::new(std::io::ErrorKind::InvalidInput, "path contains a NUL byte"),
-    })?;
-    let c_tmp = CString::new(tmp.as_os_str().as_encoded_bytes()).map_err(|_| QuantizeError::Output {
-        path: output.to_path_buf(),
-        source: std::io::Error::new(std::io::ErrorKind::InvalidInput, "path contains a NUL byte"),
-    })?;
     // Fail early, with the OS's words, when the directory is not writable.
     std::fs::File::create(&tmp).map_err(|e| QuantizeError::Output { path: tmp.clone(), source: e })?;
 
-    // llama.cpp has one process-wide log hook. The runtime's backend points it
-    // at `tracing` once, on first use; were that to happen while this call holds
-    // the hook (a policy loaded on another thread), the quantizer's fallback
-    // warnings would go there instead of into the report. Let it happen first.
-    let _ = aerodpo_runtime::llama::backend();
-    let (rc, log) = {
-        let _g = QUANTIZE_LOCK.lock().unwrap_or_else(|p| p.into_inner());
-        *LOG.lock().unwrap_or_else(|p| p.into_inner()) = Some(String::new());
-        // SAFETY: plain C calls; the params struct comes from llama.cpp's own
-        // defaults and the strings outlive the call. The log hook only appends
-        // to a mutex-guarded buffer.
-        let rc = unsafe {
-            llama_cpp_sys_2::llama_log_set(Some(collect_log), std::ptr::null_mut());
-            let mut p = llama_cpp_sys_2::llama_model_quantize_default_params();
-            p.ftype = ty.ftype();
-            p.nthread = threads as i32;
-            let rc = llama_cpp_sys_2::llama_model_quantize(c_in.as_ptr(), c_tmp.as_ptr(), &p);
-            llama_cpp_sys_2::llama_log_set(Some(silent_log), std::ptr::null_mut());
-            rc
-        };
-        let log = LOG.lock().unwrap_or_else(|p| p.into_inner()).take().unwrap_or_default();
-        (rc, log)
+    // llama.cpp has one process-wide log hook; the inference layer collects
+    // the call's log (where the fallbacks are reported) under a lock.
+    let (rc, log) = match aerodpo_runtime::infer::quantize_file(input, &tmp, ty.ftype(), threads as u32) {
+        Ok(r) => r,
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(QuantizeError::Output {
+                path: output.to_path_buf(),
+                source: std::io::Error::new(std::io::ErrorKind::InvalidInput, e.to_string()),
+            });
+        }
     };
     if rc != 0 {
         let _ = std::fs::remove_file(&tmp);

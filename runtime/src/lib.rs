@@ -2,6 +2,8 @@
 //!
 //! The onboard AeroDPO policy: what flies the drone.
 //!
+//! * [`infer`] — the one inference layer over llama.cpp ([`infer::Model`],
+//!   [`infer::Session`], [`infer::Sampler`]): every call into llama.cpp goes through it.
 //! * [`policy`] — the [`Policy`] trait (observation → [`aerodpo_core::Decision`] with per-stage timings).
 //! * [`llama`] — [`LlamaPolicy`]: text GGUF + optional LoRA adapter + mmproj through
 //!   llama.cpp's `mtmd`, the GGUF's chat template, greedy decoding under the action
@@ -23,9 +25,9 @@ pub mod bench;
 pub mod bridge_sink;
 pub mod config;
 pub mod decision_loop;
-mod engine;
 pub mod frames;
 pub mod gguf;
+pub mod infer;
 pub mod llama;
 pub mod model_dir;
 pub mod policy;

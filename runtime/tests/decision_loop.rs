@@ -14,7 +14,6 @@ use aerodpo_runtime::llama::{DecodeMode, LlamaConfig, LlamaPolicy};
 use aerodpo_runtime::policy::{Observation, Policy, PolicyOutput};
 use aerodpo_runtime::{run_episode, LoopLimits, Mission, MotionSink, SinkError, VehicleState, VehicleStateSource};
 use common::fixture_dir;
-use llama_cpp_2::token::LlamaToken;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
@@ -124,15 +123,15 @@ fn policy() -> LlamaPolicy {
 /// `b > 0`: favour ` LAND` (stop whenever the grammar allows it);
 /// `b < 0`: favour end of generation right after the bins (never stop by ` LAND`).
 fn bias_land(p: &mut LlamaPolicy, b: f32) {
-    let bias: Vec<(LlamaToken, f32)> = if b > 0.0 {
+    let bias: Vec<(i32, f32)> = if b > 0.0 {
         p.action_token_ids()
             .into_iter()
             .filter(|&t| String::from_utf8_lossy(&p.piece(t)).contains("LAND"))
             .map(|t| (t, b))
             .collect()
     } else {
-        let vocab = p.model().vocab();
-        p.model().tokens(true).filter(|(t, _)| vocab.is_eog(*t)).map(|(t, _)| (t, -b)).collect()
+        let model = p.model();
+        model.tokens(true).filter(|(t, _)| model.is_eog(*t)).map(|(t, _)| (t, -b)).collect()
     };
     assert!(!bias.is_empty());
     p.set_logit_bias(&bias).unwrap();

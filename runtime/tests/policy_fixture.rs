@@ -10,7 +10,6 @@ use aerodpo_runtime::llama::{CacheType, DecideError, DecodeMode, FlashAttention,
 use aerodpo_runtime::model_dir::ModelDirError;
 use aerodpo_runtime::policy::{Observation, ObservationError, Policy};
 use common::*;
-use llama_cpp_2::token::LlamaToken;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::HashSet;
@@ -92,14 +91,14 @@ fn fast_path_equals_plain_path_on_200_observations() {
         LlamaPolicy::load(&fixture_dir(), &LlamaConfig { merge_image_text: false, ..cfg(DecodeMode::Fast) }).unwrap();
     assert!(batched.batch_forced() && !single.batch_forced(), "CPU default: one call per token");
     assert!(drafted.merges_text_with_image() && !unmerged.merges_text_with_image());
-    let action_tokens: Vec<LlamaToken> = plain.action_token_ids();
+    let action_tokens: Vec<i32> = plain.action_token_ids();
     assert!(action_tokens.len() >= 11, "digits, space and LAND: {}", action_tokens.len());
     let mut rng = ChaCha8Rng::seed_from_u64(2024);
     let obs = synthetic_observations(5, 200, 96);
     let mut seen = HashSet::new();
     let (mut lands, mut partly, mut wholly, mut rejected) = (0, 0, 0, 0);
     for (i, o) in obs.iter().enumerate() {
-        let bias: Vec<(LlamaToken, f32)> = if i < 100 {
+        let bias: Vec<(i32, f32)> = if i < 100 {
             Vec::new()
         } else {
             action_tokens.iter().map(|&t| (t, rng.gen_range(-4.0..4.0f32))).collect()
@@ -379,7 +378,7 @@ fn automaton_admits_exactly_what_the_llama_grammar_admits() {
             let prefix = &text[..end];
             let auto = p.automaton_allowed(prefix).unwrap();
             let cand = p.canonical_candidates(prefix).unwrap();
-            let gram: Vec<LlamaToken> =
+            let gram: Vec<i32> =
                 p.grammar_allowed(&toks[..k]).unwrap().into_iter().filter(|t| cand.contains(t)).collect();
             assert_eq!(auto, gram, "after {prefix:?}");
             assert!(!gram.is_empty(), "after {prefix:?}");
@@ -407,7 +406,7 @@ fn automaton_admits_exactly_what_the_llama_grammar_admits() {
 #[test]
 fn canonical_spelling_is_the_tokenizers_on_every_bin_pair() {
     let p = load(DecodeMode::Fast);
-    let vocab = p.model().vocab();
+    let model = p.model().clone();
     let mut rng = ChaCha8Rng::seed_from_u64(77);
     let mut n = 0;
     for a in 0..99u8 {
@@ -417,7 +416,7 @@ fn canonical_spelling_is_the_tokenizers_on_every_bin_pair() {
             for bins in [(a, b, c), (c, a, b)] {
                 let d = Decision { bins: aerodpo_core::ActionBins::new(bins.0, bins.1, bins.2).unwrap(), land };
                 let text = d.to_string();
-                let want = vocab.tokenize(text.as_bytes(), false, false);
+                let want = model.tokenize(&text, false, false);
                 assert_eq!(p.canonical_spelling(&text).as_deref(), Some(&want[..]), "{text:?}");
                 n += 1;
             }
@@ -425,9 +424,9 @@ fn canonical_spelling_is_the_tokenizers_on_every_bin_pair() {
     }
     assert_eq!(n, 2 * 99 * 99);
     // The byte-fallback spellings exist in the vocabulary but are no candidates.
-    let all_spaces: Vec<LlamaToken> = p.model().tokens(true).filter(|(_, pc)| pc == b" ").map(|(t, _)| t).collect();
+    let all_spaces: Vec<i32> = p.model().tokens(true).filter(|(_, pc)| pc == b" ").map(|(t, _)| t).collect();
     assert!(all_spaces.len() >= 2, "the fixture has a second spelling of the space: {all_spaces:?}");
-    let canon: Vec<LlamaToken> = p.action_token_ids();
+    let canon: Vec<i32> = p.action_token_ids();
     assert_eq!(all_spaces.iter().filter(|t| canon.contains(t)).count(), 1);
 }
 

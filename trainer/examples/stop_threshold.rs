@@ -62,7 +62,7 @@ fn main() -> anyhow::Result<()> {
     let mut out = std::io::BufWriter::new(std::fs::File::create(&a[5])?);
     let mut pilot = aerodpo_trainer::eval::LlamaPilot::load(&dir, 96, 1)?;
     let tok = llama::Tokenizer::from_gguf(&dir.join(gguf::MODEL_FILE))?;
-    let runner = llama::Runner::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), 1)?;
+    let runner = llama::Gguf::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), 1)?;
     let mut session = runner.session(512)?;
     let stop_text = tok.tokenize("00 49 49", false);
     anyhow::ensure!(stop_text.len() == 8, "the stop bins are not one token per character: {stop_text:?}");

@@ -41,7 +41,7 @@ fn main() -> anyhow::Result<()> {
         .map_err(anyhow::Error::msg)?;
     let mut pilot = aerodpo_trainer::eval::LlamaPilot::load(&dir, 96, 1)?;
     let tok = llama::Tokenizer::from_gguf(&dir.join(gguf::MODEL_FILE))?;
-    let runner = llama::Runner::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), 1)?;
+    let runner = llama::Gguf::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), 1)?;
     let mut session = runner.session(512)?;
     let digits: Vec<u32> = (0..10).map(|k| tok.tokenize(&format!("{k}{k} 49 49"), false)[0]).collect();
     let cat = Catalog::new();

@@ -10,7 +10,7 @@
 
 use crate::decode::constrained_argmax;
 use crate::infer::{continuation_logits, prepare, relative_error, InferError};
-use crate::llama::{LlamaError, Observation, Session, Tokenizer};
+use crate::llama::{LlamaError, LlamaSession, Observation, Tokenizer};
 use crate::model::TinyVla;
 use candle_core::Device;
 use serde::Serialize;
@@ -68,7 +68,7 @@ impl ParityReport {
 pub fn run(
     model: &TinyVla,
     tok: &Tokenizer,
-    session: &mut Session<'_>,
+    session: &mut LlamaSession<'_>,
     observations: &[Observation],
     max_tokens: usize,
     dev: &Device,

@@ -4,7 +4,7 @@
 mod common;
 
 use aerodpo_core::{Decision, DirectionHint, UserTurn};
-use aerodpo_trainer::llama::{Runner, Tokenizer};
+use aerodpo_trainer::llama::{Gguf, Tokenizer};
 use aerodpo_trainer::{gguf, init, obs, vocab, ModelConfig};
 use candle_core::Device;
 
@@ -78,7 +78,7 @@ fn tokenizer_and_template_come_from_llama_cpp() {
 fn fixture_decodes_an_image_step_in_llama_cpp() {
     let dir = common::fixture_dir();
     let cfg = ModelConfig::from_file(&dir.join("config.toml")).unwrap();
-    let runner = Runner::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), common::TEST_THREADS).unwrap();
+    let runner = Gguf::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), common::TEST_THREADS).unwrap();
     let mut s = runner.session(cfg.text.context_length as u32).unwrap();
     let tok = Tokenizer::from_gguf(&dir.join(gguf::MODEL_FILE)).unwrap();
     for o in obs::observations(3, 3, cfg.mosaic.view_size) {

@@ -10,7 +10,7 @@
 mod common;
 
 use aerodpo_trainer::infer::greedy;
-use aerodpo_trainer::llama::{FlashAttn, Runner, SessionOptions, Tokenizer};
+use aerodpo_trainer::llama::{FlashAttention, Gguf, Numerics, Tokenizer};
 use aerodpo_trainer::{checkpoint, gguf, init, obs, parity, ModelConfig, MAX_ACTION_TOKENS};
 use candle_core::Device;
 
@@ -22,10 +22,10 @@ fn candle_matches_llama_cpp_on_200_observations() {
     // The fixture is `init --seed 0` (checked byte for byte in tests/fixture.rs).
     let vm = init::init(&cfg, 0, &dev).unwrap();
     let tok = Tokenizer::from_gguf(&dir.join(gguf::MODEL_FILE)).unwrap();
-    let runner = Runner::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), common::TEST_THREADS).unwrap();
+    let runner = Gguf::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), common::TEST_THREADS).unwrap();
     let observations = obs::observations(2024, 200, cfg.mosaic.view_size);
     // f32 attention (flash attention off): the parity configuration.
-    let opts = SessionOptions { flash_attn: FlashAttn::Off, ..Default::default() };
+    let opts = Numerics { flash_attn: FlashAttention::Off, ..Default::default() };
     let mut session = runner.session_with(cfg.text.context_length as u32, opts).unwrap();
     let r = parity::run(&vm.model, &tok, &mut session, &observations, MAX_ACTION_TOKENS, &dev, |_| {}).unwrap();
     eprintln!("parity (flash attention off): {}", serde_json::to_string(&r).unwrap());
@@ -85,9 +85,9 @@ fn a_stretched_fit_runs_in_llama_cpp_as_in_candle() {
     let h = aerodpo_runtime::gguf::GgufHeader::read(&mmproj).unwrap();
     assert_eq!(h.get_str(aerodpo_core::FIT_KEY), Some("stretch"));
     let tok = Tokenizer::from_gguf(&model).unwrap();
-    let runner = Runner::load(&model, &mmproj, common::TEST_THREADS).unwrap();
+    let runner = Gguf::load(&model, &mmproj, common::TEST_THREADS).unwrap();
     let observations = obs::observations(2025, 40, cfg.mosaic.view_size);
-    let opts = SessionOptions { flash_attn: FlashAttn::Off, ..Default::default() };
+    let opts = Numerics { flash_attn: FlashAttention::Off, ..Default::default() };
     let mut session = runner.session_with(cfg.text.context_length as u32, opts).unwrap();
     let r = parity::run(&vm.model, &tok, &mut session, &observations, MAX_ACTION_TOKENS, &dev, |_| {}).unwrap();
     eprintln!("parity, stretched fit: {}", serde_json::to_string(&r).unwrap());

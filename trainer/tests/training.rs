@@ -6,7 +6,7 @@ mod common;
 
 use aerodpo_trainer::checkpoint::{self, LoadError};
 use aerodpo_trainer::infer::greedy;
-use aerodpo_trainer::llama::{FlashAttn, Runner, SessionOptions, Tokenizer};
+use aerodpo_trainer::llama::{FlashAttention, Gguf, Numerics, Tokenizer};
 use aerodpo_trainer::train::{action_logps, action_loss, ActionBatch, PrefixGroups};
 use aerodpo_trainer::{gguf, init, obs, parity, ModelConfig, MAX_ACTION_TOKENS};
 use candle_core::{Device, Tensor};
@@ -104,7 +104,7 @@ fn a_few_hundred_steps_overfit_a_tiny_batch_and_llama_cpp_agrees() {
     assert_eq!(cfg2, cfg);
     let out = dir.path().join("gguf");
     let (m, p) = gguf::export(&cfg2, &gguf::weights_of(&vm2.varmap), &out, gguf::ExportDType::F32).unwrap();
-    let runner = Runner::load(&m, &p, common::TEST_THREADS).unwrap();
+    let runner = Gguf::load(&m, &p, common::TEST_THREADS).unwrap();
     let mut s = runner.session(cfg.text.context_length as u32).unwrap();
     for (x, t) in o.iter().zip(&targets) {
         assert_eq!(&s.step(x, MAX_ACTION_TOKENS).unwrap().text, t);
@@ -112,7 +112,7 @@ fn a_few_hundred_steps_overfit_a_tiny_batch_and_llama_cpp_agrees() {
     // Parity holds for the trained model on unseen observations too (f32 attention;
     // llama.cpp's CPU flash attention computes in f16 and exceeds 1e-2 here).
     let unseen = obs::observations(77, 40, cfg.mosaic.view_size);
-    let opts = SessionOptions { flash_attn: FlashAttn::Off, ..Default::default() };
+    let opts = Numerics { flash_attn: FlashAttention::Off, ..Default::default() };
     let mut s = runner.session_with(cfg.text.context_length as u32, opts).unwrap();
     let r = parity::run(&vm2.model, &tok, &mut s, &unseen, MAX_ACTION_TOKENS, &dev, |_| {}).unwrap();
     eprintln!("trained parity: {}", serde_json::to_string(&r).unwrap());
@@ -126,7 +126,7 @@ fn a_few_hundred_steps_overfit_a_tiny_batch_and_llama_cpp_agrees() {
     let out16 = dir.path().join("gguf16");
     let (m, p) = gguf::export(&cfg2, &gguf::weights_of(&vm2.varmap), &out16, gguf::ExportDType::F16).unwrap();
     assert!(std::fs::metadata(&m).unwrap().len() < std::fs::metadata(out.join(gguf::MODEL_FILE)).unwrap().len());
-    let runner = Runner::load(&m, &p, common::TEST_THREADS).unwrap();
+    let runner = Gguf::load(&m, &p, common::TEST_THREADS).unwrap();
     let mut s = runner.session(cfg.text.context_length as u32).unwrap();
     let agree = o.iter().zip(&targets).filter(|(x, t)| &s.step(x, MAX_ACTION_TOKENS).unwrap().text == *t).count();
     assert!(agree + 1 >= o.len(), "F16 export decodes {agree}/{} learnt actions", o.len());

@@ -511,7 +511,7 @@ fn once(model: ModelArgs, image: PathBuf, object: String, bearing_deg: f64, json
             "stop": out.decision.is_stop(),
             "action": a,
             "hint": hint.text().trim_end(),
-            "tokens": policy.last_tokens().iter().map(|t| t.0).collect::<Vec<_>>(),
+            "tokens": policy.last_tokens().to_vec(),
             "pieces": pieces,
             "timings_ms": out.timings,
             "prompt_tokens": out.prompt_tokens,

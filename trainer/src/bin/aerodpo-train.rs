@@ -103,7 +103,7 @@ enum Cmd {
         steps: usize,
         /// llama.cpp flash attention: auto, on or off.
         #[arg(long, default_value = "auto")]
-        flash_attn: llama::FlashAttn,
+        flash_attn: llama::FlashAttention,
         /// Print JSON on stdout.
         #[arg(long)]
         json: bool,
@@ -136,12 +136,12 @@ enum Cmd {
         threads: i32,
         /// llama.cpp KV-cache precision: f16 (its default, as the runtime runs) or f32.
         #[arg(long, default_value = "f16")]
-        kv: llama::KvPrecision,
+        kv: llama::CacheType,
         /// llama.cpp flash attention for the text decoder: off (f32 attention, the
         /// parity configuration), auto (llama.cpp's default: f16 attention on CPU,
         /// up to ~2e-2 relative logit deviation on trained weights) or on.
         #[arg(long, default_value = "off")]
-        flash_attn: llama::FlashAttn,
+        flash_attn: llama::FlashAttention,
         /// Print the report as JSON on stdout.
         #[arg(long)]
         json: bool,
@@ -568,8 +568,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Cmd::Bench { model_dir, threads, steps, flash_attn, json } => {
             let cfg = ModelConfig::from_file(&model_dir.join(CONFIG_FILE))?;
             let runner =
-                llama::Runner::load(&model_dir.join(gguf::MODEL_FILE), &model_dir.join(gguf::MMPROJ_FILE), threads)?;
-            let opts = llama::SessionOptions { flash_attn, ..Default::default() };
+                llama::Gguf::load(&model_dir.join(gguf::MODEL_FILE), &model_dir.join(gguf::MMPROJ_FILE), threads)?;
+            let opts = llama::Numerics { flash_attn, ..Default::default() };
             let mut session = runner.session_with(cfg.text.context_length as u32, opts)?;
             let observations = obs::observations(7, steps + 1, cfg.mosaic.view_size);
             session.prompt_logits(&observations[0])?;
@@ -614,9 +614,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 }
             };
             let tok = llama::Tokenizer::from_gguf(&dir.join(gguf::MODEL_FILE))?;
-            let runner = llama::Runner::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), threads)?;
+            let runner = llama::Gguf::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), threads)?;
             let mut session =
-                runner.session_with(cfg.text.context_length as u32, llama::SessionOptions { kv, flash_attn })?;
+                runner.session_with(cfg.text.context_length as u32, llama::Numerics { kv, flash_attn })?;
             let obs = obs::observations(obs_seed, observations, cfg.mosaic.view_size);
             let bar = indicatif::ProgressBar::new(observations as u64);
             bar.set_style(

@@ -2,14 +2,17 @@
 //! observations it (and the tests) use.
 //!
 //! For each observation: the plain path, the bare llama-cpp-2 `mtmd` loop on the
-//! same prompt and the same tokens (on the plain path's context), and the fast
+//! same prompt and the same tokens (its own llama-cpp-2 context, see [`bare`]), and the fast
 //! path (a second policy on the same files, so its KV prefix survives between
 //! observations), in an order that rotates from one observation to the next.
 //! Reported: median and p90 per stage, and `runtime / bare` of the median totals.
 
-use crate::llama::{BareTimings, DecideError, DecodeMode, LlamaConfig, LlamaPolicy, LoadError};
+mod bare;
+
+use crate::llama::{DecideError, DecodeMode, LlamaConfig, LlamaPolicy, LoadError};
 use crate::policy::{Observation, Policy, StageTimings};
 use aerodpo_core::{DirectionHint, UserTurn};
+pub use bare::{BareError, BareLoop, BareModel, BareTimings};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -260,6 +263,9 @@ pub enum BenchError {
     /// A decision failed.
     #[error(transparent)]
     Decide(#[from] DecideError),
+    /// The bare loop failed.
+    #[error(transparent)]
+    Bare(#[from] BareError),
     /// Bad arguments.
     #[error("{0}")]
     Args(String),
@@ -282,6 +288,8 @@ pub fn run_bench(
     let mut fast = LlamaPolicy::load(dir, &LlamaConfig { mode: DecodeMode::Fast, ..cfg.clone() })?;
     plain.set_expected_size(None);
     fast.set_expected_size(None);
+    let mut bare_model = BareModel::load(&plain)?;
+    let mut bare = bare_model.open()?;
     let obs = synthetic_observations(seed, warmup + n, view);
     let (mut tp, mut tf, mut tb) = (Vec::new(), Vec::new(), Vec::<BareTimings>::new());
     let (mut agree, mut toks, mut calls_p, mut calls_f, mut reused) = (0usize, 0usize, 0usize, 0usize, 0usize);
@@ -291,7 +299,7 @@ pub fn run_bench(
         let turn = UserTurn::new(o.hint, o.description).map_err(DecideError::from)?;
         let ob = Observation::new(&o.rgb, o.width, o.height, &turn).map_err(|e| BenchError::Args(e.to_string()))?;
         // The order rotates so that no path always runs right after another
-        // one's caches were warmed (plain and bare share a context); the bare
+        // one's caches were warmed (plain and bare read the same mapped weights); the bare
         // loop never runs first (it needs the action tokens), which if anything
         // favours it.
         let prompt = plain.prompt_text(&ob)?;
@@ -299,26 +307,26 @@ pub fn run_bench(
             0 => {
                 let p = plain.decide(&ob)?;
                 let tokens = plain.last_tokens().to_vec();
-                let b = plain.bare_reference(&prompt, &ob, &tokens)?;
+                let b = bare.run(&prompt, &ob, &tokens)?;
                 (p, b, fast.decide(&ob)?)
             }
             1 => {
                 let f = fast.decide(&ob)?;
                 let tokens = fast.last_tokens().to_vec();
-                let b = plain.bare_reference(&prompt, &ob, &tokens)?;
+                let b = bare.run(&prompt, &ob, &tokens)?;
                 (plain.decide(&ob)?, b, f)
             }
             2 => {
                 let p = plain.decide(&ob)?;
                 let tokens = plain.last_tokens().to_vec();
                 let f = fast.decide(&ob)?;
-                (p, plain.bare_reference(&prompt, &ob, &tokens)?, f)
+                (p, bare.run(&prompt, &ob, &tokens)?, f)
             }
             _ => {
                 let f = fast.decide(&ob)?;
                 let p = plain.decide(&ob)?;
                 let tokens = plain.last_tokens().to_vec();
-                (p, plain.bare_reference(&prompt, &ob, &tokens)?, f)
+                (p, bare.run(&prompt, &ob, &tokens)?, f)
             }
         };
         progress(i + 1, obs.len());
