@@ -293,53 +293,47 @@ impl Decision {
     /// Parses the action text strictly: exactly `FF DD YY` or `FF DD YY LAND`,
     /// bins `00..=98`. Nothing is trimmed, guessed or skipped.
     pub fn parse(text: &str) -> Result<Self, ParseError> {
+        use crate::action_text::{Slot, SLOTS};
         let b = text.as_bytes();
         if b.is_empty() {
             return Err(ParseError::Empty);
         }
-        let mut bins = [0u8; 3];
-        for (i, axis) in Axis::ALL.iter().enumerate() {
-            let at = i * 3;
-            if i > 0 {
-                match b.get(at - 1) {
-                    Some(b' ') => {}
-                    Some(_) => {
-                        return Err(ParseError::Unexpected {
-                            at: at - 1,
-                            found: char_at(text, at - 1),
-                            expected: "a space between bins",
-                        })
-                    }
-                    None => return Err(ParseError::MissingBin { axis: *axis }),
+        // The bins walk the action language's slots (`crate::action_text`);
+        // each refusal names the slot it happened in.
+        for (i, slot) in SLOTS[..BINS_TEXT_LEN].iter().enumerate() {
+            let axis = Axis::ALL[i / 3];
+            let Some(&c) = b.get(i) else {
+                return Err(match slot {
+                    Slot::Low => ParseError::Truncated { axis },
+                    Slot::Space => ParseError::MissingBin { axis: Axis::ALL[i / 3 + 1] },
+                    _ => ParseError::MissingBin { axis },
+                });
+            };
+            if slot.admits(i.checked_sub(1).map(|j| b[j]), c) {
+                continue;
+            }
+            return Err(match slot {
+                Slot::Low if c.is_ascii_digit() => {
+                    ParseError::BinOutOfRange { axis, bin: (b[i - 1] - b'0') * 10 + (c - b'0') }
                 }
-            }
-            let mut v = 0u8;
-            for k in 0..2 {
-                match b.get(at + k) {
-                    Some(c) if c.is_ascii_digit() => v = v * 10 + (c - b'0'),
-                    Some(_) => {
-                        return Err(ParseError::Unexpected {
-                            at: at + k,
-                            found: char_at(text, at + k),
-                            expected: "a digit (each bin is two digits)",
-                        })
-                    }
-                    None if k == 0 => return Err(ParseError::MissingBin { axis: *axis }),
-                    None => return Err(ParseError::Truncated { axis: *axis }),
+                Slot::Space => {
+                    ParseError::Unexpected { at: i, found: char_at(text, i), expected: "a space between bins" }
                 }
-            }
-            if v > BIN_MAX {
-                return Err(ParseError::BinOutOfRange { axis: *axis, bin: v });
-            }
-            bins[i] = v;
+                _ => ParseError::Unexpected {
+                    at: i,
+                    found: char_at(text, i),
+                    expected: "a digit (each bin is two digits)",
+                },
+            });
         }
+        let bin = |i: usize| (b[i] - b'0') * 10 + (b[i + 1] - b'0');
         let rest = &text[BINS_TEXT_LEN..];
         let land = match rest {
             "" => false,
             LAND_SUFFIX => true,
             _ => return Err(ParseError::Trailing { text: rest.chars().take(32).collect() }),
         };
-        Ok(Decision { bins: ActionBins { forward: bins[0], down: bins[1], yaw: bins[2] }, land })
+        Ok(Decision { bins: ActionBins { forward: bin(0), down: bin(3), yaw: bin(6) }, land })
     }
 }
 

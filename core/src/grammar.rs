@@ -10,14 +10,26 @@
 use std::collections::BTreeMap;
 
 /// The GBNF grammar of action texts: `FF DD YY` with bins `00..=98` and an
-/// optional ` LAND`. Start symbol `root`.
-pub const ACTION_GBNF: &str = r#"# AeroVLA action text: three two-digit bins 00..98, optionally " LAND".
-root ::= bin " " bin " " bin land?
-bin  ::= [0-8] [0-9] | "9" [0-8]
-land ::= " LAND"
-"#;
+/// optional ` LAND`. Start symbol [`ACTION_GBNF_ROOT`]. Written out from the
+/// action language's constants ([`crate::action_text`]), so the grammar
+/// llama.cpp runs, the parser and the prefix automaton have one definition.
+pub fn action_gbnf() -> &'static str {
+    use crate::action::{BIN_MAX, LAND_SUFFIX};
+    use crate::action_text::{HIGH_MAX, LOW_MAX_AFTER_HIGH_MAX};
+    const _: () = assert!(HIGH_MAX >= 1 && HIGH_MAX <= 9, "bins have two digits");
+    static G: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    G.get_or_init(|| {
+        format!(
+            "# AeroVLA action text: three two-digit bins 00..{BIN_MAX}, optionally {LAND_SUFFIX:?}.\n\
+             root ::= bin \" \" bin \" \" bin land?\n\
+             bin  ::= [0-{}] [0-9] | \"{HIGH_MAX}\" [0-{LOW_MAX_AFTER_HIGH_MAX}]\n\
+             land ::= {LAND_SUFFIX:?}\n",
+            HIGH_MAX - 1
+        )
+    })
+}
 
-/// The start symbol of [`ACTION_GBNF`].
+/// The start symbol of [`action_gbnf`].
 pub const ACTION_GBNF_ROOT: &str = "root";
 
 /// A parsed GBNF grammar.
@@ -343,7 +355,7 @@ mod tests {
     use crate::action::{Decision, BIN_MAX};
 
     fn action_grammar() -> Grammar {
-        Grammar::parse(ACTION_GBNF).expect("the action grammar parses")
+        Grammar::parse(action_gbnf()).expect("the action grammar parses")
     }
 
     #[test]

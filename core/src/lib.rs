@@ -16,6 +16,8 @@
 //!   header plus mosaic RGB8 and optional f32 depth) with validating views.
 //! * [`fit`] — how the mosaic fills the vision encoder's square input
 //!   ([`ImageFit`]: padded by llama.cpp, or stretched by whole pixels).
+//! * [`policy`] — the [`policy::Policy`] trait: observation (mosaic + user turn)
+//!   → decision with per-stage timings; the runtime implements it, the world flies it.
 //! * [`motion`] — how one action is executed (turn, then translate or only change
 //!   altitude), shared by the world and the firmware bridge.
 //!
@@ -30,10 +32,12 @@
 #![warn(missing_docs)]
 
 pub mod action;
+pub mod action_text;
 pub mod fit;
 pub mod frame;
 pub mod grammar;
 pub mod motion;
+pub mod policy;
 pub mod prompt;
 pub mod units;
 

@@ -1,14 +1,14 @@
 //! Property tests: nothing in the vocabulary panics on hostile input, the codec
 //! round-trips on bins, and the grammar and the parser agree on arbitrary text.
 
-use aerodpo_core::grammar::{Grammar, ACTION_GBNF, ACTION_GBNF_ROOT};
+use aerodpo_core::grammar::{action_gbnf, Grammar, ACTION_GBNF_ROOT};
 use aerodpo_core::{Action, ActionBins, Axis, Decision, DirectionHint, FrameHeader, FrameView, Ned, UserTurn};
 use proptest::prelude::*;
 use std::sync::OnceLock;
 
 fn grammar() -> &'static Grammar {
     static G: OnceLock<Grammar> = OnceLock::new();
-    G.get_or_init(|| Grammar::parse(ACTION_GBNF).unwrap())
+    G.get_or_init(|| Grammar::parse(action_gbnf()).unwrap())
 }
 
 proptest! {

@@ -11,41 +11,11 @@ use aerodpo_core::{Axis, Decision, UserTurn};
 use aerodpo_runtime::model_dir::{MMPROJ_FILE, MODEL_FILE};
 use aerodpo_runtime::{LlamaConfig, LlamaPolicy, Observation, Policy};
 use aerodpo_sim::metrics::{evaluate, EvalReport};
-use aerodpo_sim::{expert_observations, Catalog, Episode, Pilot, RecordedObservation, Split};
+use aerodpo_sim::{expert_observations, Catalog, PolicyPilot, RecordedObservation, Split};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
-
-/// A [`Pilot`] flying a [`LlamaPolicy`]: renders the episode's mosaic and asks the policy.
-pub struct PolicyPilot {
-    policy: LlamaPolicy,
-    view: u32,
-    rgb: Vec<u8>,
-    name: String,
-}
-
-impl PolicyPilot {
-    /// Wraps a policy that sees `view`-pixel views.
-    pub fn new(policy: LlamaPolicy, view: u32, name: impl Into<String>) -> Self {
-        PolicyPilot { policy, view, rgb: vec![0u8; (view * view * 2 * 3) as usize], name: name.into() }
-    }
-}
-
-impl Pilot for PolicyPilot {
-    fn name(&self) -> &str {
-        &self.name
-    }
-    fn reset(&mut self, _episode: &Episode) {
-        self.policy.begin_episode();
-    }
-    fn decide(&mut self, ep: &Episode) -> Result<Decision> {
-        ep.render(self.view, &mut self.rgb, None)?;
-        let turn = UserTurn::new(ep.hint(), ep.description())?;
-        let obs = Observation::new(&self.rgb, self.view, self.view * 2, &turn)?;
-        Ok(self.policy.decide(&obs)?.decision)
-    }
-}
 
 /// The figures of one form.
 #[derive(Debug, Clone, Serialize)]
@@ -161,7 +131,7 @@ fn judge(
         }
     }
     let closed_loop = if cfg.episodes > 0 {
-        let mut pilot = PolicyPilot::new(policy, cfg.view_size, form);
+        let mut pilot = PolicyPilot::new(policy, cfg.view_size, form)?;
         let pb = bar(cfg.episodes as u64, &format!("{form} flights"));
         let (rep, _) = evaluate(catalog, cfg.split, cfg.episodes, &mut pilot, |_, _| pb.inc(1))?;
         pb.finish_and_clear();

@@ -1,6 +1,6 @@
 //! The action grammar as a token automaton, for the fast decoding path.
 //!
-//! The language of [`aerodpo_core::grammar::ACTION_GBNF`] is tiny — `FF DD YY`
+//! The language of [`aerodpo_core::grammar::action_gbnf`] is tiny — `FF DD YY`
 //! with bins `00..=98`, optionally ` LAND` — so instead of asking llama.cpp's
 //! grammar sampler to walk the whole vocabulary at every step, the runtime keeps
 //! the few tokens whose pieces can occur in an action text and checks them
@@ -17,73 +17,10 @@
 //! logits. The unit tests prove the prefix test against the core grammar; the
 //! integration tests check the table against llama.cpp's tokenizer and grammar.
 
-use aerodpo_core::action::{BINS_TEXT_LEN, BIN_COUNT, LAND_SUFFIX, MAX_ACTION_TEXT_LEN};
+use aerodpo_core::action::{BIN_COUNT, MAX_ACTION_TEXT_LEN};
 use aerodpo_core::{ActionBins, Decision};
 
-/// The text of an action being generated (fixed capacity, no allocation).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct ActionText {
-    buf: [u8; MAX_ACTION_TEXT_LEN],
-    len: usize,
-}
-
-/// True when `s` is a prefix of some valid action text (the empty text included).
-pub fn is_action_prefix(s: &[u8]) -> bool {
-    if s.len() > MAX_ACTION_TEXT_LEN {
-        return false;
-    }
-    let land = LAND_SUFFIX.as_bytes();
-    s.iter().enumerate().all(|(i, &c)| match i {
-        0 | 3 | 6 => c.is_ascii_digit(),
-        1 | 4 | 7 => c.is_ascii_digit() && !(s[i - 1] == b'9' && c == b'9'),
-        2 | 5 => c == b' ',
-        _ => c == land[i - BINS_TEXT_LEN],
-    })
-}
-
-/// True when `s` is a complete action text.
-pub fn is_action_complete(s: &[u8]) -> bool {
-    (s.len() == BINS_TEXT_LEN || s.len() == MAX_ACTION_TEXT_LEN) && is_action_prefix(s)
-}
-
-impl ActionText {
-    /// The bytes so far.
-    pub fn as_bytes(&self) -> &[u8] {
-        &self.buf[..self.len]
-    }
-    /// The text so far (always ASCII).
-    pub fn as_str(&self) -> &str {
-        // Only pieces that passed `is_action_prefix` (ASCII) are ever appended.
-        std::str::from_utf8(self.as_bytes()).unwrap_or("")
-    }
-    /// Whether `piece` may follow.
-    pub fn admits(&self, piece: &[u8]) -> bool {
-        let n = self.len + piece.len();
-        if piece.is_empty() || n > MAX_ACTION_TEXT_LEN {
-            return false;
-        }
-        let mut tmp = self.buf;
-        tmp[self.len..n].copy_from_slice(piece);
-        is_action_prefix(&tmp[..n])
-    }
-    /// Appends a piece that [`ActionText::admits`].
-    pub fn push(&mut self, piece: &[u8]) -> bool {
-        if !self.admits(piece) {
-            return false;
-        }
-        self.buf[self.len..self.len + piece.len()].copy_from_slice(piece);
-        self.len += piece.len();
-        true
-    }
-    /// A complete action text (end of generation is allowed).
-    pub fn is_complete(&self) -> bool {
-        is_action_complete(self.as_bytes())
-    }
-    /// Nothing can follow (` LAND` written).
-    pub fn is_final(&self) -> bool {
-        self.len == MAX_ACTION_TEXT_LEN
-    }
-}
+pub use aerodpo_core::action_text::{is_action_complete, is_action_prefix, ActionText};
 
 #[derive(Debug, Clone, Copy)]
 struct Entry {
@@ -309,7 +246,7 @@ impl ActionVocab {
     fn allowed(&self, text: &ActionText, e: &Entry) -> bool {
         match &e.piece {
             None => text.is_complete(),
-            Some((b, n)) => e.starts & (1 << text.len) != 0 && text.admits(&b[..*n as usize]),
+            Some((b, n)) => e.starts & (1 << text.len()) != 0 && text.admits(&b[..*n as usize]),
         }
     }
 
@@ -318,7 +255,7 @@ impl ActionVocab {
     /// sampler chooses among on the plain path. The grammar decides which of
     /// them the text admits.
     pub fn candidates<'a>(&'a self, text: &ActionText) -> impl Iterator<Item = i32> + 'a {
-        let bit = 1u16 << text.len;
+        let bit = 1u16 << text.len();
         self.entries.iter().filter(move |e| e.piece.is_none() || e.starts & bit != 0).map(|e| e.id)
     }
 
@@ -461,11 +398,11 @@ impl<T: Copy + PartialEq> DraftBook<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use aerodpo_core::grammar::{Grammar, ACTION_GBNF, ACTION_GBNF_ROOT};
+    use aerodpo_core::grammar::{action_gbnf, Grammar, ACTION_GBNF_ROOT};
 
     #[test]
     fn prefix_test_agrees_with_the_core_grammar() {
-        let g = Grammar::parse(ACTION_GBNF).unwrap();
+        let g = Grammar::parse(action_gbnf()).unwrap();
         // Every prefix of every valid text is a prefix; the complete ones are accepted.
         for f in [0u8, 9, 49, 89, 90, 98] {
             for d in [0u8, 49, 98] {
@@ -572,7 +509,7 @@ mod tests {
 
     /// What llama.cpp's SPM tokenizer does with an action text on that vocabulary.
     fn spm_tokenize(text: &str) -> Vec<i32> {
-        let (bins, land) = text.split_at(text.len().min(BINS_TEXT_LEN));
+        let (bins, land) = text.split_at(text.len().min(aerodpo_core::action::BINS_TEXT_LEN));
         let mut out: Vec<i32> = bins.bytes().map(|c| if c == b' ' { 260 } else { 276 + (c - b'0') as i32 }).collect();
         if !land.is_empty() {
             out.push(524);

@@ -39,6 +39,7 @@ pub mod metrics;
 pub mod pilot;
 pub mod planner;
 pub mod plot;
+pub mod policy_pilot;
 pub mod record;
 pub mod render;
 pub mod routes;
@@ -55,6 +56,7 @@ pub use pilot::{
     Expert, GreedyDirection, Lapses, OracleStop, Pilot, ReactiveExpert, CRUISE_CLIMB_CREDIT, HOVER, LAND,
     MAX_LOOKAHEAD_WIDTH_M, REACTIVE_APPROACH_RANGE_M,
 };
+pub use policy_pilot::{DecisionStats, PolicyPilot};
 pub use record::{expert_observations, RecordError, RecordedObservation};
 pub use render::{back_project, render_mosaic, render_mosaic_labelled, RenderError, View, FAR_M};
 pub use routes::{Catalog, Difficulty, Route, RouteError, Split, UnknownSplit, HARD_THRESHOLD_M};

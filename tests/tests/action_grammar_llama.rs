@@ -5,7 +5,7 @@
 //! must survive the grammar sampler's mask before it is accepted, and at the
 //! end the end-of-generation token must be allowed (the text is complete).
 
-use aerodpo_core::grammar::{ACTION_GBNF, ACTION_GBNF_ROOT};
+use aerodpo_core::grammar::{action_gbnf, ACTION_GBNF_ROOT};
 use aerodpo_core::{ActionBins, Decision};
 use aerodpo_tests::tiny_fixture_dir;
 use llama_cpp_2::llama_backend::LlamaBackend;
@@ -46,7 +46,7 @@ fn allowed(sampler: &mut LlamaSampler, token: LlamaToken) -> bool {
 /// True when llama.cpp's grammar admits `text` as a complete output.
 fn llama_accepts(text: &str) -> bool {
     let v = vocab();
-    let mut g = LlamaSampler::grammar(&v.model, ACTION_GBNF, ACTION_GBNF_ROOT).expect("llama.cpp parses the grammar");
+    let mut g = LlamaSampler::grammar(&v.model, action_gbnf(), ACTION_GBNF_ROOT).expect("llama.cpp parses the grammar");
     let vocab = v.model.vocab();
     for tok in vocab.tokenize(text.as_bytes(), false, false) {
         if !allowed(&mut g, tok) {

@@ -7,11 +7,10 @@
 //! unlike the committed seed-0 fixture, which lands at once, it flies several metres per
 //! step, so episodes have many steps and the comparison means something).
 
-use aerodpo_core::UserTurn;
 use aerodpo_hil::{run_episodes, Drive, Flavour, RunConfig, RunReport, Speed};
 use aerodpo_runtime::config::FlyConfig;
-use aerodpo_runtime::{LlamaPolicy, Observation, Policy};
-use aerodpo_sim::{evaluate, Catalog, Episode, EpisodeResult, Pilot, Split};
+use aerodpo_runtime::LlamaPolicy;
+use aerodpo_sim::{evaluate, Catalog, EpisodeResult, PolicyPilot, Split};
 use aerodpo_tests::workspace_root;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -101,28 +100,6 @@ fn config(split: Split, episodes: u32, logs: &Path, kill_at: Option<u32>, faults
     }
 }
 
-/// The in-process pilot: the same `LlamaPolicy` (configured from the very fly.toml the
-/// runtime flew with) on the episode's own render and hint.
-struct LlamaPilot {
-    policy: LlamaPolicy,
-    rgb: Vec<u8>,
-}
-
-impl Pilot for LlamaPilot {
-    fn name(&self) -> &str {
-        "llama"
-    }
-    fn reset(&mut self, _e: &Episode) {
-        self.policy.begin_episode();
-    }
-    fn decide(&mut self, e: &Episode) -> anyhow::Result<aerodpo_core::Decision> {
-        e.render(VIEW, &mut self.rgb, None)?;
-        let turn = UserTurn::new(e.hint(), e.description())?;
-        let obs = Observation::new(&self.rgb, VIEW, 2 * VIEW, &turn)?;
-        Ok(self.policy.decide(&obs)?.decision)
-    }
-}
-
 fn logs_dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("aerodpo-hil-test-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -147,7 +124,9 @@ fn lockstep_hil_equals_in_process_evaluation() {
         }
         let fly = FlyConfig::load(&rep.episodes[0].log_dir.join("fly.toml")).unwrap();
         let policy = LlamaPolicy::load(&fly.model.dir, &fly.llama_config()).unwrap();
-        let mut pilot = LlamaPilot { policy, rgb: vec![0; (VIEW * 2 * VIEW * 3) as usize] };
+        // The in-process pilot: the same `LlamaPolicy` (configured from the very fly.toml the
+        // runtime flew with) on the episode's own render and hint.
+        let mut pilot = PolicyPilot::new(policy, VIEW, "llama").unwrap();
         let (report, results) = evaluate(&catalog, split, n, &mut pilot, |_, _| {}).unwrap();
         assert_eq!(hil_results, results, "per-episode results differ on {split}");
         assert_eq!(serde_json::to_value(&rep.report).unwrap(), serde_json::to_value(&report).unwrap());

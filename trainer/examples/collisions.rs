@@ -38,7 +38,7 @@ fn main() -> anyhow::Result<()> {
     let mut teacher = ReactiveExpert::with_lookahead(lookahead)
         .and_then(|e| e.with_overhead_landing(overhead))
         .map_err(anyhow::Error::msg)?;
-    let mut pilot = aerodpo_trainer::eval::LlamaPilot::load(&dir, 96, 1)?;
+    let mut pilot = aerodpo_trainer::eval::load_pilot(&dir, 96, 1)?;
     let cat = Catalog::new();
     let mut by_kind = BTreeMap::<(&str, &str), u32>::new();
     // Every step's (model, teacher) move kinds: does the model climb where the teacher does?

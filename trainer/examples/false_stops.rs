@@ -9,7 +9,7 @@ fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let dir = std::path::PathBuf::from(args.get(1).expect("MODEL_DIR"));
     let n: u32 = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(30);
-    let mut pilot = aerodpo_trainer::eval::LlamaPilot::load(&dir, 96, 1)?;
+    let mut pilot = aerodpo_trainer::eval::load_pilot(&dir, 96, 1)?;
     let cat = Catalog::new();
     let mut by_teacher = BTreeMap::<String, u32>::new();
     for i in 0..n {

@@ -60,7 +60,7 @@ fn main() -> anyhow::Result<()> {
     let n = n.min(split.len().saturating_sub(start));
     anyhow::ensure!(n > 0, "no routes of split {} from {start} (it has {})", split.name(), split.len());
     let mut out = std::io::BufWriter::new(std::fs::File::create(&a[5])?);
-    let mut pilot = aerodpo_trainer::eval::LlamaPilot::load(&dir, 96, 1)?;
+    let mut pilot = aerodpo_trainer::eval::load_pilot(&dir, 96, 1)?;
     let tok = llama::Tokenizer::from_gguf(&dir.join(gguf::MODEL_FILE))?;
     let runner = llama::Gguf::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), 1)?;
     let mut session = runner.session(512)?;

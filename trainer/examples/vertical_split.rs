@@ -39,7 +39,7 @@ fn main() -> anyhow::Result<()> {
     let mut teacher = ReactiveExpert::with_lookahead(lookahead)
         .and_then(|e| e.with_overhead_landing(overhead))
         .map_err(anyhow::Error::msg)?;
-    let mut pilot = aerodpo_trainer::eval::LlamaPilot::load(&dir, 96, 1)?;
+    let mut pilot = aerodpo_trainer::eval::load_pilot(&dir, 96, 1)?;
     let tok = llama::Tokenizer::from_gguf(&dir.join(gguf::MODEL_FILE))?;
     let runner = llama::Gguf::load(&dir.join(gguf::MODEL_FILE), &dir.join(gguf::MMPROJ_FILE), 1)?;
     let mut session = runner.session(512)?;

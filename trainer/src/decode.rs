@@ -4,31 +4,7 @@
 //! `FF DD YY[ LAND]` (bins `00..=98`), and the end-of-turn token only once the
 //! text is complete.
 
-use aerodpo_core::action::{BINS_TEXT_LEN, LAND_SUFFIX, MAX_ACTION_TEXT_LEN};
-
-/// True when `s` can still be extended to a valid action text (or is one).
-pub fn is_action_prefix(s: &[u8]) -> bool {
-    if s.len() > MAX_ACTION_TEXT_LEN {
-        return false;
-    }
-    for (i, &c) in s.iter().enumerate() {
-        let ok = match i {
-            0 | 3 | 6 => c.is_ascii_digit(),
-            1 | 4 | 7 => c.is_ascii_digit() && !(s[i - 1] == b'9' && c == b'9'),
-            2 | 5 => c == b' ',
-            _ => c == LAND_SUFFIX.as_bytes()[i - BINS_TEXT_LEN],
-        };
-        if !ok {
-            return false;
-        }
-    }
-    true
-}
-
-/// True when `s` is a whole action text.
-pub fn is_action_complete(s: &[u8]) -> bool {
-    is_action_prefix(s) && (s.len() == BINS_TEXT_LEN || s.len() == MAX_ACTION_TEXT_LEN)
-}
+pub use aerodpo_core::action_text::{is_action_complete, is_action_prefix};
 
 /// The allowed token with the highest logit after `text` (first one on ties, as
 /// llama.cpp's greedy sampler), given every token's piece and whether it ends a turn.
@@ -65,11 +41,11 @@ pub fn constrained_argmax(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use aerodpo_core::grammar::{Grammar, ACTION_GBNF, ACTION_GBNF_ROOT};
+    use aerodpo_core::grammar::{action_gbnf, Grammar, ACTION_GBNF_ROOT};
 
     #[test]
     fn prefixes_agree_with_the_core_grammar() {
-        let g = Grammar::parse(ACTION_GBNF).unwrap();
+        let g = Grammar::parse(action_gbnf()).unwrap();
         for s in ["00 49 49", "98 98 98 LAND", "12 34 56", "99 00 00", "1 2 3", "00 49 49 LANDX", "9a 00 00"] {
             assert_eq!(is_action_complete(s.as_bytes()), g.accepts(ACTION_GBNF_ROOT, s).unwrap(), "{s}");
         }

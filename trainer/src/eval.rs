@@ -3,92 +3,34 @@
 //! grammar-constrained greedy decoding) is what is judged, not the candle model.
 
 use aerodpo_core::{Decision, UserTurn};
-use aerodpo_runtime::{LlamaConfig, LlamaPolicy, Observation, Policy};
-use aerodpo_sim::{Episode, Pilot};
+use aerodpo_runtime::{LlamaConfig, LlamaPolicy};
+use aerodpo_sim::PolicyPilot;
 use anyhow::Context;
 use std::path::Path;
 
-/// A [`Pilot`] flying with a [`LlamaPolicy`]: render the mosaic, prompt with the
-/// episode's hint and description, decide.
-pub struct LlamaPilot {
-    policy: LlamaPolicy,
-    view_size: u32,
-    rgb: Vec<u8>,
-    name: String,
-    /// Decisions made.
-    pub decisions: u64,
-    /// Sum of decision wall times, ms (reports only).
-    pub decide_ms: f64,
-    /// Sums over the decisions: action tokens, decoder calls while generating,
-    /// draft tokens decoded and kept (reports only).
-    pub generated_tokens: u64,
-    /// See `generated_tokens`.
-    pub decode_calls: u64,
-    /// See `generated_tokens`.
-    pub drafted_tokens: u64,
-    /// See `generated_tokens`.
-    pub accepted_draft_tokens: u64,
+/// The world's pilot flying a [`LlamaPolicy`] (the one adapter, [`PolicyPilot`]).
+pub type LlamaPilot = PolicyPilot<LlamaPolicy>;
+
+/// Loads the model directory `dir` (model.gguf + mmproj.gguf) as a pilot for
+/// views of `view_size` px, with `threads` llama.cpp threads.
+pub fn load_pilot(dir: &Path, view_size: u32, threads: u32) -> anyhow::Result<LlamaPilot> {
+    let cfg = LlamaConfig {
+        n_threads: Some(threads.max(1)),
+        n_threads_batch: Some(threads.max(1)),
+        n_ctx: 512,
+        ..Default::default()
+    };
+    let policy =
+        LlamaPolicy::load(dir, &cfg).with_context(|| format!("loading the model directory {}", dir.display()))?;
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "model".into());
+    PolicyPilot::new(policy, view_size, name)
 }
 
-impl std::fmt::Debug for LlamaPilot {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("LlamaPilot").field("name", &self.name).field("view_size", &self.view_size).finish()
-    }
-}
-
-impl LlamaPilot {
-    /// Loads the model directory `dir` (model.gguf + mmproj.gguf) for views of
-    /// `view_size` px, with `threads` llama.cpp threads.
-    pub fn load(dir: &Path, view_size: u32, threads: u32) -> anyhow::Result<Self> {
-        if view_size == 0 {
-            anyhow::bail!("view size must be at least 1 px");
-        }
-        let cfg = LlamaConfig {
-            n_threads: Some(threads.max(1)),
-            n_threads_batch: Some(threads.max(1)),
-            n_ctx: 512,
-            ..Default::default()
-        };
-        let policy =
-            LlamaPolicy::load(dir, &cfg).with_context(|| format!("loading the model directory {}", dir.display()))?;
-        let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "model".into());
-        Ok(LlamaPilot {
-            policy,
-            view_size,
-            rgb: vec![0; (view_size * 2 * view_size * 3) as usize],
-            name,
-            decisions: 0,
-            decide_ms: 0.0,
-            generated_tokens: 0,
-            decode_calls: 0,
-            drafted_tokens: 0,
-            accepted_draft_tokens: 0,
-        })
-    }
-}
-
-impl LlamaPilot {
-    /// One line on how the decisions went: ms, decoder calls and the action
-    /// tokens that came from drafts, per decision.
-    pub fn decode_summary(&self) -> String {
-        let n = self.decisions.max(1) as f64;
-        format!(
-            "{:.1} ms/decision, {:.2} decoder calls and {:.2} of {:.2} action tokens from drafts per decision",
-            self.decide_ms / n,
-            self.decode_calls as f64 / n,
-            self.accepted_draft_tokens as f64 / n,
-            self.generated_tokens as f64 / n
-        )
-    }
-
-    /// The policy's decision on a recorded sample (its mosaic and prompt).
-    pub fn decide_sample(&mut self, sample: &crate::demos::Sample) -> anyhow::Result<Decision> {
-        let (rgb, w, h) = sample.decode_rgb()?;
-        let turn = UserTurn::new(sample.hint, &sample.description).context("building the prompt")?;
-        let obs = Observation::new(&rgb, w as u32, h as u32, &turn)?;
-        self.policy.begin_episode();
-        Ok(self.policy.decide(&obs)?.decision)
-    }
+/// The policy's decision on a recorded sample (its mosaic and prompt).
+pub fn decide_sample(pilot: &mut LlamaPilot, sample: &crate::demos::Sample) -> anyhow::Result<Decision> {
+    let (rgb, w, h) = sample.decode_rgb()?;
+    let turn = UserTurn::new(sample.hint, &sample.description).context("building the prompt")?;
+    pilot.decide_image(&rgb, w as u32, h as u32, &turn)
 }
 
 /// Offline agreement of a policy with the labels of recorded samples, with the
@@ -137,30 +79,6 @@ pub fn roc_auc(scored: &[(f64, bool)]) -> f64 {
         return f64::NAN;
     }
     (rank_sum - n_pos * (n_pos + 1.0) / 2.0) / (n_pos * n_neg)
-}
-
-impl Pilot for LlamaPilot {
-    fn name(&self) -> &str {
-        &self.name
-    }
-
-    fn reset(&mut self, _episode: &Episode) {
-        self.policy.begin_episode();
-    }
-
-    fn decide(&mut self, ep: &Episode) -> anyhow::Result<Decision> {
-        ep.render(self.view_size, &mut self.rgb, None).context("rendering the mosaic")?;
-        let turn = UserTurn::new(ep.hint(), ep.description()).context("building the prompt")?;
-        let obs = Observation::new(&self.rgb, self.view_size, 2 * self.view_size, &turn)?;
-        let out = self.policy.decide(&obs)?;
-        self.decisions += 1;
-        self.decide_ms += out.timings.total_ms;
-        self.generated_tokens += u64::from(out.generated_tokens);
-        self.decode_calls += u64::from(out.decode_calls);
-        self.drafted_tokens += u64::from(out.drafted_tokens);
-        self.accepted_draft_tokens += u64::from(out.accepted_draft_tokens);
-        Ok(out.decision)
-    }
 }
 
 #[cfg(test)]

@@ -5,7 +5,7 @@
 //!
 //! Token ids are always llama.cpp's: the trainer never tokenizes by itself.
 
-use aerodpo_core::grammar::{ACTION_GBNF, ACTION_GBNF_ROOT};
+use aerodpo_core::grammar::{action_gbnf, ACTION_GBNF_ROOT};
 use aerodpo_core::UserTurn;
 use aerodpo_runtime::infer::{image_marker, Model, ModelParams, Prefill, Sampler, Session, SessionParams};
 pub use aerodpo_runtime::infer::{CacheType, FlashAttention};
@@ -287,7 +287,7 @@ impl LlamaSession<'_> {
         let mut n_past = pre.n_past;
         let model = self.gguf.model.clone();
         let mut sampler =
-            Sampler::grammar(&model, ACTION_GBNF, ACTION_GBNF_ROOT, &[], true).map_err(run_err("grammar"))?;
+            Sampler::grammar(&model, action_gbnf(), ACTION_GBNF_ROOT, &[], true).map_err(run_err("grammar"))?;
         let mut tokens = Vec::new();
         let mut logits = Vec::new();
         let mut text = Vec::new();
@@ -368,10 +368,10 @@ impl LlamaSession<'_> {
     /// end-of-turn token included where the caller includes it) after image +
     /// prompt: one natural-log probability per token.
     pub fn score(&mut self, obs: &Observation, texts: &[Vec<u32>]) -> Result<Vec<Vec<f32>>, LlamaError> {
-        let n_past = self.prompt(obs)?.n_past;
+        self.prompt(obs)?;
         let ids: Vec<Vec<i32>> = texts.iter().map(|t| t.iter().map(|&x| x as i32).collect()).collect();
         let refs: Vec<&[i32]> = ids.iter().map(|v| v.as_slice()).collect();
-        self.session.score(n_past, &refs).map_err(run_err("score"))
+        self.session.score(&refs).map_err(run_err("score"))
     }
 
     /// Evaluates image + prompt only (what one control step costs before decoding);

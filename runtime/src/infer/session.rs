@@ -204,6 +204,9 @@ pub struct Session {
     pending: Vec<f32>,
     /// Context length, positions.
     n_ctx: u32,
+    /// The last [`Session::prefill`]'s length and the logits of its last
+    /// position, while the cache still holds that prompt (see [`Session::score`]).
+    prefilled: Option<(i32, Vec<f32>)>,
 }
 
 impl std::fmt::Debug for Session {
@@ -256,7 +259,15 @@ impl Session {
         } else {
             None
         };
-        Ok(Session { proj, ctx, model: model.clone(), token_rows, pending: Vec::new(), n_ctx: p.n_ctx })
+        Ok(Session {
+            proj,
+            ctx,
+            model: model.clone(),
+            token_rows,
+            pending: Vec::new(),
+            n_ctx: p.n_ctx,
+            prefilled: None,
+        })
     }
 
     /// Context length, positions.
@@ -293,6 +304,7 @@ impl Session {
     /// then decoded), logits for the last position if `logits_last`; the next
     /// free position.
     pub fn eval_chunks(&mut self, chunks: &Chunks, n_past: i32, logits_last: bool) -> Result<i32, InferError> {
+        self.prefilled = None;
         self.proj.eval_chunks(&mut self.ctx, &chunks.0, n_past, logits_last).map_err(InferError::Eval)
     }
 
@@ -329,6 +341,7 @@ impl Session {
     /// Decodes the pending rows from position `pos`, with logits where
     /// `logits(i)` (i = row index); the rows are consumed.
     pub fn decode_rows(&mut self, pos: i32, logits: impl Fn(usize) -> bool) -> Result<(), InferError> {
+        self.prefilled = None;
         let r = self.ctx.decode_rows(&self.pending, pos, logits);
         self.pending.clear();
         r.map_err(|e| InferError::Decode(e.to_string()))
@@ -352,11 +365,15 @@ impl Session {
 
     /// Forgets the whole cache.
     pub fn clear(&mut self) {
+        self.prefilled = None;
         self.ctx.clear();
     }
 
     /// Trims the cache to positions `..pos` (what follows is forgotten).
     pub fn trim(&mut self, pos: i32) -> Result<(), InferError> {
+        if self.prefilled.as_ref().is_some_and(|(n, _)| pos < *n) {
+            self.prefilled = None;
+        }
         if self.ctx.forget_from(pos) {
             Ok(())
         } else {
@@ -390,17 +407,32 @@ impl Session {
         }
         self.clear();
         let n_past = self.eval_chunks(&chunks, 0, true)?;
+        self.prefilled = Some((n_past, self.logits(-1)?.to_vec()));
         Ok(Prefill { n_past, before, image_tokens, after })
     }
 
-    /// Teacher-forced log-probabilities: for each of `texts` (token ids), the
-    /// natural-log probability of each of its tokens given the prompt
-    /// prefilled up to `n_past` (whose last row's logits are current) and the
-    /// tokens of the text before it. Each text is decoded in one call after
-    /// the prompt and trimmed off again, so the cache holds the prompt alone
-    /// afterwards and the texts do not see each other.
-    pub fn score(&mut self, n_past: i32, texts: &[&[i32]]) -> Result<Vec<Vec<f32>>, InferError> {
-        let first = self.logits(-1)?.to_vec();
+    /// Teacher-forced log-probabilities after the last [`Session::prefill`]:
+    /// for each of `texts` (token ids), the natural-log probability of each of
+    /// its tokens given the prompt and the tokens of the text before it. Each
+    /// text is decoded in one call after the prompt (logits for every row) and
+    /// trimmed off again, so the texts do not see each other and the cache
+    /// holds the prompt alone afterwards: scoring again gives the same figures.
+    /// Fails when the cache no longer holds that prompt (cleared, trimmed into
+    /// it, or overwritten by another evaluation).
+    pub fn score(&mut self, texts: &[&[i32]]) -> Result<Vec<Vec<f32>>, InferError> {
+        let Some((n_past, first)) = self.prefilled.take() else {
+            return Err(InferError::Decode("score needs a prefilled prompt in the cache".into()));
+        };
+        let r = self.score_after(n_past, &first, texts);
+        // The cache holds the prompt again whatever happened (a failed call is trimmed too).
+        let trimmed = self.ctx.forget_from(n_past);
+        if trimmed {
+            self.prefilled = Some((n_past, first));
+        }
+        r
+    }
+
+    fn score_after(&mut self, n_past: i32, first: &[f32], texts: &[&[i32]]) -> Result<Vec<Vec<f32>>, InferError> {
         let mut out = Vec::with_capacity(texts.len());
         for &text in texts {
             let mut lp = Vec::with_capacity(text.len());
@@ -408,18 +440,25 @@ impl Session {
                 out.push(lp);
                 continue;
             };
-            lp.push(log_softmax_at(&first, t0)?);
+            lp.push(log_softmax_at(first, t0)?);
             if !rest.is_empty() {
                 let n = text.len() - 1;
-                if n > self.batch_capacity() {
-                    return Err(InferError::Decode(format!("{} tokens for a batch of {}", n, self.batch_capacity())));
+                if n > self.batch_capacity() || n_past as u64 + n as u64 > self.n_ctx as u64 {
+                    return Err(InferError::Decode(format!(
+                        "a text of {} tokens after {n_past} prompt positions does not fit a batch of {} and a context of {}",
+                        text.len(),
+                        self.batch_capacity(),
+                        self.n_ctx
+                    )));
                 }
-                self.decode_tokens(&text[..n], n_past, |_| true)?;
+                if !self.ctx.forget_from(n_past) {
+                    return Err(InferError::Decode(format!("the cache could not drop positions from {n_past}")));
+                }
+                self.ctx.decode_tokens(&text[..n], n_past, |_| true).map_err(|e| InferError::Decode(e.to_string()))?;
                 for (i, &t) in rest.iter().enumerate() {
                     let row = self.ctx.logits(i as i32).map_err(|e| InferError::Decode(e.to_string()))?;
                     lp.push(log_softmax_at(row, t)?);
                 }
-                self.trim(n_past)?;
             }
             out.push(lp);
         }

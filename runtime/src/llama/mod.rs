@@ -6,7 +6,7 @@
 //! decision:
 //!
 //! * [`DecodeMode::Plain`] — the whole prompt every step, llama.cpp's grammar
-//!   sampler (`ACTION_GBNF`) chained with greedy, one token per decoder call,
+//!   sampler (`action_gbnf()`) chained with greedy, one token per decoder call,
 //!   until end of generation.
 //! * [`DecodeMode::Fast`] — the constant prompt head (everything before the image)
 //!   stays in the KV cache across steps; the action automaton of
@@ -31,7 +31,7 @@ use crate::action_tokens::{ActionText, ActionVocab, DraftBook};
 use crate::infer::{image_marker, Chunks, Image, InferError, Model, ModelParams, Sampler, Session, SessionParams};
 use crate::model_dir::{ModelFiles, ModelSummary};
 use crate::policy::{Observation, Policy, PolicyOutput};
-use aerodpo_core::grammar::{ACTION_GBNF, ACTION_GBNF_ROOT};
+use aerodpo_core::grammar::{action_gbnf, ACTION_GBNF_ROOT};
 use aerodpo_core::Decision;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -284,7 +284,7 @@ impl LlamaPolicy {
     /// The tokens llama.cpp's action grammar admits after accepting `prefix`,
     /// over the whole vocabulary (end of generation included), ascending.
     pub fn grammar_allowed(&self, prefix: &[i32]) -> Result<Vec<i32>, LoadError> {
-        let mut g = Sampler::grammar(&self.model, ACTION_GBNF, ACTION_GBNF_ROOT, &[], false)
+        let mut g = Sampler::grammar(&self.model, action_gbnf(), ACTION_GBNF_ROOT, &[], false)
             .map_err(|e| LoadError::Grammar { path: self.files.model.clone(), reason: e.to_string() })?;
         for &t in prefix {
             g.accept(t);
@@ -475,7 +475,7 @@ fn template_frame(model: &Model, marker: &str) -> Option<(String, String)> {
 /// The plain path's chain: the logit `bias`, llama.cpp's action grammar, greedy.
 fn plain_sampler(model: &Model, bias: &BTreeMap<i32, f32>) -> Result<Sampler, LoadError> {
     let b: Vec<(i32, f32)> = bias.iter().map(|(&t, &v)| (t, v)).collect();
-    Sampler::grammar(model, ACTION_GBNF, ACTION_GBNF_ROOT, &b, true).map_err(|e| match e {
+    Sampler::grammar(model, action_gbnf(), ACTION_GBNF_ROOT, &b, true).map_err(|e| match e {
         InferError::Grammar { path, reason } => LoadError::Grammar { path, reason },
         e => e.into(),
     })

@@ -730,7 +730,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let split: Split = split.parse()?;
             let mut pilot = match (&learner, flight) {
                 (Some(dir), demos::Flight::Learner) => {
-                    Some(aerodpo_trainer::eval::LlamaPilot::load(dir, view_size, learner_threads)?)
+                    Some(aerodpo_trainer::eval::load_pilot(dir, view_size, learner_threads)?)
                 }
                 (None, demos::Flight::Learner) => anyhow::bail!("--flight learner needs --learner DIR"),
                 (Some(_), _) => anyhow::bail!("--learner is only used with --flight learner"),
@@ -929,12 +929,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let samples = demos::read_dir(&data)?;
             let n = samples.len().min(max);
             let view = samples.first().map_or(96, |s| s.decode_rgb().map_or(96, |(_, w, _)| w as u32));
-            let mut pilot = aerodpo_trainer::eval::LlamaPilot::load(&model, view, threads)?;
+            let mut pilot = aerodpo_trainer::eval::load_pilot(&model, view, threads)?;
             let mut agg = aerodpo_trainer::eval::Agreement::default();
             let bar = progress(n as u64, "score");
             for s in &samples[..n] {
                 let label: aerodpo_core::Decision = s.action.parse().context("label")?;
-                let got = pilot.decide_sample(s)?;
+                let got = aerodpo_trainer::eval::decide_sample(&mut pilot, s)?;
                 agg.add(&label, &got);
                 tracing::debug!(route = s.route, step = s.step, label = %label, policy = %got, "score");
                 bar.inc(1);
@@ -980,7 +980,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                             }
                         }
                     };
-                    llama_pilot.insert(aerodpo_trainer::eval::LlamaPilot::load(model, view, threads)?)
+                    llama_pilot.insert(aerodpo_trainer::eval::load_pilot(model, view, threads)?)
                 }
                 (None, Some("greedy-direction")) => &mut greedy,
                 (None, Some("expert")) => &mut expert,
@@ -1023,7 +1023,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     o.suppressed
                 )
             });
-            let decode_summary = llama_pilot.as_ref().map(|p| format!(" ({})", p.decode_summary())).unwrap_or_default();
+            let decode_summary =
+                llama_pilot.as_ref().map(|p| format!(" ({})", p.stats().summary())).unwrap_or_default();
             bar.finish_and_clear();
             if let Some(e) = plot_err {
                 return Err(e.context("writing trajectory plots"));
