@@ -12,6 +12,7 @@
 use crate::{quantize_file, QuantType, QuantizeError, QuantizeReport};
 use aerodpo_runtime::model_dir::{MMPROJ_FILE, MODEL_FILE};
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 
@@ -165,25 +166,65 @@ fn form_row(r: &ModelDirReport) -> String {
     )
 }
 
+/// Markers of the part of a quantized card that `aerodpo-quantize model`
+/// carries over from the card it replaces (what `report` measured).
+const EVAL_BEGIN: &str = "<!-- evaluation:begin -->";
+const EVAL_END: &str = "<!-- evaluation:end -->";
+
+/// The quantized directory's card: short, in the Hugging Face layout,
+/// generated from the report and linking back to the source's card for
+/// everything else. An evaluation block of the card it replaces is kept.
 fn write_card(src: &Path, tmp: &Path, r: &ModelDirReport) -> Result<(), ModelDirError> {
-    let base = fs::read_to_string(src.join(CARD_FILE)).unwrap_or_default();
-    let base = strip_section(&base);
-    let mut s = format!(
-        "<!-- This directory is the {ty} form of `{src}`, written by `aerodpo-quantize model`. -->\n\n{base}",
-        ty = r.ty,
-        src = src.display()
-    );
-    s.push_str(&format!("\n\n## This form: {}\n\n", r.ty));
-    s.push_str("| tensor | from | to |\n|---|---|---|\n");
+    let src_name = src
+        .canonicalize()
+        .ok()
+        .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+        .unwrap_or_else(|| "model".into());
+    let name = r.dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let ty = r.ty;
+    let mut kinds: BTreeMap<&str, usize> = BTreeMap::new();
     for t in &r.model.tensors {
-        s.push_str(&format!("| `{}` | {} | {} |\n", t.name, t.from, t.to));
+        *kinds.entry(t.to.as_str()).or_default() += 1;
     }
+    let kinds: Vec<String> = kinds.iter().map(|(k, n)| format!("{n} {k}")).collect();
+    let mm = match &r.mmproj {
+        Some(m) => format!("quantized to {} ({} B)", m.ty, m.output_bytes),
+        None => "copied unchanged".into(),
+    };
+    let mut s = format!(
+        "---\nlicense: apache-2.0\nlibrary_name: gguf\npipeline_tag: robotics\nbase_model: {src_name}\n\
+         base_model_relation: quantized\ntags: [gguf, robotics, vision-language-action, drone, aerodpo, simulation, {ty}]\n---\n\n\
+         # {name} — the {ty} form of {src_name}\n\n\
+         [`{src_name}`](../{src_name}/README.md) with its text decoder quantized to {ty} by llama.cpp's quantizer \
+         (`aerodpo-quantize model`). What the model is, its intended use, how it was trained and its limitations: \
+         [its card](../{src_name}/README.md).\n\n\
+         - `model.gguf`: {bytes} B, tensors {kinds}.\n\
+         - `mmproj.gguf`: {mm}; {copied} copied too.\n",
+        bytes = r.model.output_bytes,
+        kinds = kinds.join(", "),
+        copied = {
+            let others: Vec<String> = r.copied.iter().filter(|c| *c != MMPROJ_FILE).map(|c| format!("`{c}`")).collect();
+            if others.is_empty() { "nothing else".to_string() } else { others.join(", ") }
+        },
+    );
     if r.model.fallbacks.is_empty() {
-        s.push_str("\nNo tensor fell back to another type.\n");
+        s.push_str("- No tensor fell back to another type.\n");
     } else {
-        s.push_str("\nFallbacks:\n\n");
         for f in &r.model.fallbacks {
-            s.push_str(&format!("- `{}`: wanted {}, got {} — {}\n", f.name, f.wanted, f.got, f.reason));
+            s.push_str(&format!("- Fallback: `{}` wanted {}, got {} ({}).\n", f.name, f.wanted, f.got, f.reason));
+        }
+    }
+    let parent = r.dir.parent().map(|p| p.display().to_string()).unwrap_or_else(|| ".".into());
+    s.push_str(&format!(
+        "\nDerived deterministically from the source (the same bytes on every run):\n\n```sh\naerodpo-quantize model {} --types {ty} --out {parent}\n```\n",
+        src.display()
+    ));
+    let old = fs::read_to_string(r.dir.join(CARD_FILE)).unwrap_or_default();
+    if let (Some(a), Some(b)) = (old.find(EVAL_BEGIN), old.find(EVAL_END)) {
+        if b > a {
+            s.push('\n');
+            s.push_str(&old[a..b + EVAL_END.len()]);
+            s.push('\n');
         }
     }
     let path = tmp.join(CARD_FILE);

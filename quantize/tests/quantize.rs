@@ -120,8 +120,23 @@ fn model_dir_gets_one_directory_per_type_and_a_card() {
         assert_eq!(bytes(&d.join("mmproj.gguf")), bytes(&src.join("mmproj.gguf")), "mmproj copied unchanged");
         assert!(d.join("config.toml").is_file());
         let card = std::fs::read_to_string(d.join("README.md")).unwrap();
-        assert!(card.contains(&format!("## This form: {}", r.ty)), "{card}");
+        // A short Hugging Face card: front matter first, the form, the link back.
+        assert!(card.starts_with("---\nlicense: apache-2.0\n"), "{card}");
+        assert!(card.contains("base_model_relation: quantized"), "{card}");
+        assert!(card.contains(&format!("the {} form of", r.ty)) && card.contains("(../"), "{card}");
+        assert!(card.lines().count() < 40, "{card}");
     }
+    // Measured figures kept between the evaluation markers survive a rerun;
+    // the GGUF comes out byte for byte the same (derived deterministically).
+    let d = out.join("tiny-q8_0");
+    let before = bytes(&d.join("model.gguf"));
+    let card = std::fs::read_to_string(d.join("README.md")).unwrap();
+    let block = "<!-- evaluation:begin -->\n| form | SR |\n|---|---|\n| q8_0 | 46 % |\n<!-- evaluation:end -->";
+    std::fs::write(d.join("README.md"), format!("{card}\n{block}\n")).unwrap();
+    quantize_model_dir(&src, &[QuantType::Q8_0], &out, false, 2).unwrap();
+    assert_eq!(bytes(&d.join("model.gguf")), before);
+    let again = std::fs::read_to_string(d.join("README.md")).unwrap();
+    assert!(again.contains(block) && again.starts_with(&card.trim_end()[..card.trim_end().len().min(200)]), "{again}");
     // The runtime's fast path merges the image and the text in one decoder call
     // only for float matrices (quantized kernels depend on a row's place in a
     // batch): the quantized forms keep two calls, and still decide as plain.

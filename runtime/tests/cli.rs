@@ -147,3 +147,29 @@ fn bench_reports_both_paths_and_the_bare_loop() {
 fn free_udp_port() -> u16 {
     std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
+
+/// Every shipped model directory declares the mosaic it was trained on, so a
+/// frame of another size is refused by name (here a 192 × 192 square for a
+/// model trained on 96 × 192 mosaics).
+#[test]
+fn the_shipped_model_refuses_a_frame_of_another_size() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    for dir in ["aerodpo-tiny-sft", "aerodpo-tiny-sft-q8_0", "aerodpo-tiny-sft-q4_k_m", "aerodpo-tiny-sft-cruise40"] {
+        let files = aerodpo_runtime::ModelFiles::discover(&root.join("models").join(dir), &Default::default()).unwrap();
+        assert_eq!(files.card.and_then(|c| c.mosaic), Some([96, 192]), "{dir}/model.toml");
+    }
+    let d = tempfile::tempdir().unwrap();
+    let square = d.path().join("square.png");
+    image::RgbImage::from_pixel(192, 192, image::Rgb([90, 120, 200])).save(&square).unwrap();
+    let out = fly()
+        .args(["once", "--model"])
+        .arg(root.join("models/aerodpo-tiny-sft"))
+        .arg("--image")
+        .arg(&square)
+        .args(["--object", "a red water tower", "--bearing-deg", "0", "--threads", "1"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("192×192") && err.contains("96×192"), "{err}");
+}

@@ -170,7 +170,29 @@ pub fn export(
     }
     write_gguf(&model_path, &text_metadata(cfg, dtype), &text)?;
     write_gguf(&mmproj_path, &mmproj_metadata(cfg, dtype), &vision)?;
+    write_model_card(cfg, dir)?;
     Ok((model_path, mmproj_path))
+}
+
+/// Declares in the directory's `model.toml` (the card the runtime reads) what
+/// the model was trained on: its name and mosaic size, so that the runtime
+/// refuses a frame of another size by name. Keys already there (adapter
+/// scales) are kept.
+pub fn write_model_card(cfg: &ModelConfig, dir: &Path) -> Result<(), ExportError> {
+    let path = dir.join(aerodpo_runtime::model_dir::CARD_FILE);
+    let io = |source| ExportError::Io { path: path.clone(), source };
+    let mut card: toml::Table = match std::fs::read_to_string(&path) {
+        Ok(text) => text.parse().map_err(|e: toml::de::Error| {
+            io(std::io::Error::new(std::io::ErrorKind::InvalidData, e.message().to_string()))
+        })?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => toml::Table::new(),
+        Err(e) => return Err(io(e)),
+    };
+    let view = cfg.mosaic.view_size as i64;
+    card.entry("name").or_insert_with(|| toml::Value::String(cfg.name.clone()));
+    card.insert("mosaic".into(), toml::Value::Array(vec![toml::Value::Integer(view), toml::Value::Integer(2 * view)]));
+    let text = toml::to_string(&card).map_err(|e| io(std::io::Error::other(e.to_string())))?;
+    std::fs::write(&path, text).map_err(io)
 }
 
 /// A snapshot of a varmap's tensors, sorted by name.
