@@ -37,6 +37,7 @@ pub mod model;
 pub mod mosaic;
 pub mod obs;
 pub mod parity;
+pub mod recipe;
 pub mod scene;
 pub mod sft;
 pub mod train;

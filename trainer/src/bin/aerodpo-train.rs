@@ -1050,7 +1050,70 @@ fn run(cli: Cli) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// `aerodpo-train <command> --recipe FILE [--stage S | --from S] [--dry-run] [flags…]`:
+/// the recipe's stages in order, each parsed as its own command line, the
+/// given flags overriding the keys of the stages of `<command>`.
+fn run_recipe(r: aerodpo_trainer::recipe::RecipeArgs) -> Result<ExitCode> {
+    use clap::{CommandFactory, FromArgMatches};
+    let recipe = aerodpo_trainer::recipe::Recipe::load(&r.recipe, &Cli::command())?;
+    let stages = recipe.select(r.stage.as_deref(), r.from.as_deref())?;
+    if let Some(n) = recipe.threads {
+        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            // Before any thread pool exists: the recipe's training threads.
+            std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+        }
+    }
+    let mut parsed = Vec::new();
+    for s in stages {
+        let mut argv = vec!["aerodpo-train".to_string(), s.command.clone()];
+        argv.extend(s.args.iter().cloned());
+        if s.command == r.command {
+            argv.extend(r.overrides.iter().cloned());
+        }
+        let cmd = Cli::command().mut_subcommand(&s.command, |c| c.args_override_self(true));
+        let m = cmd
+            .try_get_matches_from(&argv)
+            .map_err(|e| anyhow::anyhow!("recipe {} stage {}: {}", r.recipe.display(), s.name, e.render()))?;
+        parsed.push((s, argv, Cli::from_arg_matches(&m)?));
+    }
+    for (s, argv, cli) in parsed {
+        eprintln!("aerodpo-train: recipe {} stage {}: {}", recipe.name, s.name, argv[1..].join(" "));
+        if r.dry_run {
+            continue;
+        }
+        let code = run(cli).with_context(|| format!("recipe {} stage {}", r.recipe.display(), s.name))?;
+        if code != ExitCode::SUCCESS {
+            return Ok(code);
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 fn main() -> ExitCode {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let recipe = match aerodpo_trainer::recipe::RecipeArgs::take(&args) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("aerodpo-train: {e:#}");
+            return ExitCode::FAILURE;
+        }
+    };
+    if let Some(r) = recipe {
+        tracing_subscriber::fmt()
+            .with_writer(std::io::stderr)
+            .with_env_filter(
+                tracing_subscriber::EnvFilter::try_from_default_env()
+                    .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+            )
+            .init();
+        return match run_recipe(r) {
+            Ok(c) => c,
+            Err(e) => {
+                eprintln!("aerodpo-train: {e:#}");
+                ExitCode::FAILURE
+            }
+        };
+    }
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
