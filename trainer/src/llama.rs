@@ -284,14 +284,13 @@ impl LlamaSession<'_> {
     /// over the whole vocabulary), recording the logits that chose each token.
     pub fn step(&mut self, obs: &Observation, max_tokens: usize) -> Result<Step, LlamaError> {
         let pre = self.prompt(obs)?;
-        let mut n_past = pre.n_past;
         let model = self.gguf.model.clone();
         let mut sampler =
             Sampler::grammar(&model, action_gbnf(), ACTION_GBNF_ROOT, &[], true).map_err(run_err("grammar"))?;
         let mut tokens = Vec::new();
         let mut logits = Vec::new();
         let mut text = Vec::new();
-        for _ in 0..max_tokens {
+        for n_past in (pre.n_past..).take(max_tokens) {
             let row = self.last_logits()?;
             let tok = sampler
                 .choose(row.iter().enumerate().map(|(i, &l)| (i as i32, l)))
@@ -304,7 +303,6 @@ impl LlamaSession<'_> {
             }
             text.extend_from_slice(&model.piece(tok, false));
             self.decode_one(tok, n_past)?;
-            n_past += 1;
         }
         Ok(Step {
             tokens,

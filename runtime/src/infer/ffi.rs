@@ -384,7 +384,7 @@ impl RawContext {
     pub fn decode_rows(&mut self, rows: &[f32], pos: i32, logits: impl Fn(usize) -> bool) -> Result<(), CallError> {
         let w = self.n_embd_inp;
         let n = rows.len() / w;
-        if n == 0 || n > self.cap || rows.len() % w != 0 {
+        if n == 0 || n > self.cap || !rows.len().is_multiple_of(w) {
             return Err(failed(format!("{} floats are not 1..={} rows of {w}", rows.len(), self.cap)));
         }
         // SAFETY: the batch was made for `cap` rows of `w` floats and one
