@@ -14,6 +14,10 @@
 //!   object whose next call would overwrite them.
 //!
 //! `Send` and `Sync` are argued per type below; nothing else here is shared.
+//!
+//! Longer than the project's ~600-line guide on purpose: it is the one file
+//! with `unsafe` for llama.cpp, every wrapper small, so that all of it can be
+//! audited in one read.
 
 use llama_cpp_sys_2 as sys;
 use std::ffi::{c_char, CStr, CString};
