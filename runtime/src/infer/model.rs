@@ -1,8 +1,8 @@
 //! [`Model`]: a text GGUF loaded once — its vocabulary, chat template,
 //! metadata and LoRA adapters — shared by every [`Session`](super::Session) on it.
 
+use super::error::{backend, InferError};
 use super::ffi::{apply_chat_template, RawAdapter, RawModel};
-use super::{backend, InferError};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 

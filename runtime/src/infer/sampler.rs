@@ -1,8 +1,9 @@
 //! [`Sampler`]: llama.cpp's logit-bias, GBNF grammar and greedy samplers as
 //! one chain, applied to the candidates a caller chooses among.
 
+use super::error::InferError;
 use super::ffi::{candidate, Candidate, RawSampler};
-use super::{InferError, Model};
+use super::model::Model;
 
 /// A llama.cpp sampler chain: logit bias (optional), a GBNF grammar, greedy (optional).
 pub struct Sampler {

@@ -3,9 +3,10 @@
 //! it, read logits, decode tokens or embedding rows, trim the cache, score
 //! given texts by teacher forcing, and decode under the action grammar.
 
+use super::error::InferError;
 use super::ffi::{self, ContextParams, RawChunk, RawChunks, RawContext, RawProjector};
+use super::model::{Adapter, Model};
 use super::params::{CacheType, FlashAttention};
-use super::{Adapter, InferError, Model};
 use crate::gguf::{GgufHeader, TensorInfo};
 use std::collections::HashMap;
 use std::os::unix::fs::FileExt;

@@ -1,6 +1,6 @@
 //! The settings of a [`LlamaPolicy`](super::LlamaPolicy).
 
-use super::LoadError;
+use super::error::LoadError;
 use crate::infer::{CacheType, FlashAttention, Model};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;

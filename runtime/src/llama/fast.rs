@@ -2,7 +2,8 @@
 //! automaton choosing among the canonical action tokens, forced tokens taken
 //! without logits, earlier actions as drafts, early stop.
 
-use super::{join_chunks, DecideError, LlamaPolicy, Prefix, MAX_ACTION_TOKENS};
+use super::error::DecideError;
+use super::policy::{join_chunks, LlamaPolicy, Prefix, MAX_ACTION_TOKENS};
 use crate::action_tokens::{ActionText, Next};
 use crate::infer::Image;
 use crate::policy::{Observation, PolicyOutput, StageTimings};

@@ -1,7 +1,8 @@
 //! The plain decoding path: the whole prompt every step, llama.cpp's grammar
 //! sampler chained with greedy, one token per decoder call.
 
-use super::{join_chunks, DecideError, LlamaPolicy, MAX_ACTION_TOKENS};
+use super::error::DecideError;
+use super::policy::{join_chunks, LlamaPolicy, MAX_ACTION_TOKENS};
 use crate::action_tokens::ActionText;
 use crate::infer::{Chunks, Image};
 use crate::policy::{Observation, PolicyOutput, StageTimings};
