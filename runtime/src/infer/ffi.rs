@@ -68,13 +68,16 @@ fn read_c_string(mut fill: impl FnMut(*mut c_char, usize) -> i32) -> Option<Stri
 }
 
 impl RawModel {
-    /// Loads a GGUF (weights mapped; `vocab_only`: the vocabulary and metadata only).
+    /// Loads a GGUF (weights memory-mapped; `vocab_only`: the vocabulary and metadata only).
     pub fn load(path: &Path, n_gpu_layers: u32, vocab_only: bool) -> Option<Self> {
         let p = c_string(path.as_os_str().as_encoded_bytes())?;
         // SAFETY: default parameters, then plain fields.
         let mut mp = unsafe { sys::llama_model_default_params() };
         mp.n_gpu_layers = n_gpu_layers.min(i32::MAX as u32) as i32;
         mp.vocab_only = vocab_only;
+        // Mapped, as the runtime always loaded it (llama.cpp's default "auto"
+        // may read the weights into buffers of its own instead).
+        mp.load_mode = sys::LLAMA_LOAD_MODE_MMAP;
         // SAFETY: a valid C string; llama.cpp returns null on failure.
         NonNull::new(unsafe { sys::llama_model_load_from_file(p.as_ptr(), mp) }).map(RawModel)
     }
