@@ -8,6 +8,8 @@
 //! * [`action`] — [`Action`] (body-relative, self-explaining fields), its 99-bin
 //!   token codec and the action text `FF DD YY[ LAND]`, parsed strictly into a
 //!   [`Decision`].
+//! * [`gguf`] — GGUF headers read and checked without llama.cpp (what the
+//!   runtime checks before llama.cpp loads a file).
 //! * [`grammar`] — the GBNF grammar that admits exactly the valid action texts,
 //!   and a small GBNF interpreter used to prove it.
 //! * [`prompt`] — the fuzzy [`DirectionHint`] and the user-turn text of the
@@ -35,6 +37,7 @@ pub mod action;
 pub mod action_text;
 pub mod fit;
 pub mod frame;
+pub mod gguf;
 pub mod grammar;
 pub mod motion;
 pub mod policy;

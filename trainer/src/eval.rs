@@ -33,6 +33,65 @@ pub fn decide_sample(pilot: &mut LlamaPilot, sample: &crate::demos::Sample) -> a
     pilot.decide_image(&rgb, w as u32, h as u32, &turn)
 }
 
+/// The pilots the trainer's commands fly: a model through the runtime, or a
+/// non-learning baseline.
+pub enum AnyPilot {
+    /// A model directory through the runtime's `LlamaPolicy`.
+    Model(Box<LlamaPilot>),
+    /// `greedy-direction`.
+    Greedy(aerodpo_sim::GreedyDirection),
+    /// The planner-based `expert`.
+    Expert(aerodpo_sim::Expert),
+    /// The `reactive` expert.
+    Reactive(aerodpo_sim::ReactiveExpert),
+}
+
+impl AnyPilot {
+    /// `--model DIR` (views of `view_size` px, default the model's
+    /// `config.toml`, else 96) or `--baseline greedy-direction|expert|reactive`.
+    pub fn choose(model: Option<&Path>, baseline: Option<&str>, view_size: Option<u32>, threads: u32) -> anyhow::Result<Self> {
+        Ok(match (model, baseline) {
+            (Some(model), _) => {
+                let view = match view_size {
+                    Some(v) => v,
+                    None => {
+                        let c = model.join(crate::checkpoint::CONFIG_FILE);
+                        if c.is_file() {
+                            crate::config::ModelConfig::from_file(&c)?.mosaic.view_size as u32
+                        } else {
+                            96
+                        }
+                    }
+                };
+                AnyPilot::Model(Box::new(load_pilot(model, view, threads)?))
+            }
+            (None, Some("greedy-direction")) => AnyPilot::Greedy(aerodpo_sim::GreedyDirection),
+            (None, Some("expert")) => AnyPilot::Expert(aerodpo_sim::Expert::new()),
+            (None, Some("reactive")) => AnyPilot::Reactive(aerodpo_sim::ReactiveExpert::new()),
+            (None, Some(b)) => anyhow::bail!("unknown --baseline {b:?}: expected greedy-direction, expert or reactive"),
+            (None, None) => anyhow::bail!("give --model DIR or --baseline NAME"),
+        })
+    }
+
+    /// As a world pilot.
+    pub fn pilot(&mut self) -> &mut dyn aerodpo_sim::Pilot {
+        match self {
+            AnyPilot::Model(p) => p.as_mut(),
+            AnyPilot::Greedy(p) => p,
+            AnyPilot::Expert(p) => p,
+            AnyPilot::Reactive(p) => p,
+        }
+    }
+
+    /// The model's pilot, when it is one.
+    pub fn model(&self) -> Option<&LlamaPilot> {
+        match self {
+            AnyPilot::Model(p) => Some(p),
+            _ => None,
+        }
+    }
+}
+
 /// Offline agreement of a policy with the labels of recorded samples, with the
 /// stop decision as a binary classification (stop = ` LAND` or bins `00 49 49`).
 #[derive(Debug, Clone, Default, serde::Serialize)]

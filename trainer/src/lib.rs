@@ -22,6 +22,7 @@
 //! * [`eval`] — closed-loop evaluation of an exported model through the runtime's `LlamaPolicy`.
 #![warn(missing_docs)]
 
+pub mod analyze;
 pub mod augment;
 pub mod checkpoint;
 pub mod config;

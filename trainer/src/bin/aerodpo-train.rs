@@ -28,6 +28,101 @@ struct Cli {
     cmd: Cmd,
 }
 
+/// The flights an `analyze` diagnostic looks at.
+#[derive(clap::Args)]
+struct FlightArgs {
+    /// Model directory (model.gguf, mmproj.gguf, optional config.toml).
+    #[arg(long, required_unless_present = "baseline")]
+    model: Option<PathBuf>,
+    /// A non-learning baseline instead: greedy-direction, expert or reactive.
+    #[arg(long, conflicts_with = "model")]
+    baseline: Option<String>,
+    /// Split: seen, unseen-object, unseen-map (or train).
+    #[arg(long, default_value = "seen")]
+    split: String,
+    /// Number of routes (from --start).
+    #[arg(long, default_value_t = 30)]
+    episodes: u32,
+    /// First route.
+    #[arg(long, default_value_t = 0)]
+    start: u32,
+    /// Side of one camera view in px (default: the model's config.toml, else 96).
+    #[arg(long)]
+    view_size: Option<u32>,
+    /// llama.cpp threads.
+    #[arg(long, default_value_t = 1)]
+    threads: u32,
+    /// The teacher's look-ahead, m (0 = off; as `demos --lookahead`, for the
+    /// teacher a model's data was labelled by).
+    #[arg(long, default_value_t = 0.0)]
+    lookahead: f32,
+    /// The teacher lands only within this many metres, over the target (0 = off).
+    #[arg(long, default_value_t = 0.0)]
+    overhead_landing: f32,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Subcommand)]
+enum AnalyzeCmd {
+    /// Every crash: the last decision, the teacher's at the state before it
+    /// (restored bit for bit) and whether the teacher's move would have been free.
+    Collisions(FlightArgs),
+    /// Every stop asked for farther than the success radius from the target.
+    Stops(FlightArgs),
+    /// Per direction hint: stops and moves of demonstration directories.
+    Hints {
+        /// Demonstration directories.
+        #[arg(long, num_args = 1.., required = true)]
+        data: Vec<PathBuf>,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn analyze(what: AnalyzeCmd) -> Result<ExitCode> {
+    use aerodpo_trainer::analyze;
+    let (f, collisions) = match what {
+        AnalyzeCmd::Hints { data, json } => {
+            for d in &data {
+                let r = analyze::hint_stops(d)?;
+                if json {
+                    println!("{}", serde_json::json!({ "data": d, "report": r }));
+                } else {
+                    print!("{}: {}", d.display(), r.text());
+                }
+            }
+            return Ok(ExitCode::SUCCESS);
+        }
+        AnalyzeCmd::Collisions(f) => (f, true),
+        AnalyzeCmd::Stops(f) => (f, false),
+    };
+    let split: Split = f.split.parse()?;
+    if f.episodes == 0 || f.start >= split.len() {
+        anyhow::bail!("--start {} and --episodes {} leave no route of {split} ({} routes)", f.start, f.episodes, split.len());
+    }
+    let routes = f.start..f.start + f.episodes.min(split.len() - f.start);
+    let mut teacher = aerodpo_sim::ReactiveExpert::with_lookahead(f.lookahead)
+        .and_then(|e| e.with_overhead_landing(f.overhead_landing))
+        .map_err(|e| anyhow::anyhow!("teacher: {e}"))?;
+    let mut chosen = aerodpo_trainer::eval::AnyPilot::choose(f.model.as_deref(), f.baseline.as_deref(), f.view_size, f.threads)?;
+    let (text, json) = if collisions {
+        let r = analyze::collisions(chosen.pilot(), &mut teacher, split, routes)?;
+        (r.text(), serde_json::to_string(&r)?)
+    } else {
+        let r = analyze::far_stops(chosen.pilot(), &mut teacher, split, routes)?;
+        (r.text(), serde_json::to_string(&r)?)
+    };
+    if f.json {
+        println!("{json}");
+    } else {
+        print!("{text}");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Write a random-init model: model.gguf + mmproj.gguf + config.toml in --out
@@ -431,6 +526,12 @@ enum Cmd {
     /// Closed-loop evaluation of an exported model (model.gguf + mmproj.gguf) in the
     /// world through the runtime's LlamaPolicy; prints TravelUAV metrics in the JSON
     /// shape of `aerodpo-sim fly`.
+    /// Diagnostics: what a pilot does when it crashes or stops far from the
+    /// target, and which hints a demonstration set's stops come with.
+    Analyze {
+        #[command(subcommand)]
+        what: AnalyzeCmd,
+    },
     Eval {
         /// Model directory (model.gguf, mmproj.gguf, optional config.toml).
         #[arg(long, required_unless_present = "baseline")]
@@ -544,6 +645,7 @@ fn summary(cfg: &ModelConfig, varmap: &candle_nn::VarMap, model: &Path, mmproj: 
 fn run(cli: Cli) -> Result<ExitCode> {
     let dev = Device::Cpu;
     match cli.cmd {
+        Cmd::Analyze { what } => return analyze(what),
         Cmd::Init { config, seed, out, dtype, checkpoint, json } => {
             let cfg = ModelConfig::from_file(&config)?;
             let vm = init::init(&cfg, seed, &dev).context("initialising the model")?;
@@ -964,32 +1066,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             if let Some(d) = &plot {
                 std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
             }
-            let mut llama_pilot = None;
-            let (mut greedy, mut expert, mut reactive) =
-                (aerodpo_sim::GreedyDirection, aerodpo_sim::Expert::new(), aerodpo_sim::ReactiveExpert::new());
-            let pilot: &mut dyn Pilot = match (&model, baseline.as_deref()) {
-                (Some(model), _) => {
-                    let view = match view_size {
-                        Some(v) => v,
-                        None => {
-                            let c = model.join(CONFIG_FILE);
-                            if c.is_file() {
-                                ModelConfig::from_file(&c)?.mosaic.view_size as u32
-                            } else {
-                                96
-                            }
-                        }
-                    };
-                    llama_pilot.insert(aerodpo_trainer::eval::load_pilot(model, view, threads)?)
-                }
-                (None, Some("greedy-direction")) => &mut greedy,
-                (None, Some("expert")) => &mut expert,
-                (None, Some("reactive")) => &mut reactive,
-                (None, Some(b)) => {
-                    anyhow::bail!("unknown --baseline {b:?}: expected greedy-direction, expert or reactive")
-                }
-                (None, None) => anyhow::bail!("give --model DIR or --baseline NAME"),
-            };
+            let mut chosen = aerodpo_trainer::eval::AnyPilot::choose(model.as_deref(), baseline.as_deref(), view_size, threads)?;
+            let pilot = chosen.pilot();
             let mut oracle = None;
             let pilot: &mut dyn Pilot = match oracle_stop {
                 Some(r) => oracle
@@ -1023,8 +1101,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     o.suppressed
                 )
             });
-            let decode_summary =
-                llama_pilot.as_ref().map(|p| format!(" ({})", p.stats().summary())).unwrap_or_default();
+            drop(oracle);
+            let decode_summary = chosen.model().map(|p| format!(" ({})", p.stats().summary())).unwrap_or_default();
             bar.finish_and_clear();
             if let Some(e) = plot_err {
                 return Err(e.context("writing trajectory plots"));
