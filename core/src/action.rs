@@ -18,18 +18,10 @@ use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
 
-/// Bins per axis.
-pub const BIN_COUNT: u8 = 99;
-/// The largest bin (`98`).
-pub const BIN_MAX: u8 = BIN_COUNT - 1;
+pub use crate::action_text::{BINS_TEXT_LEN, BIN_COUNT, BIN_MAX, LAND_SUFFIX, MAX_ACTION_TEXT_LEN};
+
 /// Tolerance (in bins) added before truncation; see [`Axis::bin_of`].
 const BIN_EPSILON: f64 = 1e-4;
-/// The text that marks a stop.
-pub const LAND_SUFFIX: &str = " LAND";
-/// Length of `FF DD YY`.
-pub const BINS_TEXT_LEN: usize = 8;
-/// The longest valid action text, `FF DD YY LAND`.
-pub const MAX_ACTION_TEXT_LEN: usize = BINS_TEXT_LEN + LAND_SUFFIX.len();
 
 /// One of the three action axes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]

@@ -13,7 +13,16 @@
 //! The grammar module's interpreter proves that the GBNF's language is the
 //! parser's, text for text.
 
-use crate::action::{BINS_TEXT_LEN, BIN_MAX, LAND_SUFFIX, MAX_ACTION_TEXT_LEN};
+/// Bins per axis.
+pub const BIN_COUNT: u8 = 99;
+/// The largest bin (`98`).
+pub const BIN_MAX: u8 = BIN_COUNT - 1;
+/// The text that marks a stop.
+pub const LAND_SUFFIX: &str = " LAND";
+/// Length of `FF DD YY`.
+pub const BINS_TEXT_LEN: usize = 8;
+/// The longest valid action text, `FF DD YY LAND`.
+pub const MAX_ACTION_TEXT_LEN: usize = BINS_TEXT_LEN + LAND_SUFFIX.len();
 
 /// What one character position of an action text holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -14,8 +14,7 @@ use std::collections::BTreeMap;
 /// action language's constants ([`crate::action_text`]), so the grammar
 /// llama.cpp runs, the parser and the prefix automaton have one definition.
 pub fn action_gbnf() -> &'static str {
-    use crate::action::{BIN_MAX, LAND_SUFFIX};
-    use crate::action_text::{HIGH_MAX, LOW_MAX_AFTER_HIGH_MAX};
+    use crate::action_text::{BIN_MAX, HIGH_MAX, LAND_SUFFIX, LOW_MAX_AFTER_HIGH_MAX};
     const _: () = assert!(HIGH_MAX >= 1 && HIGH_MAX <= 9, "bins have two digits");
     static G: std::sync::OnceLock<String> = std::sync::OnceLock::new();
     G.get_or_init(|| {

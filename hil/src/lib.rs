@@ -15,14 +15,15 @@
 
 pub mod camera;
 pub mod faults;
+pub mod plumbing;
 pub mod real;
 pub mod run;
 pub mod sitl;
 
 pub use camera::{run_camera, CameraConfig, FrameMap, CAMERA_COMPONENT};
 pub use faults::Faults;
-pub use real::ArduCopterSitl;
-pub use run::{run_episodes, EpisodeRun, Measurements, RunConfig, RunError, RunReport};
+pub use plumbing::{ArduCopterSitl, EpisodeRun, Measurements, RunConfig, RunError, RunReport};
+pub use run::run_episodes;
 pub use sitl::{decision_for, run_sitl, Drive, Flavour, SitlConfig, SitlError, SitlRecord, Speed};
 
 /// Writes `bytes` to `path` through a temporary file and a rename (nothing half-written).

@@ -11,23 +11,12 @@
 //! with the policy while the real autopilot flies.
 
 use crate::camera::{FrameMap, CAMERA_COMPONENT};
-use crate::run::{collect, fly_toml, io_err, Reaped, RunConfig, RunError, Samples};
+use crate::plumbing::{collect, fly_toml, io_err, ArduCopterSitl, Reaped, RunConfig, RunError, Samples};
 use crate::sitl::Flavour;
 use crate::EpisodeRun;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-/// ArduCopter SITL, as built from ArduPilot's source.
-#[derive(Debug, Clone)]
-pub struct ArduCopterSitl {
-    /// The `arducopter` binary (`build/sitl/bin/arducopter`).
-    pub bin: PathBuf,
-    /// Its default parameters (`Tools/autotest/default_params/copter.parm`).
-    pub defaults: PathBuf,
-    /// SITL's `--speedup` (simulated seconds per wall second).
-    pub speedup: f64,
-}
 
 /// SITL's home (ArduPilot's own test site); the heading comes from the route.
 const HOME: &str = "-35.363261,149.165230,584";
@@ -110,7 +99,7 @@ pub(crate) fn run_one(
         .args(["--split", &cfg.split.to_string(), "--route", &route_id.to_string()])
         .args(["--autopilot", &format!("tcpout:127.0.0.1:{}", serial0 + 2)])
         .args(["--view", &cfg.view_size.to_string(), "--service", &service])
-        .args(["--wall-limit-s", &crate::run::world_wall_limit(cfg.episode_timeout).as_secs().to_string()])
+        .args(["--wall-limit-s", &crate::plumbing::world_wall_limit(cfg.episode_timeout).as_secs().to_string()])
         .arg("--result")
         .arg(dir.join("world.json"))
         .stdin(Stdio::null())

@@ -34,8 +34,10 @@
 pub mod catalog;
 pub mod episode;
 pub mod geometry;
+pub mod map_id;
 pub mod mapgen;
 pub mod metrics;
+pub mod occupancy;
 pub mod pilot;
 pub mod planner;
 pub mod plot;

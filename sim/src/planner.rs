@@ -3,19 +3,14 @@
 //! final path keeps [`SAFE_RADIUS_M`] from all geometry.
 
 use crate::geometry::{Primitive, V3};
+pub use crate::occupancy::{Occupancy, CEILING_M, INFLATE_M, VOXEL_M};
 use crate::world::World;
 use std::cell::RefCell;
 use std::cmp::Reverse;
 use std::collections::{BinaryHeap, HashSet};
 
-/// Horizontal and vertical voxel side, m.
-pub const VOXEL_M: f32 = 2.0;
-/// Voxel centres closer than this to any geometry (ground included) are blocked, m.
-pub const INFLATE_M: f32 = 2.5;
 /// Radius of the ball swept along every smoothed segment, m (body 0.4 m + margin).
 pub const SAFE_RADIUS_M: f32 = 1.3;
-/// The planner never climbs above this altitude, m.
-pub const CEILING_M: f32 = 110.0;
 /// Give up after this many node expansions.
 const MAX_EXPANSIONS: usize = 1_500_000;
 /// Heuristic weight (> 1 trades optimality for speed; paths are smoothed anyway).
@@ -38,111 +33,6 @@ pub enum PlanError {
         /// Nodes expanded.
         expansions: usize,
     },
-}
-
-/// A blocked/free voxel grid of one world.
-pub struct Occupancy {
-    x0: f32,
-    y0: f32,
-    nx: usize,
-    nz: usize,
-    bits: Vec<u64>,
-}
-
-impl Occupancy {
-    /// Rasterizes the world's primitives inflated by [`INFLATE_M`] (exact distances).
-    pub fn build(world: &World) -> Occupancy {
-        let half = world.half_size();
-        let nx = ((2.0 * half) / VOXEL_M).ceil() as usize;
-        let top = (world.max_top() + 16.0).min(CEILING_M);
-        let nz = (top / VOXEL_M).ceil() as usize;
-        let total = nx * nx * nz;
-        let mut occ = Occupancy { x0: -half, y0: -half, nx, nz, bits: vec![0; total.div_ceil(64)] };
-        for k in 0..nz {
-            if occ.center(0, 0, k).z < INFLATE_M {
-                for i in 0..nx {
-                    for j in 0..nx {
-                        occ.set(occ.index(i, j, k));
-                    }
-                }
-            }
-        }
-        for p in world.primitives() {
-            occ.rasterize(p);
-        }
-        occ
-    }
-
-    fn rasterize(&mut self, p: &Primitive) {
-        for idx in self.covered(p) {
-            self.set(idx);
-        }
-    }
-
-    /// Voxels whose centre lies within [`INFLATE_M`] of the primitive.
-    fn covered(&self, p: &Primitive) -> Vec<usize> {
-        let b = p.shape.aabb();
-        let lo = b.min - V3::splat(INFLATE_M);
-        let hi = b.max + V3::splat(INFLATE_M);
-        let (i0, j0, k0) = self.cell_of_clamped(lo);
-        let (i1, j1, k1) = self.cell_of_clamped(hi);
-        let mut out = Vec::new();
-        for i in i0..=i1 {
-            for j in j0..=j1 {
-                for k in k0..=k1 {
-                    if p.shape.distance(self.center(i, j, k)) < INFLATE_M {
-                        out.push(self.index(i, j, k));
-                    }
-                }
-            }
-        }
-        out
-    }
-
-    #[inline]
-    fn index(&self, i: usize, j: usize, k: usize) -> usize {
-        (i * self.nx + j) * self.nz + k
-    }
-    #[inline]
-    fn unindex(&self, idx: usize) -> (usize, usize, usize) {
-        let k = idx % self.nz;
-        let ij = idx / self.nz;
-        (ij / self.nx, ij % self.nx, k)
-    }
-    #[inline]
-    fn set(&mut self, idx: usize) {
-        self.bits[idx / 64] |= 1 << (idx % 64);
-    }
-    /// True when the voxel is blocked.
-    #[inline]
-    pub fn blocked(&self, idx: usize) -> bool {
-        self.bits[idx / 64] >> (idx % 64) & 1 == 1
-    }
-    /// Centre of a voxel (z-up frame).
-    pub fn center(&self, i: usize, j: usize, k: usize) -> V3 {
-        V3::new(self.x0 + (i as f32 + 0.5) * VOXEL_M, self.y0 + (j as f32 + 0.5) * VOXEL_M, (k as f32 + 0.5) * VOXEL_M)
-    }
-    fn center_idx(&self, idx: usize) -> V3 {
-        let (i, j, k) = self.unindex(idx);
-        self.center(i, j, k)
-    }
-    fn cell_of_clamped(&self, p: V3) -> (usize, usize, usize) {
-        let c = |v: f32, o: f32, n: usize| (((v - o) / VOXEL_M).floor() as i64).clamp(0, n as i64 - 1) as usize;
-        (c(p.x, self.x0, self.nx), c(p.y, self.y0, self.nx), c(p.z, 0.0, self.nz))
-    }
-    /// Number of voxels.
-    pub fn len(&self) -> usize {
-        self.nx * self.nx * self.nz
-    }
-    /// True for an empty grid.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-    /// Fraction of blocked voxels.
-    pub fn blocked_fraction(&self) -> f64 {
-        let n: u64 = self.bits.iter().map(|w| w.count_ones() as u64).sum();
-        n as f64 / self.len() as f64
-    }
 }
 
 struct Scratch {

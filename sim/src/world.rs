@@ -3,8 +3,8 @@
 //! planner's occupancy grid.
 
 use crate::geometry::{Aabb, Kind, Primitive, Shape, V3};
-use crate::mapgen::MapId;
-use crate::planner::Occupancy;
+use crate::map_id::MapId;
+use crate::occupancy::Occupancy;
 use parry3d::math::{Pose as PPose, Rot3};
 use parry3d::query::{self, ShapeCastOptions};
 use parry3d::shape::{Ball, Compound, HalfSpace, SharedShape};
@@ -330,7 +330,7 @@ impl World {
 
     /// The planner's occupancy grid (built on first use; see [`crate::planner`]).
     pub fn occupancy(&self) -> &Occupancy {
-        self.occupancy.get_or_init(|| Occupancy::build(self))
+        self.occupancy.get_or_init(|| Occupancy::build(self.half_size(), self.max_top(), self.primitives()))
     }
 
     /// A bounding box of the whole map (ground to highest top).

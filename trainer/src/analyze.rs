@@ -116,8 +116,12 @@ pub fn collisions(
     routes: Range<u32>,
 ) -> Result<CollisionReport> {
     let cat = Catalog::new();
-    let mut r =
-        CollisionReport { routes: routes.len() as u32, crashes: Vec::new(), crash_moves: BTreeMap::new(), every_step: BTreeMap::new() };
+    let mut r = CollisionReport {
+        routes: routes.len() as u32,
+        crashes: Vec::new(),
+        crash_moves: BTreeMap::new(),
+        every_step: BTreeMap::new(),
+    };
     for i in routes {
         let route = cat.route(split, i).with_context(|| format!("route {i} of {split}"))?;
         let mut ep = Episode::new(cat.world(route.map), route);
@@ -213,7 +217,12 @@ impl StopReport {
 /// Flies `pilot` on `routes` of `split` and records every stop it asks for
 /// farther than the success radius from the target (under the world's contact
 /// rules such a stop ends the episode, so there is at most one per route).
-pub fn far_stops(pilot: &mut dyn Pilot, teacher: &mut ReactiveExpert, split: Split, routes: Range<u32>) -> Result<StopReport> {
+pub fn far_stops(
+    pilot: &mut dyn Pilot,
+    teacher: &mut ReactiveExpert,
+    split: Split,
+    routes: Range<u32>,
+) -> Result<StopReport> {
     let cat = Catalog::new();
     let mut r = StopReport { routes: routes.len() as u32, far_stops: Vec::new(), teacher_there: BTreeMap::new() };
     for i in routes {

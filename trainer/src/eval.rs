@@ -49,7 +49,12 @@ pub enum AnyPilot {
 impl AnyPilot {
     /// `--model DIR` (views of `view_size` px, default the model's
     /// `config.toml`, else 96) or `--baseline greedy-direction|expert|reactive`.
-    pub fn choose(model: Option<&Path>, baseline: Option<&str>, view_size: Option<u32>, threads: u32) -> anyhow::Result<Self> {
+    pub fn choose(
+        model: Option<&Path>,
+        baseline: Option<&str>,
+        view_size: Option<u32>,
+        threads: u32,
+    ) -> anyhow::Result<Self> {
         Ok(match (model, baseline) {
             (Some(model), _) => {
                 let view = match view_size {

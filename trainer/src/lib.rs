@@ -37,6 +37,7 @@ pub mod llama;
 pub mod model;
 pub mod mosaic;
 pub mod obs;
+pub mod optim;
 pub mod parity;
 pub mod recipe;
 pub mod scene;

@@ -17,7 +17,7 @@
 
 use crate::config::ModelConfig;
 use crate::demos::{Sample, SceneCells, SCENE_CELL_PX};
-use crate::sft::{AdamW, SftError, SftOptions};
+use crate::optim::{AdamW, AdamWParams};
 use aerodpo_core::ImageFit;
 use candle_core::{DType, Device, Tensor};
 use std::path::Path;
@@ -58,7 +58,7 @@ impl LinearHead {
     pub fn step(
         &mut self,
         grads: &candle_core::backprop::GradStore,
-        o: &SftOptions,
+        o: impl Into<AdamWParams>,
         lr: f64,
         t: u64,
     ) -> candle_core::Result<f32> {
@@ -66,13 +66,13 @@ impl LinearHead {
     }
 
     /// Writes the weights and the moments to `path` (safetensors).
-    pub fn save(&self, path: &Path) -> Result<(), SftError> {
+    pub fn save(&self, path: &Path) -> std::io::Result<()> {
         let mut named: Vec<(String, Tensor)> = {
             let data = self.varmap.data().lock().expect("varmap lock");
             data.iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()
         };
         named.extend(self.opt.state());
-        crate::sft::write_tensors(path, &named)
+        crate::optim::write_tensors(path, &named)
     }
 
     /// Reads what [`LinearHead::save`] wrote.
@@ -242,7 +242,7 @@ impl SceneHead {
         let z = y.narrow(2, 1, 1)?.squeeze(2)?;
         let n = t.count.max(1) as f64;
         let mse = ((((near - &t.near)?.sqr()? * &t.mask)?.sum_all()?) / n)?;
-        let bce = ((((crate::sft::softplus(&z)? - (&t.object * &z)?)? * &t.mask)?.sum_all()?) / n)?;
+        let bce = ((((crate::optim::softplus(&z)? - (&t.object * &z)?)? * &t.mask)?.sum_all()?) / n)?;
         let parts = SceneLoss { near_mse: mse.to_scalar()?, object_bce: bce.to_scalar()? };
         Ok(((mse + bce)?, parts))
     }

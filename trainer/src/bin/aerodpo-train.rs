@@ -101,13 +101,19 @@ fn analyze(what: AnalyzeCmd) -> Result<ExitCode> {
     };
     let split: Split = f.split.parse()?;
     if f.episodes == 0 || f.start >= split.len() {
-        anyhow::bail!("--start {} and --episodes {} leave no route of {split} ({} routes)", f.start, f.episodes, split.len());
+        anyhow::bail!(
+            "--start {} and --episodes {} leave no route of {split} ({} routes)",
+            f.start,
+            f.episodes,
+            split.len()
+        );
     }
     let routes = f.start..f.start + f.episodes.min(split.len() - f.start);
     let mut teacher = aerodpo_sim::ReactiveExpert::with_lookahead(f.lookahead)
         .and_then(|e| e.with_overhead_landing(f.overhead_landing))
         .map_err(|e| anyhow::anyhow!("teacher: {e}"))?;
-    let mut chosen = aerodpo_trainer::eval::AnyPilot::choose(f.model.as_deref(), f.baseline.as_deref(), f.view_size, f.threads)?;
+    let mut chosen =
+        aerodpo_trainer::eval::AnyPilot::choose(f.model.as_deref(), f.baseline.as_deref(), f.view_size, f.threads)?;
     let (text, json) = if collisions {
         let r = analyze::collisions(chosen.pilot(), &mut teacher, split, routes)?;
         (r.text(), serde_json::to_string(&r)?)
@@ -1066,7 +1072,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             if let Some(d) = &plot {
                 std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
             }
-            let mut chosen = aerodpo_trainer::eval::AnyPilot::choose(model.as_deref(), baseline.as_deref(), view_size, threads)?;
+            let mut chosen =
+                aerodpo_trainer::eval::AnyPilot::choose(model.as_deref(), baseline.as_deref(), view_size, threads)?;
             let pilot = chosen.pilot();
             let mut oracle = None;
             let pilot: &mut dyn Pilot = match oracle_stop {
