@@ -322,6 +322,8 @@ fn nums(v: &serde_json::Value) -> Vec<f64> {
     v.as_array().map(|a| a.iter().filter_map(|x| x.as_f64()).collect()).unwrap_or_default()
 }
 
+/// Reads the world's record and the runtime's log of one episode into its summary and the
+/// run's samples.
 pub(crate) fn collect(
     dir: &Path,
     route_id: u32,

@@ -219,9 +219,6 @@ fn run_one(
     Ok(collect(&dir, route_id, fly_status, notes, t0, m))
 }
 
-/// Reads the world's record and the runtime's log of one episode into its summary and the
-/// run's samples.
-
 fn plot(
     catalog: &Catalog,
     route: &aerodpo_sim::Route,
