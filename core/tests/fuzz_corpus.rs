@@ -2,8 +2,6 @@
 //! the stable toolchain through the very properties the fuzz targets check
 //! (`fuzz/checks/`): every input found while fuzzing stays a regression test.
 
-use std::path::Path;
-
 mod action_parse {
     include!("../../fuzz/checks/action_parse.rs");
 }
@@ -14,16 +12,7 @@ mod frame_view {
     include!("../../fuzz/checks/frame_view.rs");
 }
 
-fn replay(target: &str, check: fn(&[u8])) {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/corpus").join(target);
-    let mut n = 0;
-    for e in std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
-        let p = e.unwrap().path();
-        check(&std::fs::read(&p).unwrap());
-        n += 1;
-    }
-    assert!(n > 0, "{} is empty", dir.display());
-}
+include!("../../fuzz/checks/replay.rs");
 
 #[test]
 fn the_action_parser_corpus_replays() {
