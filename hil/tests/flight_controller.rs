@@ -98,11 +98,11 @@ fn texts(out: &[Output]) -> Vec<String> {
         .collect()
 }
 
-/// Ticks `ms` of simulated time, sending a setpoint every 50 ms when `stream`.
+/// Ticks `ms` of simulated time, sending a setpoint every 100 ms (10 Hz) when `stream`.
 fn fly(fc: &mut FlightController, ms: u64, stream: bool) -> Vec<Output> {
     let mut out = Vec::new();
     for _ in 0..ms / SUBSTEP_MS {
-        if stream && fc.now_ms() % 50 == 0 {
+        if stream && fc.now_ms().is_multiple_of(100) {
             let sp = setpoint(fc, fc.now_ms() as u32, mav::MavFrame::MAV_FRAME_LOCAL_NED);
             fc.receive(sp);
         }
