@@ -1,8 +1,17 @@
 //! The occupancy grid the privileged planner searches: a world's primitives
 //! rasterized into voxels, inflated by a clearance. Built from the geometry
-//! alone (the world keeps one, built on first use).
+//! alone; [`Occupancy::of`] keeps one per generated map (the world itself knows
+//! nothing of planning).
 
 use crate::geometry::{Primitive, V3};
+use crate::map_id::MapId;
+use crate::world::World;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
+/// The grids of generated maps, each built once and shared. A map's world is a pure
+/// function of its [`MapId`], so is its grid: the cache is never invalidated.
+static GRIDS: Mutex<Option<HashMap<MapId, Arc<OnceLock<Arc<Occupancy>>>>>> = Mutex::new(None);
 
 /// Horizontal and vertical voxel side, m.
 pub const VOXEL_M: f32 = 2.0;
@@ -21,6 +30,21 @@ pub struct Occupancy {
 }
 
 impl Occupancy {
+    /// The grid of `world`: shared per generated map (built on first use, by one thread
+    /// while others wait for that map only); a hand-built world (no map id) gets a fresh one.
+    pub fn of(world: &World) -> Arc<Occupancy> {
+        let build = || Arc::new(Occupancy::build(world.half_size(), world.max_top(), world.primitives()));
+        let Some(map) = world.map() else { return build() };
+        let cell = GRIDS
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get_or_insert_with(HashMap::new)
+            .entry(map)
+            .or_default()
+            .clone();
+        cell.get_or_init(build).clone()
+    }
+
     /// Rasterizes a world's primitives inflated by [`INFLATE_M`] (exact
     /// distances): a square map of half side `half` m, its highest top `max_top` m.
     pub fn build(half: f32, max_top: f32, primitives: &[Primitive]) -> Occupancy {

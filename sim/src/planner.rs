@@ -59,7 +59,8 @@ pub struct Plan {
 
 /// Plans a path from `start` to `goal` in `world` avoiding `extra` objects too.
 pub fn plan(world: &World, extra: &[Primitive], start: V3, goal: V3) -> Result<Plan, PlanError> {
-    let occ = world.occupancy();
+    let occ = Occupancy::of(world);
+    let occ = &*occ;
     let mut extra_blocked: HashSet<usize> = HashSet::new();
     for p in extra {
         extra_blocked.extend(occ.covered(p));

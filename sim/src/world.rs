@@ -1,10 +1,9 @@
 //! The immutable geometry of one map: primitives, a uniform render grid, the
-//! palette, and (built on first use) the parry3d collision shape and the
-//! planner's occupancy grid.
+//! palette, and (built on first use) the parry3d collision shape. The planner's
+//! occupancy grid is the planner's own ([`crate::occupancy::Occupancy::of`]).
 
 use crate::geometry::{Aabb, Kind, Primitive, Shape, V3};
 use crate::map_id::MapId;
-use crate::occupancy::Occupancy;
 use parry3d::math::{Pose as PPose, Rot3};
 use parry3d::query::{self, ShapeCastOptions};
 use parry3d::shape::{Ball, Compound, HalfSpace, SharedShape};
@@ -102,7 +101,6 @@ pub struct World {
     streets: Streets,
     max_top: f32,
     collider: OnceLock<Collider>,
-    occupancy: OnceLock<Occupancy>,
 }
 
 impl std::fmt::Debug for World {
@@ -185,17 +183,7 @@ impl World {
     ) -> World {
         let grid = RenderGrid::build(half_size, &prims);
         let max_top = prims.iter().map(|p| p.shape.aabb().max.z).fold(0.0f32, f32::max);
-        World {
-            map,
-            half_size,
-            prims,
-            grid,
-            palette,
-            streets,
-            max_top,
-            collider: OnceLock::new(),
-            occupancy: OnceLock::new(),
-        }
+        World { map, half_size, prims, grid, palette, streets, max_top, collider: OnceLock::new() }
     }
 
     /// The map this world was generated from (None for hand-built scenes).
@@ -326,11 +314,6 @@ impl World {
             d = d.min(e.shape.distance(p));
         }
         d
-    }
-
-    /// The planner's occupancy grid (built on first use; see [`crate::planner`]).
-    pub fn occupancy(&self) -> &Occupancy {
-        self.occupancy.get_or_init(|| Occupancy::build(self.half_size(), self.max_top(), self.primitives()))
     }
 
     /// A bounding box of the whole map (ground to highest top).
