@@ -11,7 +11,10 @@ use std::sync::{Arc, Mutex, OnceLock};
 
 /// The grids of generated maps, each built once and shared. A map's world is a pure
 /// function of its [`MapId`], so is its grid: the cache is never invalidated.
-static GRIDS: Mutex<Option<HashMap<MapId, Arc<OnceLock<Arc<Occupancy>>>>>> = Mutex::new(None);
+static GRIDS: Mutex<Option<HashMap<MapId, GridCell>>> = Mutex::new(None);
+
+/// One map's grid, built once.
+type GridCell = Arc<OnceLock<Arc<Occupancy>>>;
 
 /// Horizontal and vertical voxel side, m.
 pub const VOXEL_M: f32 = 2.0;
