@@ -1,91 +1,23 @@
-//! `aerodpo-fly`: the onboard AeroDPO policy.
-//!
-//! * `run --config fly.toml` — fly a mission: camera frames from iceoryx2, the
-//!   GGUF policy through llama.cpp, motion targets through the firmware bridge
-//!   (MAVLink: connect, stream, OFFBOARD/GUIDED, arm, take-off, then one primitive
-//!   per decision; exit status 3 when the vehicle ends the mission itself).
-//! * `once --model DIR --image mosaic.png --object "..." --bearing-deg 30` — one
-//!   decision with per-stage timings (the debugging tool, like `llama-mtmd-cli`).
-//! * `bench --model DIR` — decision latency per stage, plain and fast paths, and
-//!   the ratio to a bare llama-cpp-2 `mtmd` loop on the same prompt.
+//! `aerodpo-fly run`: fly the mission of a fly.toml.
 
 use aerodpo_bridge::{
     AutopilotChoice, Bridge, BridgeConfig, Clock, ClockChoice, FcClock, Geofence, LinkAddress, WallClock,
 };
-use aerodpo_core::{DirectionHint, UserTurn};
-use aerodpo_runtime::bench::run_bench;
 use aerodpo_runtime::bridge_sink::{BridgeSink, SinkOptions};
 use aerodpo_runtime::config::{Autopilot, ClockKind, FlyConfig};
 use aerodpo_runtime::decision_loop::{EndReason, LoopError};
-use aerodpo_runtime::frames::{FrameSource, IceoryxFrameSource, PngFrameSource};
-use aerodpo_runtime::{
-    run_episode, CacheType, DecodeMode, FlashAttention, LlamaConfig, LlamaPolicy, Observation, Policy, PolicyOutput,
-};
-use anyhow::{anyhow, bail, Context, Result};
-use clap::{Args, Parser, Subcommand};
-use std::collections::BTreeMap;
+use aerodpo_runtime::frames::{FrameSource, IceoryxFrameSource};
+use aerodpo_runtime::{run_episode, LlamaPolicy, Observation, Policy, PolicyOutput};
+use anyhow::{Context, Result};
+use clap::Args;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
-#[derive(Parser)]
-#[command(
-    name = "aerodpo-fly",
-    version,
-    about = "The onboard AeroDPO policy: llama.cpp over GGUF, iceoryx2 camera frames, motion targets for the flight controller."
-)]
-struct Cli {
-    #[command(subcommand)]
-    cmd: Cmd,
-}
-
-#[derive(Subcommand)]
-enum Cmd {
-    /// Fly the mission of a fly.toml (see configs/fly.example.toml).
-    Run(RunArgs),
-    /// Decide once on a mosaic PNG and print the decision with per-stage timings.
-    Once {
-        #[command(flatten)]
-        model: ModelArgs,
-        /// The mosaic: square views stacked top to bottom (front over down), RGB or RGBA PNG.
-        #[arg(long)]
-        image: PathBuf,
-        /// Object description used in the prompt.
-        #[arg(long)]
-        object: String,
-        /// Body-frame bearing to the target in degrees (positive = right); picks the fuzzy direction.
-        #[arg(long, allow_hyphen_values = true)]
-        bearing_deg: f64,
-        /// Print JSON on stdout instead of text.
-        #[arg(long)]
-        json: bool,
-    },
-    /// Measure decision latency (plain and fast paths) against a bare llama-cpp-2 mtmd loop.
-    Bench {
-        #[command(flatten)]
-        model: ModelArgs,
-        /// Observations measured (seeded synthetic mosaics, hints and descriptions).
-        #[arg(long, default_value_t = 100)]
-        n: usize,
-        /// Observations run first and not measured.
-        #[arg(long, default_value_t = 5)]
-        warmup: usize,
-        /// View size in px (the mosaic is VIEW × 2·VIEW); default: the model card's mosaic, else 96.
-        #[arg(long)]
-        view: Option<u32>,
-        /// Seed of the synthetic observations.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Print JSON on stdout instead of text.
-        #[arg(long)]
-        json: bool,
-    },
-}
-
 #[derive(Args)]
-struct RunArgs {
+pub(crate) struct RunArgs {
     /// The configuration file.
     #[arg(long)]
     config: PathBuf,
@@ -132,113 +64,7 @@ struct RunArgs {
     warmup: usize,
 }
 
-#[derive(Args)]
-struct ModelArgs {
-    /// Model directory: model.gguf, mmproj.gguf, optional adapter*.gguf and model.toml.
-    #[arg(long)]
-    model: PathBuf,
-    /// Decoder threads (default: physical cores).
-    #[arg(long)]
-    threads: Option<u32>,
-    /// Prompt threads (default: physical cores).
-    #[arg(long)]
-    threads_batch: Option<u32>,
-    /// Layers offloaded to the GPU (needs a `cuda` build).
-    #[arg(long, default_value_t = 0)]
-    gpu_layers: u32,
-    /// Context size in tokens (capped at the model's trained context). The prompt at
-    /// 384 px views (2304 image tokens) needs more than the default.
-    #[arg(long, default_value_t = LlamaConfig::default().n_ctx)]
-    context: u32,
-    /// LoRA scale for one adapter file, NAME=SCALE (repeatable; default 1.0).
-    #[arg(long, value_parser = parse_scale)]
-    adapter_scale: Vec<(String, f32)>,
-    /// Use the plain decoding path instead of the fast one (`once` only).
-    #[arg(long)]
-    plain: bool,
-    /// Fast path: decode forced tokens (the separators) in one call with the token before
-    /// them (true) or one call per token (false). Default: true with GPU layers, false on
-    /// the CPU, where ggml's kernels for 2-row batches cost more than two 1-row calls.
-    #[arg(long)]
-    batch_forced: Option<bool>,
-    /// Fast path: distinct earlier actions kept as drafts for the next one (0 = none).
-    /// A draft is decoded in one call and kept as far as greedy decoding confirms it.
-    #[arg(long, default_value_t = LlamaConfig::default().action_drafts)]
-    action_drafts: usize,
-    /// Flash attention in the decoder (auto: where the backend has the kernel).
-    #[arg(long, value_enum, default_value = "auto")]
-    flash_attn: FlashAttention,
-    /// Element type of the K cache.
-    #[arg(long, value_enum, default_value = "f16")]
-    cache_type_k: CacheType,
-    /// Element type of the V cache (quantized types need flash attention).
-    #[arg(long, value_enum, default_value = "f16")]
-    cache_type_v: CacheType,
-    /// Fast path: the image, the text after it and the draft in one decoder call
-    /// where that is exact (false: the image in one call, the text in another).
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-    merge_image_text: bool,
-}
-
-fn parse_scale(s: &str) -> Result<(String, f32), String> {
-    let (n, v) = s.split_once('=').ok_or_else(|| format!("{s:?} is not NAME=SCALE"))?;
-    let v: f32 = v.parse().map_err(|_| format!("{v:?} is not a number"))?;
-    if !v.is_finite() {
-        return Err(format!("{v} is not finite"));
-    }
-    Ok((n.to_string(), v))
-}
-
-impl ModelArgs {
-    fn config(&self) -> LlamaConfig {
-        LlamaConfig {
-            n_threads: self.threads,
-            n_threads_batch: self.threads_batch,
-            n_gpu_layers: self.gpu_layers,
-            n_ctx: self.context,
-            adapter_scales: self.adapter_scale.iter().cloned().collect::<BTreeMap<_, _>>(),
-            mode: if self.plain { DecodeMode::Plain } else { DecodeMode::Fast },
-            batch_forced: self.batch_forced,
-            action_drafts: self.action_drafts,
-            flash_attn: self.flash_attn,
-            cache_type_k: self.cache_type_k,
-            cache_type_v: self.cache_type_v,
-            merge_image_text: self.merge_image_text,
-            ..LlamaConfig::default()
-        }
-    }
-}
-
-fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
-    // iceoryx2 reports a missing config file as a warning; only errors matter here
-    // (override with IOX2_LOG_LEVEL).
-    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
-    let cli = Cli::parse();
-    match real_main(cli) {
-        Ok(code) => code,
-        Err(e) => {
-            eprintln!("aerodpo-fly: {e:#}");
-            ExitCode::from(1)
-        }
-    }
-}
-
-fn real_main(cli: Cli) -> Result<ExitCode> {
-    match cli.cmd {
-        Cmd::Run(args) => run(args),
-        Cmd::Once { model, image, object, bearing_deg, json } => once(model, image, object, bearing_deg, json),
-        Cmd::Bench { model, n, warmup, view, seed, json } => bench(model, n, warmup, view, seed, json),
-    }
-}
-
-fn run(args: RunArgs) -> Result<ExitCode> {
+pub(crate) fn run(args: RunArgs) -> Result<ExitCode> {
     let path = &args.config;
     let cfg = FlyConfig::load(path)?;
     let mut policy = LlamaPolicy::load(&cfg.model.dir, &cfg.llama_config())
@@ -487,129 +313,4 @@ impl FrameSource for TimedFrames {
     fn stats(&self) -> aerodpo_runtime::FrameStats {
         self.inner.stats()
     }
-}
-
-fn once(model: ModelArgs, image: PathBuf, object: String, bearing_deg: f64, json: bool) -> Result<ExitCode> {
-    let mut src = PngFrameSource::open(&image)?;
-    let hint = DirectionHint::from_bearing_deg(bearing_deg)?;
-    let turn = UserTurn::new(hint, &object)?;
-    let mut policy = LlamaPolicy::load(&model.model, &model.config())?;
-    let out = src
-        .latest(Duration::ZERO, |view| {
-            let obs = Observation::from_frame(view, &turn);
-            policy.decide(&obs)
-        })?
-        .ok_or_else(|| anyhow!("{} yielded no frame", image.display()))??;
-    let a = out.decision.action();
-    let pieces: Vec<String> =
-        policy.last_tokens().iter().map(|&t| String::from_utf8_lossy(&policy.piece(t)).into_owned()).collect();
-    if json {
-        let v = serde_json::json!({
-            "decision": out.decision.to_string(),
-            "bins": out.decision.bins,
-            "land": out.decision.land,
-            "stop": out.decision.is_stop(),
-            "action": a,
-            "hint": hint.text().trim_end(),
-            "tokens": policy.last_tokens().to_vec(),
-            "pieces": pieces,
-            "timings_ms": out.timings,
-            "prompt_tokens": out.prompt_tokens,
-            "generated_tokens": out.generated_tokens,
-            "decode_calls": out.decode_calls,
-            "drafted_tokens": out.drafted_tokens,
-            "accepted_draft_tokens": out.accepted_draft_tokens,
-            "decode": policy.mode(),
-            "threads": policy.threads(),
-        });
-        println!("{}", serde_json::to_string_pretty(&v)?);
-    } else {
-        let t = out.timings;
-        println!("decision  {}", out.decision);
-        println!(
-            "action    forward {:.2} m, down {:.2} m, yaw {:.3} rad{}",
-            a.forward_m,
-            a.down_m,
-            a.yaw_rad,
-            if out.decision.is_stop() { " (stop)" } else { "" }
-        );
-        println!("hint      {:?}", hint.text());
-        println!("tokens    {pieces:?}");
-        println!(
-            "timings   tokenize {:.2} ms, encode {:.2} ms, prefill {:.2} ms, decode {:.2} ms, total {:.2} ms",
-            t.tokenize_ms, t.encode_ms, t.prefill_ms, t.decode_ms, t.total_ms
-        );
-    }
-    Ok(ExitCode::SUCCESS)
-}
-
-fn bench(model: ModelArgs, n: usize, warmup: usize, view: Option<u32>, seed: u64, json: bool) -> Result<ExitCode> {
-    if model.plain {
-        bail!("--plain has no meaning for bench: it measures both paths");
-    }
-    let files = aerodpo_runtime::ModelFiles::discover(&model.model, &BTreeMap::new())?;
-    let view = view.or_else(|| files.card.as_ref().and_then(|c| c.mosaic).map(|[w, _]| w)).unwrap_or(96);
-    if view == 0 || view > aerodpo_core::frame::MAX_VIEW_SIZE {
-        bail!("--view {view} is outside 1..={}", aerodpo_core::frame::MAX_VIEW_SIZE);
-    }
-    let bar = indicatif::ProgressBar::new((n + warmup) as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {elapsed}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    bar.set_prefix("bench");
-    let r = run_bench(&model.model, &model.config(), n, warmup, view, seed, |i, _| bar.set_position(i as u64))?;
-    bar.finish_and_clear();
-    if json {
-        println!("{}", serde_json::to_string_pretty(&r)?);
-    } else {
-        let row = |name: &str, q: &aerodpo_runtime::bench::StageQuantiles| {
-            println!(
-                "{name:<6} total {:>7.3} / {:>7.3}  tokenize {:>6.3} / {:>6.3}  encode {:>6.3} / {:>6.3}  prefill {:>6.3} / {:>6.3}  decode {:>6.3} / {:>6.3}",
-                q.total_ms.median, q.total_ms.p90, q.tokenize_ms.median, q.tokenize_ms.p90, q.encode_ms.median,
-                q.encode_ms.p90, q.prefill_ms.median, q.prefill_ms.p90, q.decode_ms.median, q.decode_ms.p90
-            )
-        };
-        println!(
-            "{} observations of {}×{} px, threads {:?}, flash attention {:?}, KV cache {}/{}, image + text {} (ms, median / p90)",
-            r.observations,
-            r.mosaic[0],
-            r.mosaic[1],
-            r.threads,
-            r.flash_attn,
-            r.kv_cache[0],
-            r.kv_cache[1],
-            if r.merged_image_text { "in one call" } else { "in two calls" }
-        );
-        row("plain", &r.plain);
-        row("fast", &r.fast);
-        println!(
-            "bare   total {:>7.3} / {:>7.3}  tokenize {:>6.3} / {:>6.3}  eval {:>6.3} / {:>6.3}  decode {:>6.3} / {:>6.3}",
-            r.bare.total_ms.median, r.bare.total_ms.p90, r.bare.tokenize_ms.median, r.bare.tokenize_ms.p90,
-            r.bare.eval_ms.median, r.bare.eval_ms.p90, r.bare.decode_ms.median, r.bare.decode_ms.p90
-        );
-        println!(
-            "runtime / bare: plain {:.3} [{:.3}, {:.3}], fast {:.3} [{:.3}, {:.3}] (95 % bootstrap; floor {:.3}: encode + prefill only); fast == plain on {:.1}%",
-            r.ratio_plain,
-            r.ratio_plain_ci95[0],
-            r.ratio_plain_ci95[1],
-            r.ratio_fast,
-            r.ratio_fast_ci95[0],
-            r.ratio_fast_ci95[1],
-            r.ratio_fast_floor,
-            100.0 * r.agreement
-        );
-        println!(
-            "decoder calls per decision: plain {:.2}, fast {:.2}; {:.2} action tokens; bare greedy == runtime tokens on {:.1}%",
-            r.mean_decode_calls[0],
-            r.mean_decode_calls[1],
-            r.mean_tokens,
-            100.0 * r.bare_greedy_agreement
-        );
-        println!(
-            "fast path drafts: {:.2} tokens decoded, {:.2} kept per decision",
-            r.mean_drafted_tokens, r.mean_accepted_draft_tokens
-        );
-    }
-    Ok(ExitCode::SUCCESS)
 }
