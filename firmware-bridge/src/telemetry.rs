@@ -1,5 +1,9 @@
 //! Telemetry ingest: turns the flight controller's frames into a [`VehicleState`].
 //!
+//! Why ~650 lines: one handler per message the ingest understands (position, attitude,
+//! home, origin, heartbeat, health, EKF, texts, acknowledgements, time) over one state, and the
+//! tests of each beside it (~80 lines).
+//!
 //! [`Telemetry`] is a plain value with no I/O: the bridge's receive thread feeds it decoded
 //! messages, and [`Telemetry::ingest_bytes`] feeds it raw bytes (any bytes: garbage is
 //! counted, never a panic). Values that are not finite are dropped, not stored.

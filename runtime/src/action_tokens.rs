@@ -1,5 +1,8 @@
 //! The action grammar as a token automaton, for the fast decoding path.
 //!
+//! Why ~630 lines: ~400 of code (the canonical spelling, the automaton, the drafts) and
+//! ~230 of tests that pin the automaton to the grammar and to llama.cpp's tokenizer.
+//!
 //! The language of [`aerodpo_core::grammar::action_gbnf`] is tiny — `FF DD YY`
 //! with bins `00..=98`, optionally ` LAND` — so instead of asking llama.cpp's
 //! grammar sampler to walk the whole vocabulary at every step, the runtime keeps

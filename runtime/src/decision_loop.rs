@@ -1,6 +1,9 @@
 //! The decision loop: frame + vehicle state → fuzzy direction → decision →
 //! motion target, with a deadline.
 //!
+//! Why ~610 lines: the loop and its watchdog share the deadline state (armed, fired, the
+//! late decision thrown away) and the end reasons; one file keeps the timing rules in one place.
+//!
 //! The loop never streams setpoints itself: the bridge behind [`MotionSink`]
 //! owns the setpoint stream and keeps it alive at its own rate. A decision that
 //! takes longer than `decision_timeout` makes a watchdog thread tell the sink to

@@ -1,5 +1,10 @@
 //! Episodes: the vehicle flying one route, step by step, with termination rules,
 //! metrics inputs, bit-exact snapshots and a ring of recent per-step snapshots.
+//!
+//! Why one file of ~700 lines: an [`Episode`] and its [`Snapshot`] are one invariant —
+//! every field stepped is a field restored, bit for bit — and the step, the perturbation and the
+//! restore read and write the same private state; kept together, the snapshot cannot miss a field
+//! added to the step.
 
 use crate::geometry::{to_ned, to_v3, Primitive, V3};
 use crate::render::{self, RenderError};

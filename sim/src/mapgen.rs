@@ -1,5 +1,8 @@
 //! Procedural city maps: four families, each a deterministic function of a seed.
 //!
+//! Why ~620 lines: the four family generators share one geometry builder and its street,
+//! block and furniture helpers; each family is one function of ~100 lines.
+//!
 //! | family | across | layout | what makes it hard |
 //! |---|---|---|---|
 //! | `downtown` | 400 m | 60 m street grid, towers 8–85 m | tall blocks, skybridges, lamp arms, roof antennas |

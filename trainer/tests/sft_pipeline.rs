@@ -1,6 +1,9 @@
 //! Demonstrations → SFT → export → eval on tiny data: resumable and deterministic
 //! recording, resumed training identical to an uninterrupted run, loss that falls,
 //! clear errors on bad input, and eval's JSON in the shape of `aerodpo-sim fly`.
+//!
+//! Why ~700 lines: every test here builds on the same small recorded data set and run
+//! directory helpers; split, the files would share their fixtures through a module of their own.
 
 mod common;
 

@@ -6,6 +6,10 @@
 //! them on its own clock). The world's episode lives inside it: announced primitives step
 //! it.
 //!
+//! Why ~600 lines: the state machine's fields, its public face and its core transitions
+//! (tick, failsafes, landing, the running action) are one type; what arrives and what goes out
+//! are already in [`inbound`] and [`link`].
+//!
 //! [`inbound`] handles what arrives (setpoints, commands, announced primitives), [`link`]
 //! composes what goes out (heartbeat, telemetry, health, texts, acknowledgements).
 
