@@ -180,3 +180,45 @@ fn bad_files_give_named_errors() {
     assert!(model.piece(-1, true).is_empty() && model.piece(model.n_vocab() as i32, true).is_empty());
     assert!(!model.is_eog(-5));
 }
+
+/// Scoring several texts in one decoder call (one sequence each over the prompt's
+/// shared cells) gives the figures of scoring them one call each, and leaves the
+/// cache holding the prompt alone.
+#[test]
+fn batched_scores_equal_one_text_per_call() {
+    let dir = fixture_dir();
+    let model = Model::load(&dir.join("model.gguf"), &ModelParams::default()).unwrap();
+    let mut one = Session::new(&model, &dir.join("mmproj.gguf"), &[], &params()).unwrap();
+    // Three sequences besides the prompt's: five texts take two calls.
+    let batched = SessionParams { n_seq_max: 4, ..params() };
+    let mut many = Session::new(&model, &dir.join("mmproj.gguf"), &[], &batched).unwrap();
+    let eog = (0..model.n_vocab() as i32).find(|&i| model.is_eog(i)).unwrap();
+    let texts: Vec<Vec<i32>> = ["12 49 49", "00 49 49 LAND", "98 00 98", "", "45 60 10"]
+        .iter()
+        .map(|t| {
+            let mut v = model.tokenize(t, false, false);
+            if !t.is_empty() {
+                v.push(eog);
+            }
+            v
+        })
+        .collect();
+    let refs: Vec<&[i32]> = texts.iter().map(|t| t.as_slice()).collect();
+    for o in synthetic_observations(5, 3, 96) {
+        let turn = UserTurn::new(o.hint, o.description).unwrap();
+        let prompt = model.chat_prompt(&turn.with_image_marker(image_marker()).unwrap()).unwrap();
+        let (rgb, w, h) = fitted(&dir, &o.rgb);
+        one.prefill(&prompt, (&rgb, w, h)).unwrap();
+        many.prefill(&prompt, (&rgb, w, h)).unwrap();
+        let want = one.score(&refs).unwrap();
+        let got = many.score(&refs).unwrap();
+        assert_eq!(got.len(), texts.len());
+        for (k, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert_eq!(g.len(), texts[k].len());
+            for (a, b) in g.iter().zip(w) {
+                assert!((a - b).abs() < 1e-3, "text {k}: {g:?} vs {w:?}");
+            }
+        }
+        assert_eq!(many.score(&refs).unwrap(), got, "the cache held only the prompt");
+    }
+}

@@ -244,6 +244,7 @@ impl Gguf {
             cache_type_v: n.kv,
             use_gpu: false,
             merge_rows: false,
+            n_seq_max: 1,
         };
         let session = Session::new(&self.model, &self.mmproj, &[], &params).map_err(run_err("session"))?;
         Ok(LlamaSession { gguf: self, session })

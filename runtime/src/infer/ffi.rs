@@ -257,6 +257,9 @@ pub(crate) struct ContextParams {
     pub flash_attn: i32,
     pub type_k: sys::ggml_type,
     pub type_v: sys::ggml_type,
+    /// Sequences the cache holds at once (1: the prompt alone); above 1 the
+    /// cache is unified, so a copied prompt shares its cells.
+    pub n_seq_max: u32,
 }
 
 /// A decoder context with its two reusable batches (tokens, embedding rows).
@@ -267,6 +270,7 @@ pub(crate) struct RawContext {
     cap: usize,
     n_embd_inp: usize,
     n_vocab: usize,
+    n_seq: u32,
     _adapters: Vec<Arc<RawAdapter>>,
     _model: Arc<RawModel>,
 }
@@ -320,6 +324,8 @@ impl RawContext {
         cp.flash_attn_type = p.flash_attn as _;
         cp.type_k = p.type_k;
         cp.type_v = p.type_v;
+        cp.n_seq_max = p.n_seq_max.max(1);
+        cp.kv_unified = p.n_seq_max > 1;
         // SAFETY: a live model (held by the context from here on).
         let ctx = NonNull::new(unsafe { sys::llama_init_from_model(model.ptr(), cp) }).ok_or("context")?;
         let n_embd_inp = model.n_embd_inp().max(1);
@@ -331,6 +337,7 @@ impl RawContext {
             cap: p.n_batch as usize,
             n_embd_inp: n_embd_inp as usize,
             n_vocab: model.n_vocab().max(0) as usize,
+            n_seq: p.n_seq_max.max(1),
             _adapters: adapters.iter().map(|(a, _)| a.clone()).collect(),
             _model: model.clone(),
         };
@@ -384,6 +391,66 @@ impl RawContext {
         } else {
             Err(failed(format!("llama_decode returned {rc}")))
         }
+    }
+
+    /// Sequences the cache holds at once.
+    pub fn n_seq(&self) -> u32 {
+        self.n_seq
+    }
+
+    /// Decodes several token runs in one call, run `k` as sequence `seq` from
+    /// position `pos`, every row with logits (rows in the order given).
+    pub fn decode_sequences(&mut self, runs: &[(i32, &[i32])], pos: i32) -> Result<(), CallError> {
+        let n: usize = runs.iter().map(|(_, t)| t.len()).sum();
+        if n == 0 || n > self.cap {
+            return Err(failed(format!("{n} tokens for a batch of {}", self.cap)));
+        }
+        if let Some((seq, _)) = runs.iter().find(|(s, _)| *s < 0 || *s as u32 >= self.n_seq) {
+            return Err(failed(format!("sequence {seq} of a cache of {} sequences", self.n_seq)));
+        }
+        let mut i = 0;
+        for &(seq, tokens) in runs {
+            for (j, &t) in tokens.iter().enumerate() {
+                // SAFETY: the batch was made for `cap` tokens with one sequence
+                // id each; `i < n ≤ cap`.
+                unsafe {
+                    *self.tokens.token.add(i) = t;
+                    *self.tokens.pos.add(i) = pos + j as i32;
+                    *self.tokens.n_seq_id.add(i) = 1;
+                    *(*self.tokens.seq_id.add(i)) = seq;
+                    *self.tokens.logits.add(i) = 1;
+                }
+                i += 1;
+            }
+        }
+        self.tokens.n_tokens = n as i32;
+        // SAFETY: a live context and a filled batch whose sequence ids are
+        // below the context's `n_seq_max` (checked above).
+        let rc = unsafe { sys::llama_decode(self.ctx.as_ptr(), self.tokens) };
+        if rc == 0 {
+            Ok(())
+        } else {
+            Err(failed(format!("llama_decode returned {rc}")))
+        }
+    }
+
+    /// Makes positions `0..len` of sequence 0 also those of sequence `dst`.
+    pub fn share_prefix(&mut self, dst: i32, len: i32) -> bool {
+        if dst <= 0 || dst as u32 >= self.n_seq {
+            return false;
+        }
+        // SAFETY: a live context; `dst` is one of its sequences.
+        unsafe { sys::llama_memory_seq_cp(sys::llama_get_memory(self.ctx.as_ptr()), 0, dst, 0, len) };
+        true
+    }
+
+    /// Forgets every position of sequence `seq`.
+    pub fn forget_sequence(&mut self, seq: i32) -> bool {
+        if seq < 0 || seq as u32 >= self.n_seq {
+            return false;
+        }
+        // SAFETY: a live context; `seq` is one of its sequences.
+        unsafe { sys::llama_memory_seq_rm(sys::llama_get_memory(self.ctx.as_ptr()), seq, -1, -1) }
     }
 
     /// Decodes embedding rows (`rows.len()` a multiple of the row width) from

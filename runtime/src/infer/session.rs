@@ -36,6 +36,11 @@ pub struct SessionParams {
     pub use_gpu: bool,
     /// Prepare input-embedding rows of text tokens (see [`Session::can_merge`]).
     pub merge_rows: bool,
+    /// Sequences the cache holds at once. 1 (the default, as the flight runs):
+    /// the prompt alone, and [`Session::score`] decodes one text per call.
+    /// Above 1 the cache is unified and `score` decodes up to `n_seq_max − 1`
+    /// texts per call, each on its own sequence sharing the prompt's cells.
+    pub n_seq_max: u32,
 }
 
 impl Default for SessionParams {
@@ -50,6 +55,7 @@ impl Default for SessionParams {
             cache_type_v: CacheType::F16,
             use_gpu: false,
             merge_rows: false,
+            n_seq_max: 1,
         }
     }
 }
@@ -237,6 +243,7 @@ impl Session {
             flash_attn: p.flash_attn.llama(),
             type_k: p.cache_type_k.ggml(),
             type_v: p.cache_type_v.ggml(),
+            n_seq_max: p.n_seq_max,
         };
         let raw_adapters: Vec<_> = adapters.iter().map(|(a, s)| (a.raw.clone(), *s)).collect();
         let ctx = RawContext::new(model.raw(), cp, &raw_adapters).map_err(|what| match what {
@@ -415,22 +422,91 @@ impl Session {
     /// Teacher-forced log-probabilities after the last [`Session::prefill`]:
     /// for each of `texts` (token ids), the natural-log probability of each of
     /// its tokens given the prompt and the tokens of the text before it. Each
-    /// text is decoded in one call after the prompt (logits for every row) and
-    /// trimmed off again, so the texts do not see each other and the cache
-    /// holds the prompt alone afterwards: scoring again gives the same figures.
+    /// text is decoded after the prompt (logits for every row) and trimmed off
+    /// again, so the texts do not see each other and the cache holds the prompt
+    /// alone afterwards: scoring again gives the same figures. With
+    /// [`SessionParams::n_seq_max`] above 1, up to `n_seq_max − 1` texts share
+    /// one decoder call, each on its own sequence over the prompt's cells.
     /// Fails when the cache no longer holds that prompt (cleared, trimmed into
     /// it, or overwritten by another evaluation).
     pub fn score(&mut self, texts: &[&[i32]]) -> Result<Vec<Vec<f32>>, InferError> {
         let Some((n_past, first)) = self.prefilled.take() else {
             return Err(InferError::Decode("score needs a prefilled prompt in the cache".into()));
         };
-        let r = self.score_after(n_past, &first, texts);
+        let r = if self.ctx.n_seq() > 1 {
+            self.score_batched(n_past, &first, texts)
+        } else {
+            self.score_after(n_past, &first, texts)
+        };
         // The cache holds the prompt again whatever happened (a failed call is trimmed too).
+        for seq in 1..self.ctx.n_seq() as i32 {
+            self.ctx.forget_sequence(seq);
+        }
         let trimmed = self.ctx.forget_from(n_past);
         if trimmed {
             self.prefilled = Some((n_past, first));
         }
         r
+    }
+
+    /// [`Session::score`] with the texts spread over sequences `1..n_seq`, as
+    /// many per decoder call as the sequences and the batch allow.
+    fn score_batched(&mut self, n_past: i32, first: &[f32], texts: &[&[i32]]) -> Result<Vec<Vec<f32>>, InferError> {
+        let mut out: Vec<Vec<f32>> = Vec::with_capacity(texts.len());
+        for &text in texts {
+            let lp = match text.first() {
+                Some(&t0) => vec![log_softmax_at(first, t0)?],
+                None => Vec::new(),
+            };
+            out.push(lp);
+        }
+        let seqs = self.ctx.n_seq() as usize - 1;
+        let cap = self.batch_capacity();
+        let mut pending: Vec<usize> = (0..texts.len()).filter(|&k| texts[k].len() > 1).collect();
+        for &k in &pending {
+            let n = texts[k].len() - 1;
+            if n > cap || n_past as u64 + n as u64 > self.n_ctx as u64 {
+                return Err(InferError::Decode(format!(
+                    "a text of {} tokens after {n_past} prompt positions does not fit a batch of {cap} and a context of {}",
+                    texts[k].len(),
+                    self.n_ctx
+                )));
+            }
+        }
+        while !pending.is_empty() {
+            // The next group: at most one text per sequence, within one batch.
+            let mut group = Vec::new();
+            let mut rows = 0;
+            while let Some(&k) = pending.first() {
+                let n = texts[k].len() - 1;
+                if group.len() == seqs || rows + n > cap {
+                    break;
+                }
+                group.push(k);
+                rows += n;
+                pending.remove(0);
+            }
+            for (j, _) in group.iter().enumerate() {
+                let seq = j as i32 + 1;
+                if !(self.ctx.forget_sequence(seq) && self.ctx.share_prefix(seq, n_past)) {
+                    return Err(InferError::Decode(format!(
+                        "the cache could not share the prompt with sequence {seq}"
+                    )));
+                }
+            }
+            let runs: Vec<(i32, &[i32])> =
+                group.iter().enumerate().map(|(j, &k)| (j as i32 + 1, &texts[k][..texts[k].len() - 1])).collect();
+            self.ctx.decode_sequences(&runs, n_past).map_err(|e| InferError::Decode(e.to_string()))?;
+            let mut row = 0;
+            for &k in &group {
+                for &t in &texts[k][1..] {
+                    let logits = self.ctx.logits(row).map_err(|e| InferError::Decode(e.to_string()))?;
+                    out[k].push(log_softmax_at(logits, t)?);
+                    row += 1;
+                }
+            }
+        }
+        Ok(out)
     }
 
     fn score_after(&mut self, n_past: i32, first: &[f32], texts: &[&[i32]]) -> Result<Vec<Vec<f32>>, InferError> {

@@ -130,6 +130,7 @@ impl LlamaPolicy {
             cache_type_v: cfg.cache_type_v,
             use_gpu: cfg.n_gpu_layers > 0,
             merge_rows: cfg.merge_image_text,
+            n_seq_max: 1,
         };
         let session = Session::new(&model, &files.mmproj, &adapters, &params)?;
         if !session.supports_vision() {
