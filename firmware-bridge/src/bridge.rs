@@ -394,20 +394,7 @@ impl Bridge {
     }
 
     fn command_message_to(&self, tc: u8, command: mav::MavCmd, p: [f32; 7], confirmation: u8) -> mav::MavMessage {
-        let ts = self.shared.target.0;
-        mav::MavMessage::COMMAND_LONG(mav::COMMAND_LONG_DATA {
-            param1: p[0],
-            param2: p[1],
-            param3: p[2],
-            param4: p[3],
-            param5: p[4],
-            param6: p[5],
-            param7: p[6],
-            command,
-            target_system: ts,
-            target_component: tc,
-            confirmation,
-        })
+        crate::command::command_long((self.shared.target.0, tc), command, p, confirmation)
     }
 
     /// Sends COMMAND_LONG and waits for its ACK; no ACK or `TEMPORARILY_REJECTED` is retried

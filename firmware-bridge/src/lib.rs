@@ -33,6 +33,7 @@
 
 pub mod bridge;
 pub mod clock;
+pub mod command;
 pub mod config;
 pub mod error;
 pub mod flavour;
@@ -45,6 +46,7 @@ pub mod telemetry;
 
 pub use bridge::{Bridge, HoldHow, OriginOutcome, Readiness};
 pub use clock::{Clock, FcClock, ManualClock, WallClock};
+pub use command::command_long;
 pub use config::{
     AddressError, AutopilotChoice, BridgeConfig, ClockChoice, ConfigError, GeoPoint, HoldChoice, LinkAddress, Signing,
     SigningKeyError, StreamConfig,

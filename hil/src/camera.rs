@@ -24,7 +24,7 @@ use aerodpo_bridge::dialect as mav;
 use aerodpo_core::{Decision, FrameLayout, Ned, Pose};
 use aerodpo_runtime::bridge_sink::ANNOUNCE_COMMAND;
 use aerodpo_runtime::IceoryxFramePublisher;
-use aerodpo_sim::{Catalog, Episode, Split, Status};
+use aerodpo_sim::{Episode, Split, Status};
 use mavlink::{MavConnection, MavHeader};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -170,13 +170,7 @@ fn reader(
 /// Runs the camera endpoint until the episode is over and the vehicle has landed (or
 /// `stop`, or the wall limit). Returns the record (also written to `cfg.result`).
 pub fn run_camera(cfg: &CameraConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlError> {
-    let catalog = Catalog::new();
-    let route = catalog.route(cfg.split, cfg.route).map_err(|e| SitlError::Route {
-        split: cfg.split,
-        route: cfg.route,
-        what: e.to_string(),
-    })?;
-    let ep = Episode::new(catalog.world(route.map), route);
+    let ep = crate::sitl::endpoint::open_episode(cfg.split, cfg.route)?;
     let start = Instant::now();
     let deadline = start + cfg.wall_limit;
     let conn =
@@ -297,19 +291,7 @@ impl Camera<'_> {
     }
 
     fn command_to_autopilot(&self, command: mav::MavCmd, p: [f32; 7]) {
-        self.send(&mav::MavMessage::COMMAND_LONG(mav::COMMAND_LONG_DATA {
-            param1: p[0],
-            param2: p[1],
-            param3: p[2],
-            param4: p[3],
-            param5: p[4],
-            param6: p[5],
-            param7: p[6],
-            command,
-            target_system: 1,
-            target_component: 1,
-            confirmation: 0,
-        }));
+        self.send(&aerodpo_bridge::command_long((1, 1), command, p, 0));
     }
 
     fn ack(&self, result: mav::MavResult) {

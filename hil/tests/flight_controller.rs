@@ -40,19 +40,7 @@ fn drain(fc: &mut FlightController) -> Vec<Output> {
 }
 
 fn command(command: mav::MavCmd, p: [f32; 7]) -> mav::MavMessage {
-    mav::MavMessage::COMMAND_LONG(mav::COMMAND_LONG_DATA {
-        param1: p[0],
-        param2: p[1],
-        param3: p[2],
-        param4: p[3],
-        param5: p[4],
-        param6: p[5],
-        param7: p[6],
-        command,
-        target_system: 1,
-        target_component: 1,
-        confirmation: 0,
-    })
+    aerodpo_bridge::command_long((1, 1), command, p, 0)
 }
 
 fn set_mode(f: Flavour, m: FlightMode) -> mav::MavMessage {

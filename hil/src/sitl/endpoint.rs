@@ -11,7 +11,7 @@ use crate::faults::Faults;
 use aerodpo_bridge::dialect as mav;
 use aerodpo_core::FrameLayout;
 use aerodpo_runtime::IceoryxFramePublisher;
-use aerodpo_sim::{Catalog, Episode};
+use aerodpo_sim::{Catalog, Episode, Split};
 use mavlink::{Connectable, MavConnection, MavHeader};
 use std::net::UdpSocket;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -20,6 +20,13 @@ use std::time::{Duration, Instant};
 fn unix_ns() -> u64 {
     // The frame stamp is for latency measurement only; the world never reads it.
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+}
+
+/// The episode of route `route` of `split`, at its start.
+pub fn open_episode(split: Split, route: u32) -> Result<Episode, SitlError> {
+    let catalog = Catalog::new();
+    let r = catalog.route(split, route).map_err(|e| SitlError::Route { split, route, what: e.to_string() })?;
+    Ok(Episode::new(catalog.world(r.map), r))
 }
 
 /// The flight controller's I/O and its wall-clock measurements.
@@ -43,13 +50,7 @@ struct Endpoint<'a> {
 /// (or `stop` is set, or the wall limit passes). Returns the record (also written to
 /// `cfg.result`).
 pub fn run_sitl(cfg: &SitlConfig, stop: &AtomicBool) -> Result<SitlRecord, SitlError> {
-    let catalog = Catalog::new();
-    let route = catalog.route(cfg.split, cfg.route).map_err(|e| SitlError::Route {
-        split: cfg.split,
-        route: cfg.route,
-        what: e.to_string(),
-    })?;
-    let ep = Episode::new(catalog.world(route.map), route);
+    let ep = open_episode(cfg.split, cfg.route)?;
     let link_err = |source| SitlError::Link { peer: cfg.peer.clone(), source };
     let sock = UdpSocket::bind("127.0.0.1:0").map_err(link_err)?;
     sock.connect(&cfg.peer).map_err(link_err)?;

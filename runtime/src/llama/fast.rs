@@ -3,10 +3,10 @@
 //! without logits, earlier actions as drafts, early stop.
 
 use super::error::DecideError;
-use super::policy::{join_chunks, LlamaPolicy, Prefix, MAX_ACTION_TOKENS};
+use super::policy::{join_chunks, Counts, LlamaPolicy, Prefix, Stages, MAX_ACTION_TOKENS};
 use crate::action_tokens::{ActionText, Next};
 use crate::infer::Image;
-use crate::policy::{Observation, PolicyOutput, StageTimings};
+use crate::policy::{Observation, PolicyOutput};
 use std::time::Instant;
 
 impl LlamaPolicy {
@@ -307,23 +307,14 @@ impl LlamaPolicy {
             done = next.is_none();
         }
         self.drafts.record(key, &self.last_tokens);
-        let decision = self.finish(text.as_str())?;
-        let decode_ms = t1.elapsed().as_secs_f64() * 1e3;
-        Ok(PolicyOutput {
-            decision,
-            timings: StageTimings {
-                tokenize_ms,
-                encode_ms,
-                prefill_ms,
-                decode_ms,
-                total_ms: t0.elapsed().as_secs_f64() * 1e3,
-            },
+        let stages = Stages { t0, t1, tokenize_ms, encode_ms, prefill_ms };
+        let counts = Counts {
             prompt_tokens: prompt_positions,
             reused_tokens: reused,
-            generated_tokens: self.last_tokens.len() as u32,
             decode_calls: calls,
             drafted_tokens: drafted,
             accepted_draft_tokens: accepted,
-        })
+        };
+        self.output(text.as_str(), stages, counts)
     }
 }

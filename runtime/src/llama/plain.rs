@@ -2,10 +2,10 @@
 //! sampler chained with greedy, one token per decoder call.
 
 use super::error::DecideError;
-use super::policy::{join_chunks, LlamaPolicy, MAX_ACTION_TOKENS};
+use super::policy::{join_chunks, Counts, LlamaPolicy, Stages, MAX_ACTION_TOKENS};
 use crate::action_tokens::ActionText;
 use crate::infer::{Chunks, Image};
-use crate::policy::{Observation, PolicyOutput, StageTimings};
+use crate::policy::{Observation, PolicyOutput};
 use std::time::Instant;
 
 impl LlamaPolicy {
@@ -82,24 +82,9 @@ impl LlamaPolicy {
             n_past += 1;
             calls += 1;
         }
-        let decision = self.finish(text.as_str())?;
-        let decode_ms = t1.elapsed().as_secs_f64() * 1e3;
-        Ok(PolicyOutput {
-            decision,
-            timings: StageTimings {
-                tokenize_ms,
-                encode_ms,
-                prefill_ms,
-                decode_ms,
-                total_ms: t0.elapsed().as_secs_f64() * 1e3,
-            },
-            prompt_tokens: n_prompt as u32,
-            reused_tokens: 0,
-            generated_tokens: self.last_tokens.len() as u32,
-            decode_calls: calls,
-            drafted_tokens: 0,
-            accepted_draft_tokens: 0,
-        })
+        let stages = Stages { t0, t1, tokenize_ms, encode_ms, prefill_ms };
+        let counts = Counts { prompt_tokens: n_prompt as u32, decode_calls: calls, ..Counts::default() };
+        self.output(text.as_str(), stages, counts)
     }
 
     /// Checks once that tokenizing the head and the rest separately gives the

@@ -8,7 +8,7 @@ use crate::infer::{
     image_marker, Chunks, FlashAttention, Image, InferError, Model, ModelParams, Sampler, Session, SessionParams,
 };
 use crate::model_dir::{ModelFiles, ModelSummary};
-use crate::policy::{Observation, Policy};
+use crate::policy::{Observation, Policy, PolicyOutput, StageTimings};
 use aerodpo_core::grammar::{action_gbnf, ACTION_GBNF_ROOT};
 use aerodpo_core::Decision;
 use std::collections::BTreeMap;
@@ -402,6 +402,28 @@ impl LlamaPolicy {
         Decision::parse(text).map_err(|source| DecideError::Parse { text: text.to_string(), source })
     }
 
+    /// The decision of the action text a path decoded, with its timings (the
+    /// decision started at `t0`, generation at `t1`) and counts.
+    pub(super) fn output(&self, text: &str, t: Stages, c: Counts) -> Result<PolicyOutput, DecideError> {
+        let decision = self.finish(text)?;
+        Ok(PolicyOutput {
+            decision,
+            timings: StageTimings {
+                tokenize_ms: t.tokenize_ms,
+                encode_ms: t.encode_ms,
+                prefill_ms: t.prefill_ms,
+                decode_ms: t.t1.elapsed().as_secs_f64() * 1e3,
+                total_ms: t.t0.elapsed().as_secs_f64() * 1e3,
+            },
+            prompt_tokens: c.prompt_tokens,
+            reused_tokens: c.reused_tokens,
+            generated_tokens: self.last_tokens.len() as u32,
+            decode_calls: c.decode_calls,
+            drafted_tokens: c.drafted_tokens,
+            accepted_draft_tokens: c.accepted_draft_tokens,
+        })
+    }
+
     /// The tokenized prompt head (the constant template text before the image),
     /// taken out of the cache or tokenized when the head changed. Put it back
     /// with [`LlamaPolicy::keep_head`].
@@ -415,6 +437,25 @@ impl LlamaPolicy {
     pub(super) fn keep_head(&mut self, head: (String, Chunks)) {
         self.head_chunks = Some(head);
     }
+}
+
+/// When a decision's stages started and what the prompt stages took.
+pub(super) struct Stages {
+    pub t0: Instant,
+    pub t1: Instant,
+    pub tokenize_ms: f64,
+    pub encode_ms: f64,
+    pub prefill_ms: f64,
+}
+
+/// What a decoding path counted (see [`PolicyOutput`]).
+#[derive(Default)]
+pub(super) struct Counts {
+    pub prompt_tokens: u32,
+    pub reused_tokens: u32,
+    pub decode_calls: u32,
+    pub drafted_tokens: u32,
+    pub accepted_draft_tokens: u32,
 }
 
 /// Appends `rest` to `joined`; a text chunk at the end of `joined` and one at

@@ -137,6 +137,17 @@ fn run_recipe(r: aerodpo_trainer::recipe::RecipeArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// Logs to stderr, `RUST_LOG` or warnings.
+fn init_tracing() {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .init();
+}
+
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let recipe = match aerodpo_trainer::recipe::RecipeArgs::take(&args) {
@@ -147,13 +158,7 @@ fn main() -> ExitCode {
         }
     };
     if let Some(r) = recipe {
-        tracing_subscriber::fmt()
-            .with_writer(std::io::stderr)
-            .with_env_filter(
-                tracing_subscriber::EnvFilter::try_from_default_env()
-                    .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-            )
-            .init();
+        init_tracing();
         return match run_recipe(r) {
             Ok(c) => c,
             Err(e) => {
@@ -163,13 +168,7 @@ fn main() -> ExitCode {
         };
     }
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
-        .init();
+    init_tracing();
     match run(cli) {
         Ok(c) => c,
         Err(e) => {
