@@ -1,7 +1,7 @@
 //! The whole model trained through the fused ops (`model::fused`) gives the same
 //! loss and the same gradient for every weight as the plain candle composition,
 //! on a mixed batch (different hints and descriptions, a stop among moves). The
-//! per-op tests in `fused.rs` check each op alone; this checks how they are wired
+//! per-op tests in `fused/tests.rs` check each op alone; this checks how they are wired
 //! together (vision tower, projector, decoder, masking of the prompt). Its own
 //! test binary: the fused/plain switch is process-wide.
 
