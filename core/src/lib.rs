@@ -35,6 +35,7 @@
 
 pub mod action;
 pub mod action_text;
+pub mod apf;
 pub mod fit;
 pub mod frame;
 pub mod gguf;
