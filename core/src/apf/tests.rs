@@ -138,15 +138,15 @@ fn an_overhang() {
     }
     let (f, a) = apf(&front, &view(10, 10, FAR), [40.0, 0.0, -4.0]);
     close(f.front[2], 4.086713, "front d");
-    close(f.total[2], 3.987210, "total d");
-    // Down 3.987210 (under it); yaw atan2(1.081, 0.5) → 1.1; forward |(−4.441, 1.081)|
+    close(f.total[2], 3.98721, "total d");
+    // Down 3.98721 (under it); yaw atan2(1.081, 0.5) → 1.1; forward |(−4.441, 1.081)|
     // = 4.570262 × (3−1)/3 = 3.046841.
-    close_action(&a, (3.046841, 3.987210, 1.1), "apf");
+    close_action(&a, (3.046841, 3.98721, 1.1), "apf");
     // a⁻ climbs into it: Δdown |3.987 + 2|/5 = 1.197 > Δyaw 1: down; a⁻ flies
     // 5 − 3.047 = 1.953 m further, not more than 2: forward stays.
     let minus = Action { forward_m: 5.0, down_m: -2.0, yaw_rad: 0.0 };
     let (plus, c) = decouple(&raw(), &minus, &a, Some(WarningCamera::Front));
-    close_action(&plus, (5.0, 3.987210, 0.0), "a+");
+    close_action(&plus, (5.0, 3.98721, 0.0), "a+");
     assert_eq!(c.label(), "down");
 }
 
