@@ -25,6 +25,10 @@
 //! → yaw; the front camera → whichever of down and yaw differs more from the APF's
 //! (normalised by their ranges), and forward too when that is down and a⁻ flies more
 //! than 2 m further than the APF would.
+//!
+//! The released code indexes the depth images by position; with its five-camera order
+//! (front, left, right, rear, down) index 1 would be the left camera. The paper and its
+//! description of the field say the down view, which is what is used here.
 
 use crate::action::{Action, ActionBins, Decision};
 
@@ -322,10 +326,12 @@ impl ApfConfig {
     }
 }
 
-/// The camera whose depth raised the collision warning.
+/// One of the benchmark's five depth cameras (the front and down ones are also the
+/// policy's two views); the one whose depth raised a collision warning says which axis
+/// [`decouple`] corrects.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
-pub enum WarningCamera {
+pub enum DepthCamera {
     /// Forward-looking.
     Front,
     /// Downward-looking.
@@ -338,15 +344,20 @@ pub enum WarningCamera {
     Rear,
 }
 
-impl WarningCamera {
+impl DepthCamera {
+    /// The benchmark's order (its `DEPTH_FOLDER`): the first camera that trips the
+    /// collision check is the warning's.
+    pub const ALL: [DepthCamera; 5] =
+        [DepthCamera::Front, DepthCamera::Left, DepthCamera::Right, DepthCamera::Rear, DepthCamera::Down];
+
     /// Lower-case name.
     pub fn name(self) -> &'static str {
         match self {
-            WarningCamera::Front => "front",
-            WarningCamera::Down => "down",
-            WarningCamera::Left => "left",
-            WarningCamera::Right => "right",
-            WarningCamera::Rear => "rear",
+            DepthCamera::Front => "front",
+            DepthCamera::Down => "down",
+            DepthCamera::Left => "left",
+            DepthCamera::Right => "right",
+            DepthCamera::Rear => "rear",
         }
     }
 }
@@ -391,24 +402,19 @@ impl Corrected {
 
 /// a⁻ corrected on the warning's axis by `apf` (the directional dimension filter);
 /// no warning camera (or the rear one): a⁻ unchanged.
-pub fn decouple(
-    cfg: &ApfConfig,
-    rejected: &Action,
-    apf: &Action,
-    warning: Option<WarningCamera>,
-) -> (Action, Corrected) {
+pub fn decouple(cfg: &ApfConfig, rejected: &Action, apf: &Action, warning: Option<DepthCamera>) -> (Action, Corrected) {
     let mut chosen = *rejected;
     let mut c = Corrected::default();
     match warning {
-        Some(WarningCamera::Down) => {
+        Some(DepthCamera::Down) => {
             chosen.down_m = apf.down_m;
             c.down = true;
         }
-        Some(WarningCamera::Left | WarningCamera::Right) => {
+        Some(DepthCamera::Left | DepthCamera::Right) => {
             chosen.yaw_rad = apf.yaw_rad;
             c.yaw = true;
         }
-        Some(WarningCamera::Front) => {
+        Some(DepthCamera::Front) => {
             let dd = (apf.down_m - rejected.down_m).abs() / cfg.max_down_m;
             let dy = (apf.yaw_rad - rejected.yaw_rad).abs() / cfg.max_yaw_rad;
             if dd > dy {
@@ -423,7 +429,7 @@ pub fn decouple(
                 c.yaw = true;
             }
         }
-        Some(WarningCamera::Rear) | None => {}
+        Some(DepthCamera::Rear) | None => {}
     }
     (chosen, c)
 }

@@ -32,6 +32,7 @@
 #![warn(missing_docs)]
 
 pub mod catalog;
+pub mod depth_check;
 pub mod episode;
 pub mod geometry;
 pub mod map_id;

@@ -8,6 +8,7 @@
 
 use crate::geometry::{Primitive, Texture, V3};
 use crate::world::{Streets, World};
+use aerodpo_core::apf::DepthCamera;
 use aerodpo_core::{FrameError, FrameLayout, Pose};
 use rayon::prelude::*;
 
@@ -77,6 +78,49 @@ fn cameras(pose: &Pose) -> [Cam; 2] {
     let right = V3::new(-sn, cs, 0.0);
     let up = V3::Z;
     [Cam { o, axis: fwd, right, up }, Cam { o, axis: -up, right, up: fwd }]
+}
+
+/// One of the benchmark's five depth cameras at a pose (pinhole, 90° FOV like the
+/// mosaic's): front and down as the mosaic's views; left, right and rear level, looking
+/// to the side of or behind the heading, image up = up.
+fn depth_camera(pose: &Pose, which: DepthCamera) -> Cam {
+    let [front, down] = cameras(pose);
+    let (o, fwd, right, up) = (front.o, front.axis, front.right, front.up);
+    match which {
+        DepthCamera::Front => front,
+        DepthCamera::Down => down,
+        DepthCamera::Left => Cam { o, axis: -right, right: fwd, up },
+        DepthCamera::Right => Cam { o, axis: right, right: -fwd, up },
+        DepthCamera::Rear => Cam { o, axis: -fwd, right: -right, up },
+    }
+}
+
+/// Renders the planar depth (m; sky [`FAR_M`]) one of the five depth cameras sees from
+/// `pose` into `out` (`view_size²` values, row-major, row 0 at the top): the cameras
+/// the benchmark's collision check and the flywheel's warning read, beyond the two
+/// the policy sees.
+pub fn render_depth(
+    world: &World,
+    extras: &[Primitive],
+    pose: &Pose,
+    which: DepthCamera,
+    view_size: u32,
+    out: &mut [f32],
+) -> Result<(), RenderError> {
+    let s = view_size as usize;
+    if view_size == 0 || out.len() != s * s {
+        return Err(RenderError::DepthLen { size: view_size, got: out.len(), need: s * s });
+    }
+    let cam = depth_camera(pose, which);
+    out.par_chunks_mut(s).enumerate().for_each(|(y, row)| {
+        let b = 1.0 - (y as f32 + 0.5) * 2.0 / s as f32;
+        for (x, d) in row.iter_mut().enumerate() {
+            let a = (x as f32 + 0.5) * 2.0 / s as f32 - 1.0;
+            let dir = cam.axis + cam.right * a + cam.up * b;
+            *d = trace(world, extras, cam.o, dir, FAR_M).0;
+        }
+    });
+    Ok(())
 }
 
 /// Which view of the mosaic a row belongs to.

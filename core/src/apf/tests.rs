@@ -56,7 +56,7 @@ fn a_wall_ahead() {
     // takes the norm, so the field flies towards the wall it pushes away from.
     close_action(&a, (3.051908, 0.883883, 1.003956), "apf");
     // Front warning: |Δdown|/5 = 0.176777 < |Δyaw|/1.1 = 0.912687, so yaw alone.
-    let (plus, c) = decouple(&raw(), &CRUISE, &a, Some(WarningCamera::Front));
+    let (plus, c) = decouple(&raw(), &CRUISE, &a, Some(DepthCamera::Front));
     close_action(&plus, (5.0, 0.0, 1.003956), "a+");
     assert_eq!(c, Corrected { yaw: true, ..Corrected::default() });
 }
@@ -71,7 +71,7 @@ fn the_ground_below() {
     close_action(&a, (1.0, -5.0, 0.0), "apf");
     // Down warning: only down takes the APF's value; a⁻'s forward and turn stay.
     let minus = Action { forward_m: 5.0, down_m: 3.0, yaw_rad: 0.2 };
-    let (plus, c) = decouple(&raw(), &minus, &a, Some(WarningCamera::Down));
+    let (plus, c) = decouple(&raw(), &minus, &a, Some(DepthCamera::Down));
     close_action(&plus, (5.0, -5.0, 0.2), "a+");
     assert_eq!(c.label(), "down");
     // Ground outside the central window does not count.
@@ -101,7 +101,7 @@ fn a_wall_to_the_left() {
     close_action(&a, (5.0, 1.178511, 1.1), "apf");
     // Left warning: only yaw.
     let minus = Action { forward_m: 5.0, down_m: 0.0, yaw_rad: -0.3 };
-    let (plus, c) = decouple(&raw(), &minus, &a, Some(WarningCamera::Left));
+    let (plus, c) = decouple(&raw(), &minus, &a, Some(DepthCamera::Left));
     close_action(&plus, (5.0, 0.0, 1.1), "a+");
     assert_eq!(c.label(), "yaw");
 }
@@ -121,7 +121,7 @@ fn a_pole_off_centre() {
     // |(−6.406, −3.068)| = 7.102604 × (2−1)/3 = 2.367534.
     close_action(&a, (2.367534, 1.594514, -1.1), "apf");
     // Front warning: Δdown 1.594514/5 = 0.319 < Δyaw 1.1/1.1 = 1: yaw.
-    let (plus, c) = decouple(&raw(), &CRUISE, &a, Some(WarningCamera::Front));
+    let (plus, c) = decouple(&raw(), &CRUISE, &a, Some(DepthCamera::Front));
     close_action(&plus, (5.0, 0.0, -1.1), "a+");
     assert_eq!(c.label(), "yaw");
 }
@@ -145,7 +145,7 @@ fn an_overhang() {
     // a⁻ climbs into it: Δdown |3.987 + 2|/5 = 1.197 > Δyaw 1: down; a⁻ flies
     // 5 − 3.047 = 1.953 m further, not more than 2: forward stays.
     let minus = Action { forward_m: 5.0, down_m: -2.0, yaw_rad: 0.0 };
-    let (plus, c) = decouple(&raw(), &minus, &a, Some(WarningCamera::Front));
+    let (plus, c) = decouple(&raw(), &minus, &a, Some(DepthCamera::Front));
     close_action(&plus, (5.0, 3.98721, 0.0), "a+");
     assert_eq!(c.label(), "down");
 }
@@ -154,11 +154,11 @@ fn an_overhang() {
 fn the_front_filter_corrects_forward_with_down_beyond_two_metres() {
     let apf = Action { forward_m: 2.0, down_m: 4.0, yaw_rad: 0.1 };
     let minus = Action { forward_m: 5.0, down_m: -2.0, yaw_rad: 0.0 };
-    let (plus, c) = decouple(&raw(), &minus, &apf, Some(WarningCamera::Front));
+    let (plus, c) = decouple(&raw(), &minus, &apf, Some(DepthCamera::Front));
     close_action(&plus, (2.0, 4.0, 0.0), "a+");
     assert_eq!(c.label(), "down+forward");
     // No warning, or the rear camera: a⁻ as it is.
-    for w in [None, Some(WarningCamera::Rear)] {
+    for w in [None, Some(DepthCamera::Rear)] {
         let (same, c) = decouple(&raw(), &minus, &apf, w);
         assert_eq!((same, c.label()), (minus, "none".to_string()));
     }
