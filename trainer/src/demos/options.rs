@@ -87,7 +87,7 @@ pub struct DemoOptions {
     /// Relabelled states (near-target, learner) this close to the target (3-D) are
     /// labelled ` LAND`, m. The expert's own flight keeps its own landing radius.
     #[serde(default = "default_land_radius")]
-    #[arg(long = "land-radius", value_name = "M", default_value_t = default_land_radius(), help = "Relabelled states (near-target, learner) within this 3-D distance of the target are labelled LAND, m (the expert's own flight lands at 8 m)")]
+    #[arg(long = "land-radius", value_name = "M", default_value_t = default_land_radius(), help = "Relabelled states (near-target, learner) within this 3-D distance of the target are labelled LAND, m (the teacher's own flight lands at --teacher-land-radius)")]
     pub land_radius_m: f32,
     /// Who labels the states (and flies [`Flight::Expert`]).
     #[serde(default)]

@@ -4,8 +4,8 @@
 //! masked, as the paper's SFT), see [`crate::train::action_loss`]. Optimiser:
 //! AdamW (decoupled weight decay on matrices only; norms and biases are not
 //! decayed) with linear warmup then cosine decay to `min_lr`, and global-norm
-//! gradient clipping. The optimiser is written here rather than taken from
-//! candle-nn because its moments must be saved and restored for `--resume`.
+//! gradient clipping. The optimiser ([`crate::optim`]) is our own rather than
+//! candle-nn's because its moments must be saved and restored for `--resume`.
 //!
 //! **Order of samples.** Epoch `e` visits the training samples in a permutation
 //! drawn from `ChaCha8(seed, e)`; step `s` takes positions `s·B .. (s+1)·B` of the

@@ -16,8 +16,9 @@ pub struct Args {
     /// Timed steps (after two warm-up steps).
     #[arg(long, default_value_t = 10)]
     pub steps: usize,
-    /// Use candle's plain op compositions instead of the fused norms, softmax and
-    /// row-broadcasts (the "before" of the speed-up; same values and gradients).
+    /// Use candle's plain op compositions instead of the fused one-node ops (dense,
+    /// norms, RoPE, SwiGLU, attention, softmax, row-broadcasts: the "before" of the
+    /// speed-up; same values and gradients).
     #[arg(long)]
     pub unfused: bool,
     /// Print JSON on stdout.
