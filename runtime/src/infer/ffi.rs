@@ -369,28 +369,7 @@ impl RawContext {
 
     /// Decodes `tokens` from position `pos`, with logits where `logits(i)`.
     pub fn decode_tokens(&mut self, tokens: &[i32], pos: i32, logits: impl Fn(usize) -> bool) -> Result<(), CallError> {
-        let n = tokens.len();
-        if n == 0 || n > self.cap {
-            return Err(failed(format!("{n} tokens for a batch of {}", self.cap)));
-        }
-        // SAFETY: the batch was made for `cap` tokens with one sequence id each; `n ≤ cap`.
-        unsafe {
-            for (i, &t) in tokens.iter().enumerate() {
-                *self.tokens.token.add(i) = t;
-                *self.tokens.pos.add(i) = pos + i as i32;
-                *self.tokens.n_seq_id.add(i) = 1;
-                *(*self.tokens.seq_id.add(i)) = 0;
-                *self.tokens.logits.add(i) = i8::from(logits(i));
-            }
-        }
-        self.tokens.n_tokens = n as i32;
-        // SAFETY: a live context and a filled batch.
-        let rc = unsafe { sys::llama_decode(self.ctx.as_ptr(), self.tokens) };
-        if rc == 0 {
-            Ok(())
-        } else {
-            Err(failed(format!("llama_decode returned {rc}")))
-        }
+        self.decode_runs(&[(0, tokens)], pos, logits)
     }
 
     /// Sequences the cache holds at once.
@@ -401,6 +380,17 @@ impl RawContext {
     /// Decodes several token runs in one call, run `k` as sequence `seq` from
     /// position `pos`, every row with logits (rows in the order given).
     pub fn decode_sequences(&mut self, runs: &[(i32, &[i32])], pos: i32) -> Result<(), CallError> {
+        self.decode_runs(runs, pos, |_| true)
+    }
+
+    /// One decoder call over token runs, each on its sequence from `pos`, with
+    /// logits for batch row `i` where `logits(i)`.
+    fn decode_runs(
+        &mut self,
+        runs: &[(i32, &[i32])],
+        pos: i32,
+        logits: impl Fn(usize) -> bool,
+    ) -> Result<(), CallError> {
         let n: usize = runs.iter().map(|(_, t)| t.len()).sum();
         if n == 0 || n > self.cap {
             return Err(failed(format!("{n} tokens for a batch of {}", self.cap)));
@@ -418,7 +408,7 @@ impl RawContext {
                     *self.tokens.pos.add(i) = pos + j as i32;
                     *self.tokens.n_seq_id.add(i) = 1;
                     *(*self.tokens.seq_id.add(i)) = seq;
-                    *self.tokens.logits.add(i) = 1;
+                    *self.tokens.logits.add(i) = i8::from(logits(i));
                 }
                 i += 1;
             }
