@@ -45,6 +45,7 @@ pub mod plot;
 pub mod policy_pilot;
 pub mod record;
 pub mod render;
+pub mod rollback;
 pub mod routes;
 pub mod vehicle;
 pub mod world;
