@@ -1,49 +1,16 @@
 //! Collision on hand-built scenes (a thin pole, an overhang, the ground, grazing a
 //! corner) and the other episode-ending rules, each flown through real steps.
 
-use aerodpo_core::{Action, Decision, Ned, Pose};
-use aerodpo_sim::geometry::{Kind, Primitive, Shape, Texture};
-use aerodpo_sim::{
-    ContactKind, Difficulty, EndReason, Episode, Palette, Route, Split, Status, Streets, VehicleParams, World,
-};
-use std::sync::Arc;
+use aerodpo_core::{Action, Decision, Ned};
+use aerodpo_sim::geometry::{Kind, Primitive, Shape};
+use aerodpo_sim::{ContactKind, EndReason, Episode, Split, Status};
+use scene::prim;
 
-fn palette() -> Palette {
-    Palette {
-        sky_zenith: [0, 0, 200],
-        sky_horizon: [200, 200, 230],
-        ground: [0, 150, 0],
-        road: [60, 60, 60],
-        line: [250, 250, 250],
-        fog_m: 300.0,
-        sun: [0.0, 0.0, 1.0],
-    }
-}
-
-fn prim(shape: Shape, kind: Kind) -> Primitive {
-    Primitive { shape, color: [200, 0, 0], texture: Texture::Plain, kind }
-}
+mod scene;
 
 /// An episode starting at `start` facing north in a scene of `prims`, with no gusts.
 fn episode(prims: Vec<Primitive>, start: Ned) -> Episode {
-    let world = Arc::new(World::from_primitives(100.0, prims, palette(), Streets::Paved));
-    let target = Ned::new(80.0, 0.0, -2.0);
-    let route = Route {
-        id: 0,
-        split: Split::Seen,
-        map: aerodpo_sim::MapId { family: aerodpo_sim::MapFamily::Downtown, seed: 0 },
-        start: Pose { position: start, yaw_rad: 0.0 },
-        target,
-        category: aerodpo_sim::Category::from_id(0),
-        on_roof: false,
-        description: "a test object".into(),
-        objects: vec![],
-        reference: vec![start, target],
-        reference_length_m: (target - start).norm(),
-        difficulty: Difficulty::Easy,
-    };
-    let params = VehicleParams { gust_mps2: 0.0, ..Default::default() };
-    Episode::with_params(world, Arc::new(route), params)
+    scene::episode(prims, start, Ned::new(80.0, 0.0, -2.0), Split::Seen)
 }
 
 fn fly(ep: &mut Episode, forward: f32, down: f32, steps: usize) {

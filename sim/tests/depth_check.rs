@@ -4,30 +4,14 @@
 use aerodpo_core::apf::DepthCamera;
 use aerodpo_core::{Ned, Pose};
 use aerodpo_sim::depth_check::DepthCheck;
-use aerodpo_sim::geometry::{Kind, Primitive, Shape, Texture};
+use aerodpo_sim::geometry::{Kind, Primitive, Shape};
 use aerodpo_sim::render::render_depth;
-use aerodpo_sim::{Palette, Streets, World};
+use scene::{prim, world};
 
-fn world(prims: Vec<Primitive>) -> World {
-    let palette = Palette {
-        sky_zenith: [0, 0, 200],
-        sky_horizon: [200, 200, 230],
-        ground: [0, 150, 0],
-        road: [60, 60, 60],
-        line: [250, 250, 250],
-        fog_m: 300.0,
-        sun: [0.0, 0.0, 1.0],
-    };
-    World::from_primitives(100.0, prims, palette, Streets::Paved)
-}
+mod scene;
 
 fn wall(north: (f32, f32), east: (f32, f32)) -> Primitive {
-    Primitive {
-        shape: Shape::boxed(north.0, east.0, 0.0, north.1, east.1, 40.0),
-        color: [200, 0, 0],
-        texture: Texture::Plain,
-        kind: Kind::Building,
-    }
+    prim(Shape::boxed(north.0, east.0, 0.0, north.1, east.1, 40.0), Kind::Building)
 }
 
 /// Facing north at `altitude_m` over the origin.

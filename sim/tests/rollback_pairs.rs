@@ -1,46 +1,18 @@
 //! Rollback at a crash on a hand-built scene: a cruise into a wall across the route.
 
 use aerodpo_core::apf::DepthCamera;
-use aerodpo_core::{ActionBins, Decision, Ned, Pose};
-use aerodpo_sim::geometry::{Kind, Primitive, Shape, Texture};
+use aerodpo_core::{ActionBins, Decision, Ned};
+use aerodpo_sim::geometry::{Kind, Shape};
 use aerodpo_sim::rollback::{rollbacks, Masked, RollbackOptions};
-use aerodpo_sim::{Difficulty, EndReason, Episode, Palette, Route, Split, Status, Streets, VehicleParams, World};
-use std::sync::Arc;
+use aerodpo_sim::{EndReason, Episode, Split, Status};
+use scene::prim;
+
+mod scene;
 
 /// Facing north at 10 m, a wall across the route `wall_m` ahead, the target 80 m north.
 fn episode(wall_m: f32) -> Episode {
-    let palette = Palette {
-        sky_zenith: [0, 0, 200],
-        sky_horizon: [200, 200, 230],
-        ground: [0, 150, 0],
-        road: [60, 60, 60],
-        line: [250, 250, 250],
-        fog_m: 300.0,
-        sun: [0.0, 0.0, 1.0],
-    };
-    let wall = Primitive {
-        shape: Shape::boxed(wall_m, -40.0, 0.0, wall_m + 3.0, 40.0, 40.0),
-        color: [200, 0, 0],
-        texture: Texture::Plain,
-        kind: Kind::Building,
-    };
-    let world = Arc::new(World::from_primitives(100.0, vec![wall], palette, Streets::Paved));
-    let (start, target) = (Ned::new(0.0, 0.0, -10.0), Ned::new(80.0, 0.0, -10.0));
-    let route = Route {
-        id: 0,
-        split: Split::Train,
-        map: aerodpo_sim::MapId { family: aerodpo_sim::MapFamily::Downtown, seed: 0 },
-        start: Pose { position: start, yaw_rad: 0.0 },
-        target,
-        category: aerodpo_sim::Category::from_id(0),
-        on_roof: false,
-        description: "a test object".into(),
-        objects: vec![],
-        reference: vec![start, target],
-        reference_length_m: 80.0,
-        difficulty: Difficulty::Easy,
-    };
-    Episode::with_params(world, Arc::new(route), VehicleParams { gust_mps2: 0.0, ..Default::default() })
+    let wall = prim(Shape::boxed(wall_m, -40.0, 0.0, wall_m + 3.0, 40.0, 40.0), Kind::Building);
+    scene::episode(vec![wall], Ned::new(0.0, 0.0, -10.0), Ned::new(80.0, 0.0, -10.0), Split::Train)
 }
 
 const CRUISE: Decision = Decision { bins: ActionBins { forward: 98, down: 49, yaw: 49 }, land: false };
